@@ -1,0 +1,83 @@
+"""Depth-map geometry: finite-difference gradients, normals, neighbour distances.
+
+A depth map z (H, W) over a mask becomes points X = z·d (camera.py) and normals
+n ∝ -(∂X/∂u × ∂X/∂v), oriented towards the camera (n·X < 0, DESIGN.md "Normal").
+Gradients are central differences inside the mask and one-sided at image and mask borders.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ._math import safe_normalize
+from .camera import backproject, pixel_grid
+
+__all__ = [
+    "shift",
+    "depth_gradients",
+    "normals_from_gradients",
+    "normals_from_depth",
+    "neighbour_distances",
+]
+
+
+def shift(x, du: int = 0, dv: int = 0, fill=0):
+    """y[v, u] = x[v + dv, u + du] on the first two axes, ``fill`` where that leaves the image."""
+    h, w = x.shape[:2]
+    pad = [(max(-dv, 0), max(dv, 0)), (max(-du, 0), max(du, 0))] + [(0, 0)] * (x.ndim - 2)
+    xp = jnp.pad(x, pad, constant_values=fill)
+    v0, u0 = max(dv, 0), max(du, 0)
+    return xp[v0 : v0 + h, u0 : u0 + w]
+
+
+def _axis_difference(z, mask, du, dv):
+    """Central difference where both neighbours are in the mask, one-sided where one is, else 0."""
+    fwd_ok = mask & shift(mask, du, dv, False)
+    bwd_ok = mask & shift(mask, -du, -dv, False)
+    zf, zb = shift(z, du, dv), shift(z, -du, -dv)
+    central = 0.5 * (zf - zb)
+    return jnp.where(fwd_ok & bwd_ok, central, jnp.where(fwd_ok, zf - z, jnp.where(bwd_ok, z - zb, 0.0)))
+
+
+def depth_gradients(depth, mask=None):
+    """(∂z/∂u, ∂z/∂v), each (H, W); a linear function of z for a fixed mask."""
+    if mask is None:
+        mask = jnp.ones(depth.shape, bool)
+    return _axis_difference(depth, mask, 1, 0), _axis_difference(depth, mask, 0, 1)
+
+
+def normals_from_gradients(camera, depth, zu, zv):
+    """Unit normals from depth and its pixel gradients, per pixel (no neighbours needed).
+
+    Perspective (x = (u-cx)/fx, y = (v-cy)/fy):
+        n ∝ (fx z_u, fy z_v, -(z + x fx z_u + y fy z_v))
+    which is -(∂X/∂u × ∂X/∂v)·fx·fy/z.  Orthographic (pixel size s): n ∝ (z_u, z_v, -s).
+    A fronto-parallel plane gives n = (0, 0, -1); n·X < 0 for every z > 0.
+    """
+    if camera.orthographic:
+        m = jnp.stack([zu, zv, -camera.scale * jnp.ones_like(zu)], axis=-1)
+        return safe_normalize(m, fallback=jnp.array([0.0, 0.0, -1.0]))
+    h, w = depth.shape[-2:]
+    u, v = pixel_grid(h, w, depth.dtype)
+    x, y = (u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy
+    a, b = camera.fx * zu, camera.fy * zv
+    m = jnp.stack([a, b, -(depth + x * a + y * b)], axis=-1)
+    return safe_normalize(m, fallback=jnp.array([0.0, 0.0, -1.0]))
+
+
+def normals_from_depth(camera, depth, mask=None):
+    """Unit normals (H, W, 3) of a depth map, oriented towards the camera."""
+    zu, zv = depth_gradients(depth, mask)
+    return normals_from_gradients(camera, depth, zu, zv)
+
+
+def neighbour_distances(points, mask):
+    """Distances d_ji = |X_j - X_i| to the right (u+1) and lower (v+1) neighbours, (H, W) each,
+    with ``inf`` where the pair is not inside the mask (so weights 1/d vanish there)."""
+    out = []
+    for du, dv in ((1, 0), (0, 1)):
+        ok = mask & shift(mask, du, dv, False)
+        diff = shift(points, du, dv) - points
+        d = jnp.sqrt(jnp.where(ok, jnp.sum(diff * diff, -1), 1.0))
+        out.append(jnp.where(ok, d, jnp.inf))
+    return tuple(out)

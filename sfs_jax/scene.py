@@ -1,0 +1,78 @@
+"""Scene data: what a loader or the synthetic generator hands to the renderer and the fitter."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Scene", "DataError"]
+
+
+class DataError(ValueError):
+    """Bad input data: the message names the file or array and says how to fix it."""
+
+
+@dataclasses.dataclass
+class Scene:
+    """A stack of K images with everything known about how they were taken.
+
+    images:   (K, H, W) or (K, H, W, C) float32, linear radiance
+    mask:     (H, W) bool, pixels of the object
+    camera:   a :class:`~sfs_jax.camera.PinholeCamera` or :class:`~sfs_jax.camera.OrthographicCamera`
+    lights:   one stacked light module with leading axis K (see :func:`sfs_jax.lights.stack`)
+    valid:    optional (K, H, W) bool, pixels that carry a residual (unsaturated, not known-bad)
+    depth, normals, albedo, specular: optional ground truth; normals (H, W, 3) in the camera
+              frame (x right, y down, z forward), facing the camera
+    visibility: optional (K, H, W) float cast-shadow factor used when rendering ground truth
+    material: optional ground-truth :class:`~sfs_jax.reflectance.Material`
+    meta:     free-form facts (source, units, light model the data were made with, ...)
+    """
+
+    images: np.ndarray
+    mask: np.ndarray
+    camera: Any
+    lights: Any
+    valid: np.ndarray | None = None
+    depth: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    albedo: np.ndarray | None = None
+    specular: np.ndarray | None = None
+    visibility: np.ndarray | None = None
+    material: Any = None
+    name: str = "scene"
+    meta: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def num_images(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return tuple(self.mask.shape)
+
+    def validate(self) -> "Scene":
+        """Check shapes and values; raise :class:`DataError` naming the problem and the fix."""
+        im = self.images
+        if im.ndim not in (3, 4):
+            raise DataError(f"images must be (K, H, W) or (K, H, W, C), got shape {im.shape}")
+        if self.mask.shape != im.shape[1:3]:
+            raise DataError(f"mask shape {self.mask.shape} differs from the image size {im.shape[1:3]}; "
+                            "give a mask of the same height and width as the images")
+        if not self.mask.any():
+            raise DataError("the mask has no pixels: check the mask file or the threshold that made it")
+        if not np.isfinite(im[:, self.mask]).all():
+            bad = int((~np.isfinite(im[:, self.mask])).sum())
+            raise DataError(f"images contain {bad} non-finite values (NaN/Inf) inside the mask; "
+                            "fix the files or mark those pixels invalid")
+        from .lights import num_lights
+
+        k = num_lights(self.lights)
+        if k != im.shape[0]:
+            raise DataError(f"{im.shape[0]} images but {k} lights: give one light per image")
+        for name in ("depth", "albedo"):
+            a = getattr(self, name)
+            if a is not None and a.shape[:2] != self.mask.shape:
+                raise DataError(f"ground-truth {name} has shape {a.shape}, expected {self.mask.shape}")
+        return self
