@@ -7,6 +7,7 @@ pixel (u, v) is the centre of column u, row v; depth z is the distance along the
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -68,7 +69,12 @@ class Distortion(eqx.Module):
 
     @property
     def is_identity(self) -> bool:
-        return all(float(np.asarray(c)) == 0.0 for c in (self.k1, self.k2, self.k3, self.p1, self.p2))
+        """True when every coefficient is a concrete zero; traced coefficients (under jit, grad
+        or vmap) count as a distortion, so it is applied and differentiated."""
+        coeffs = (self.k1, self.k2, self.k3, self.p1, self.p2)
+        if any(isinstance(c, jax.core.Tracer) for c in coeffs):
+            return False
+        return all(np.all(np.asarray(c) == 0.0) for c in coeffs)
 
 
 class PinholeCamera(eqx.Module):
