@@ -1,0 +1,294 @@
+"""The fitting energy (DESIGN.md, "The fit") as residuals over a pytree of free variables.
+
+Variables are held *raw* (unconstrained); :data:`TRANSFORMS` maps each to its physical value
+(positivity by ``exp``/``softplus``).  A :class:`Problem` holds the data and everything that
+is fixed; ``residuals(free, problem)`` returns the residual pytree whose squared sum is
+
+    E = Σ_k Σ_i ρ_η1(Î_ki - I_ki) + λ1 Σ_i Σ_{j∈N(i)} ρ_η2(a_j - a_i)/d_ji
+        + λ2 Σ_i Σ_{j∈N(i)} ρ_η3(s_j - s_i)/d_ji + λ_z Σ (z_j - z_i)²/d_ji + Σ_m w_m (z_m - ẑ_m)²
+
+Gauge (the scale the images cannot observe): albedo × light intensity × gain have one free
+scale; when more than one of them is free, light 0's intensity and image 0's gain are held
+at their initial values.  Under orthographic directional lighting the mean depth is not
+observed either; a weak residual holds it at its initial value.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from ._math import safe_normalize
+from .camera import backproject, view_directions
+from .geometry import depth_gradients, neighbour_distances, normals_from_gradients
+from .losses import robust_residual, smoothness_residuals
+from .render import SceneParams, shade_images
+
+__all__ = [
+    "PIXEL_FIELDS",
+    "GLOBAL_VARS",
+    "ALL_VARS",
+    "LossWeights",
+    "Problem",
+    "to_raw",
+    "gauge_anchors",
+    "to_physical",
+    "residuals",
+    "local_images",
+    "local_quantities",
+    "energy",
+    "prior_terms",
+    "prior_residuals",
+    "data_residuals_local",
+]
+
+#: variables that live on the pixel grid (handled by the structured step)
+PIXEL_FIELDS = ("depth", "albedo", "specular")
+#: variables shared by all pixels (lights and global material)
+GLOBAL_VARS = (
+    "shininess",
+    "ambient",
+    "gain",
+    "light_intensity",
+    "light_position",
+    "light_axis",
+    "light_exponent",
+    "light_radius",
+)
+ALL_VARS = PIXEL_FIELDS + GLOBAL_VARS
+
+
+def _softplus_inv(x):
+    x = jnp.maximum(x, 1e-6)
+    return x + jnp.log(-jnp.expm1(-x))
+
+
+class LossWeights(eqx.Module):
+    """Weights of the energy terms.
+
+    The values are dynamic (annealing them does not recompile); which terms exist and which
+    are robust is static: a term with weight 0 is left out, ``eta=None`` means L2."""
+
+    eta: Array | None
+    lambda_albedo: Array
+    eta_albedo: Array | None
+    lambda_specular: Array
+    eta_specular: Array | None
+    lambda_depth: Array
+    depth_prior_weight: Array
+    terms: tuple = eqx.field(static=True)
+
+    def __init__(self, eta=None, lambda_albedo=0.0, eta_albedo=None, lambda_specular=0.0, eta_specular=None,
+                 lambda_depth=0.0, depth_prior_weight=1.0):
+        f = lambda x: None if x is None else jnp.asarray(x, jnp.result_type(float))
+        for name, val in (("eta", eta), ("eta_albedo", eta_albedo), ("eta_specular", eta_specular)):
+            if val is not None and not val > 0:
+                raise ValueError(f"loss.{name} must be > 0 (or null for L2), got {val}")
+        for name, val in (("lambda_albedo", lambda_albedo), ("lambda_specular", lambda_specular),
+                          ("lambda_depth", lambda_depth), ("depth_prior_weight", depth_prior_weight)):
+            if not val >= 0:
+                raise ValueError(f"loss.{name} must be >= 0, got {val}")
+        self.eta, self.eta_albedo, self.eta_specular = f(eta), f(eta_albedo), f(eta_specular)
+        self.lambda_albedo, self.lambda_specular = f(lambda_albedo), f(lambda_specular)
+        self.lambda_depth, self.depth_prior_weight = f(lambda_depth), f(depth_prior_weight)
+        self.terms = tuple(n for n, v in (("albedo", lambda_albedo), ("specular", lambda_specular),
+                                          ("depth", lambda_depth)) if v > 0)
+
+
+class Problem(eqx.Module):
+    """Data and fixed quantities of a fit.
+
+    images (K, H, W[, C]); mask (H, W); weights (K, H, W) in [0, 1] (0: no residual —
+    outside the mask, saturated, known-bad); ``template`` the :class:`SceneParams` whose
+    fixed parts are used as they are and whose free parts are overwritten by the variables;
+    ``init_raw`` the raw variables at the start (gauge anchors); ``log_depth`` whether the
+    depth variable is log z; ``known_depth``/``known_weight`` an optional partial-depth prior.
+    """
+
+    images: Float[Array, "k h w ..."]
+    mask: Bool[Array, "h w"]
+    weights: Float[Array, "k h w"]
+    camera: eqx.Module
+    template: SceneParams
+    init_raw: dict
+    visibility: Float[Array, "k h w"] | None
+    known_depth: Float[Array, "h w"] | None
+    known_weight: Float[Array, "h w"] | None
+    loss: LossWeights
+    log_depth: bool = eqx.field(static=True, default=False)
+    specular_per_pixel: bool = eqx.field(static=True, default=False)
+    gauge_depth: bool = eqx.field(static=True, default=False)
+    anchors: tuple = eqx.field(static=True, default=())
+
+
+# --------------------------------------------------------------------------- raw <-> physical
+
+
+def to_raw(params: SceneParams, names, log_depth=False) -> dict:
+    """Raw (unconstrained) variables for ``names`` from physical parameters."""
+    out = {}
+    m = params.material
+    L = params.lights
+    for n in names:
+        if n == "depth":
+            out[n] = jnp.log(params.depth) if log_depth else params.depth
+        elif n == "albedo":
+            out[n] = jnp.log(jnp.maximum(m.albedo, 1e-6))
+        elif n == "specular":
+            out[n] = _softplus_inv(m.specular)
+        elif n == "shininess":
+            out[n] = jnp.log(m.shininess)
+        elif n == "ambient":
+            out[n] = jnp.asarray(m.ambient)
+        elif n == "gain":
+            out[n] = jnp.zeros_like(params.gain)
+        elif n == "light_intensity":
+            out[n] = jnp.zeros_like(L.intensity)
+        elif n == "light_position":
+            out[n] = L.position
+        elif n == "light_axis":
+            out[n] = L.falloff.axis
+        elif n == "light_exponent":
+            out[n] = jnp.log(jnp.maximum(L.falloff.exponent, 1e-6))
+        elif n == "light_radius":
+            out[n] = jnp.log(jnp.maximum(L.radius, 1e-9))
+        else:
+            raise ValueError(f"unknown fit variable {n!r}; choose from {ALL_VARS}")
+    return out
+
+
+def _gauge_mask(n, anchored: bool, dtype):
+    """Multiplier that holds element 0 at its initial value when ``anchored``."""
+    return jnp.ones(n, dtype).at[0].set(0.0) if anchored else jnp.ones(n, dtype)
+
+
+def gauge_anchors(names) -> tuple[str, ...]:
+    """Variables whose element 0 is held at its initial value to fix the unobservable scale.
+
+    Only albedo × intensity × gain is observed (one light per image); with albedo free, a
+    free light intensity or gain is anchored at element 0.  Gain and light intensity cannot
+    both be free: they multiply each image alike."""
+    names = set(names)
+    if {"gain", "light_intensity"} <= names:
+        raise ValueError("fit variables 'gain' and 'light_intensity' cannot both be free: each image has "
+                         "one light, so only their product is observed; free one of them")
+    if "albedo" in names:
+        return tuple(n for n in ("gain", "light_intensity") if n in names)
+    return ()
+
+
+def to_physical(raw: dict, problem: Problem) -> SceneParams:
+    """Scene parameters with the variables in ``raw`` applied to the problem's template."""
+    p = problem.template
+    mat, L, gain = p.material, p.lights, p.gain
+    depth = p.depth
+    if "depth" in raw:
+        depth = jnp.exp(raw["depth"]) if problem.log_depth else raw["depth"]
+        depth = jnp.where(problem.mask, depth, p.depth)
+    if "albedo" in raw:
+        mat = eqx.tree_at(lambda m: m.albedo, mat, jnp.exp(raw["albedo"]))
+    if "specular" in raw:
+        mat = eqx.tree_at(lambda m: m.specular, mat, jax.nn.softplus(raw["specular"]))
+    if "shininess" in raw:
+        mat = eqx.tree_at(lambda m: m.shininess, mat, jnp.exp(raw["shininess"]))
+    if "ambient" in raw:
+        mat = eqx.tree_at(lambda m: m.ambient, mat, raw["ambient"])
+    if "gain" in raw:
+        g = raw["gain"] * _gauge_mask(gain.shape[0], "gain" in problem.anchors, gain.dtype)
+        gain = gain * jnp.exp(g)
+    if "light_intensity" in raw:
+        k = L.intensity.shape[0]
+        g = raw["light_intensity"] * _gauge_mask(k, "light_intensity" in problem.anchors, L.intensity.dtype)
+        L = eqx.tree_at(lambda l: l.intensity, L, L.intensity * jnp.exp(g))
+    if "light_position" in raw:
+        L = eqx.tree_at(lambda l: l.position, L, raw["light_position"])
+    if "light_axis" in raw:
+        L = eqx.tree_at(lambda l: l.falloff.axis, L, safe_normalize(raw["light_axis"]))
+    if "light_exponent" in raw:
+        L = eqx.tree_at(lambda l: l.falloff.exponent, L, jnp.exp(raw["light_exponent"]))
+    if "light_radius" in raw:
+        L = eqx.tree_at(lambda l: l.radius, L, jnp.exp(raw["light_radius"]))
+    return SceneParams(depth, mat, L, gain)
+
+
+# --------------------------------------------------------------------------- residuals
+
+
+def local_quantities(depth, mask):
+    """The per-pixel quantities the images depend on: q = (z, ∂z/∂u, ∂z/∂v)."""
+    zu, zv = depth_gradients(depth, mask)
+    return depth, zu, zv
+
+
+def local_images(z, zu, zv, params: SceneParams, problem: Problem):
+    """Rendered images from per-pixel depth, depth gradients and the material: a pointwise
+    function of the pixels (no neighbours), which is what the structured solver exploits."""
+    cam = problem.camera
+    points = backproject(cam, z)
+    normals = normals_from_gradients(cam, z, zu, zv)
+    view = view_directions(cam, points)
+    images, _ = shade_images(points, normals, view, params.material, params.lights, params.gain, problem.visibility)
+    return images
+
+
+def data_residuals_local(z, zu, zv, params: SceneParams, problem: Problem):
+    """w · ρ-residual(Î - I) per image and pixel (K, H, W[, C])."""
+    pred = local_images(z, zu, zv, params, problem)
+    w = problem.weights
+    if pred.ndim == 4:
+        w = w[..., None]
+    return w * robust_residual(pred - problem.images, problem.loss.eta)
+
+
+def prior_terms(params: SceneParams, problem: Problem, free_names):
+    """Smoothness and depth priors as a tuple of ``(kind, residuals)`` pairs; ``kind`` says
+    which pixels a residual couples ("right"/"down": the edge from pixel i to its right or
+    lower neighbour, "pixel": pixel i alone, "global": all pixels), which the structured
+    solver uses to assemble its per-pixel blocks."""
+    lw = problem.loss
+    out = []
+    if lw.terms:
+        points = backproject(problem.camera, params.depth)
+        dists = neighbour_distances(points, problem.mask)
+
+    def edges(field, lam, eta):
+        r, d = smoothness_residuals(field, problem.mask, dists, lam, eta)
+        return [("right", r), ("down", d)]
+
+    if "albedo" in lw.terms and "albedo" in free_names:
+        out += edges(params.material.albedo, lw.lambda_albedo, lw.eta_albedo)
+    if "specular" in lw.terms and "specular" in free_names and problem.specular_per_pixel:
+        out += edges(params.material.specular, lw.lambda_specular, lw.eta_specular)
+    if "depth" in lw.terms and "depth" in free_names:
+        out += edges(params.depth, lw.lambda_depth, None)
+    if problem.known_depth is not None and "depth" in free_names:
+        w = jnp.sqrt(lw.depth_prior_weight * problem.known_weight)
+        out.append(("pixel", jnp.where(problem.mask, w * (params.depth - problem.known_depth), 0.0)))
+    if problem.gauge_depth and "depth" in free_names:
+        m = problem.mask
+        mean0 = jnp.sum(jnp.where(m, problem.template.depth, 0.0)) / jnp.sum(m)
+        mean = jnp.sum(jnp.where(m, params.depth, 0.0)) / jnp.sum(m)
+        out.append(("global", jnp.reshape(1e-2 * (mean - mean0), (1,))))
+    return tuple(out)
+
+
+def prior_residuals(params: SceneParams, problem: Problem, free_names):
+    """The prior residual arrays of :func:`prior_terms`, without their kinds."""
+    return tuple(r for _, r in prior_terms(params, problem, free_names))
+
+
+def residuals(free: dict, problem: Problem):
+    """All residuals of the energy at the free variables ``free`` (raw), as a tuple:
+    (data (K, H, W[, C]), *priors)."""
+    raw = {**problem.init_raw, **free}
+    params = to_physical(raw, problem)
+    z, zu, zv = local_quantities(params.depth, problem.mask)
+    data = data_residuals_local(z, zu, zv, params, problem)
+    return (data,) + prior_residuals(params, problem, free)
+
+
+def energy(free: dict, problem: Problem):
+    """E = Σ residual² (the robust energy of DESIGN.md)."""
+    return sum(jnp.sum(r * r) for r in residuals(free, problem))
