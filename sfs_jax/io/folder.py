@@ -1,0 +1,253 @@
+"""A plain folder of images plus a YAML or JSON light file.
+
+Images: PNG (8 or 16 bit), TIFF (integer or float), EXR (where an imageio plugin reads it), JPEG,
+TGA.  The light file (``lights.yaml``, ``lights.yml`` or ``lights.json`` in the folder, or the
+``light_file`` argument) says everything else; every key but ``lights`` is optional::
+
+    images: [img_00.png, img_01.png]   # default: the image files of the folder, sorted by name
+                                       # (not the mask or dark image)
+    mask: mask.png                     # default: mask.png if there is one, else every pixel
+    dark: dark.png                     # ambient / dark frame, subtracted from every image
+    gamma: 2.2                         # or "srgb": files store I^(1/gamma); I = c^gamma
+    response: [0.0, 0.1, ..., 1.0]     # or a text file: tabulated inverse response (N,) or (N, C)
+    saturation: 0.98                   # raw values >= this (any channel) carry no residual (valid)
+    frame: opencv                      # frame of the vectors below: "opencv" (x right, y down,
+                                       # z forward) or "y_up" (x right, y up, z towards the camera,
+                                       # as DiLiGenT and the UW data)
+    camera:                            # default: orthographic, scale 1, centred
+      model: pinhole                   # or orthographic (keys scale, cx, cy)
+      fx: 800.0                        # or K: [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]
+      fy: 800.0
+      cx: 31.5
+      cy: 31.5
+      distortion: {k1: 0.0, k2: 0.0, p1: 0.0, p2: 0.0, k3: 0.0}   # or OpenCV's [k1, k2, p1, p2, k3]
+    lights:                            # one entry per image, in image order
+      - direction: [0.0, 0.0, -1.0]    # a directional light (unit vector towards the light) ...
+        intensity: 1.0                 # scalar; or [r, g, b]: each image is divided by it
+      - position: [0.1, 0.0, 0.0]      # ... or a point light (scene units, camera frame)
+        intensity: 1.0
+        attenuation: [0.0, 0.0, 1.0]   # att(r) = a + b r + c r^2 (default: the physical r^2)
+        axis: [0.0, 0.0, 1.0]          # spotlight axis S, with
+        falloff: 2.0                   # exponent e of f = max(-l.S, 0)^e (default 0: isotropic)
+        radius: 0.0                    # spherical emitter radius (kept in meta["light_radii"])
+
+All lights of one file are of one kind (all ``direction`` or all ``position``); there must be as
+many lights as images.  Processing order: read → valid = raw < saturation → linearise (gamma or
+response) → subtract the linearised dark image (clipped at 0) → divide by RGB intensities.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from ..camera import Distortion, OrthographicCamera, PinholeCamera
+from ..lights import DirectionalLight, PointLight, PowerFalloff, stack
+from ..scene import DataError, Scene
+from ._common import read_mask, require_file, stack_images, unit_directions, y_up_to_opencv
+from .images import linearize, read_image
+
+__all__ = ["load_folder", "read_light_file", "IMAGE_SUFFIXES"]
+
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".exr", ".jpg", ".jpeg", ".tga")
+LIGHT_FILES = ("lights.yaml", "lights.yml", "lights.json")
+_LIGHT_KEYS = {"image", "direction", "position", "intensity", "attenuation", "axis", "falloff", "radius"}
+
+
+def read_light_file(path) -> dict:
+    """Parse a YAML or JSON light file into a dict (see the module docstring for the schema)."""
+    path = require_file(path, "light file")
+    text = path.read_text()
+    try:
+        if path.suffix.lower() == ".json":
+            cfg = json.loads(text)
+        else:
+            import yaml
+
+            cfg = yaml.safe_load(text)
+    except Exception as e:  # yaml and json raise their own error types
+        raise DataError(f"cannot parse light file {path}: {e}; fix its syntax") from e
+    if not isinstance(cfg, dict) or "lights" not in cfg:
+        raise DataError(f"light file {path} must be a mapping with a 'lights' list (see sfs_jax.io.folder)")
+    if not isinstance(cfg["lights"], list) or not cfg["lights"]:
+        raise DataError(f"light file {path}: 'lights' must be a non-empty list, one entry per image")
+    return cfg
+
+
+def _vec(entry, key, where, n=3):
+    try:
+        v = np.asarray(entry[key], np.float64).reshape(-1)
+    except (TypeError, ValueError) as e:
+        raise DataError(f"{where}: '{key}' must be a list of {n} numbers, got {entry[key]!r}") from e
+    if v.size != n or not np.isfinite(v).all():
+        raise DataError(f"{where}: '{key}' must be {n} finite numbers, got {entry[key]!r}")
+    return v
+
+
+def _frame_converter(frame, source):
+    if frame in (None, "opencv"):
+        return lambda v: np.asarray(v, np.float64)
+    if frame == "y_up":
+        return y_up_to_opencv
+    raise DataError(f"{source}: 'frame' must be 'opencv' or 'y_up', got {frame!r}")
+
+
+def _build_lights(entries, frame, source):
+    """The stacked light module, per-image RGB intensities to divide by (or None), and radii."""
+    conv = _frame_converter(frame, source)
+    for i, e in enumerate(entries):
+        if not isinstance(e, dict):
+            raise DataError(f"{source}: light {i} must be a mapping, got {e!r}")
+        unknown = set(e) - _LIGHT_KEYS
+        if unknown:
+            raise DataError(f"{source}: light {i} has unknown keys {sorted(unknown)}; allowed: {sorted(_LIGHT_KEYS)}")
+    kinds = {("direction" in e, "position" in e) for e in entries}
+    if kinds == {(True, False)}:
+        directional = True
+    elif kinds == {(False, True)}:
+        directional = False
+    else:
+        raise DataError(f"{source}: every light needs exactly one of 'direction' or 'position', all of one kind")
+
+    scalar, rgb = [], []
+    for i, e in enumerate(entries):
+        val = np.asarray(e.get("intensity", 1.0), np.float64).reshape(-1)
+        if not np.isfinite(val).all() or np.any(val <= 0):
+            raise DataError(f"{source}: light {i} intensity must be > 0, got {e.get('intensity')!r}")
+        scalar.append(float(val[0]) if val.size == 1 else 1.0)
+        rgb.append(val if val.size > 1 else None)
+    if any(r is not None for r in rgb) and any(r is None for r in rgb):
+        raise DataError(f"{source}: give every light a scalar intensity or every light an [r, g, b] one, not a mix")
+    channel_intensity = np.stack(rgb) if rgb[0] is not None else None
+    radii = np.array([float(e.get("radius", 0.0)) for e in entries])
+    if np.any(radii < 0):
+        raise DataError(f"{source}: light radii must be >= 0")
+
+    if directional:
+        dirs = unit_directions(np.stack([_vec(e, "direction", f"{source} light {i}") for i, e in enumerate(entries)]), source)
+        lights = [DirectionalLight(d, s) for d, s in zip(conv(dirs), scalar)]
+        return stack(lights), channel_intensity, radii
+
+    spot = any("axis" in e or "falloff" in e for e in entries)
+    lights = []
+    for i, e in enumerate(entries):
+        where = f"{source} light {i}"
+        att = _vec(e, "attenuation", where) if "attenuation" in e else np.array([0.0, 0.0, 1.0])
+        falloff = None
+        if spot:
+            axis = conv(_vec(e, "axis", where)) if "axis" in e else np.array([0.0, 0.0, 1.0])
+            if np.linalg.norm(axis) < 1e-8:
+                raise DataError(f"{where}: 'axis' must be a non-zero vector")
+            exponent = float(e.get("falloff", 0.0))
+            if exponent < 0:
+                raise DataError(f"{where}: 'falloff' exponent must be >= 0, got {exponent}")
+            falloff = PowerFalloff(axis / np.linalg.norm(axis), exponent)
+        lights.append(PointLight(conv(_vec(e, "position", where)), scalar[i], att, falloff))
+    return stack(lights), channel_intensity, radii
+
+
+def _camera(cfg, h, w, source):
+    cam = cfg.get("camera") or {}
+    model = cam.get("model", "pinhole" if ("fx" in cam or "K" in cam) else "orthographic")
+    try:
+        if model == "orthographic":
+            return OrthographicCamera(cam.get("scale", 1.0), cam.get("cx", (w - 1) / 2.0), cam.get("cy", (h - 1) / 2.0))
+        if model != "pinhole":
+            raise DataError(f"{source}: camera model must be 'pinhole' or 'orthographic', got {model!r}")
+        if "K" in cam:
+            K = np.asarray(cam["K"], np.float64)
+            if K.shape != (3, 3):
+                raise DataError(f"{source}: camera K must be 3×3, got shape {K.shape}")
+            fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+        else:
+            fx, fy, cx, cy = cam["fx"], cam.get("fy", cam["fx"]), cam.get("cx", (w - 1) / 2.0), cam.get("cy", (h - 1) / 2.0)
+        dist = cam.get("distortion")
+        if isinstance(dist, dict):
+            dist = Distortion(**{k: float(v) for k, v in dist.items()})
+        elif dist is not None:
+            d = [float(x) for x in dist] + [0.0] * (5 - len(dist))
+            dist = Distortion(k1=d[0], k2=d[1], p1=d[2], p2=d[3], k3=d[4])
+        return PinholeCamera(fx, fy, cx, cy, dist)
+    except (KeyError, TypeError, ValueError) as e:
+        if isinstance(e, DataError):
+            raise
+        raise DataError(f"{source}: bad camera entry {cam!r}: {e}") from e
+
+
+def _image_list(folder: Path, cfg, entries, exclude) -> list[Path]:
+    if "images" in cfg:
+        names = cfg["images"]
+    elif all("image" in e for e in entries):
+        names = [e["image"] for e in entries]
+    else:
+        names = sorted(p.name for p in folder.iterdir()
+                       if p.suffix.lower() in IMAGE_SUFFIXES and p.name not in exclude)
+    return [folder / n for n in names]
+
+
+def load_folder(path, light_file=None, name: str | None = None) -> Scene:
+    """Load a folder of images described by a light file (schema in the module docstring)."""
+    folder = Path(path)
+    if not folder.is_dir():
+        raise DataError(f"image folder {folder} not found")
+    if light_file is None:
+        found = [folder / f for f in LIGHT_FILES if (folder / f).is_file()]
+        if not found:
+            raise DataError(f"no light file in {folder}: add one of {LIGHT_FILES} (schema: sfs_jax.io.folder)")
+        light_file = found[0]
+    light_file = Path(light_file)
+    cfg = read_light_file(light_file)
+    entries = cfg["lights"]
+    mask_name = cfg.get("mask", "mask.png" if (folder / "mask.png").is_file() else None)
+    dark_name = cfg.get("dark")
+    paths = _image_list(folder, cfg, entries, {mask_name, dark_name, light_file.name})
+    if len(paths) != len(entries):
+        raise DataError(f"{light_file} lists {len(entries)} lights but there are {len(paths)} images "
+                        f"({[p.name for p in paths][:5]}...): give one light per image")
+    lights, channel_intensity, radii = _build_lights(entries, cfg.get("frame"), light_file)
+
+    raw = stack_images([read_image(require_file(p, "image")) for p in paths], paths)
+    h, w = raw.shape[1:3]
+    valid = None
+    if cfg.get("saturation") is not None:
+        sat = float(cfg["saturation"])
+        valid = raw < sat if raw.ndim == 3 else np.all(raw < sat, axis=-1)
+
+    response = cfg.get("response")
+    if isinstance(response, str):
+        response = np.loadtxt(require_file(folder / response, "response table"))
+    gamma = cfg.get("gamma")
+    images = linearize(raw, gamma=gamma, response=response)
+    if dark_name is not None:
+        dark_path = require_file(folder / dark_name, "dark image")
+        dark = linearize(read_image(dark_path), gamma=gamma, response=response)
+        if dark.shape != images.shape[1:]:
+            raise DataError(f"dark image {dark_path} has shape {dark.shape}, the images {images.shape[1:]}")
+        images = np.clip(images - dark[None], 0.0, None)
+    if channel_intensity is not None:
+        if images.ndim != 4 or images.shape[-1] != channel_intensity.shape[1]:
+            raise DataError(f"{light_file}: intensities have {channel_intensity.shape[1]} channels, "
+                            f"the images shape {images.shape[1:]}")
+        images = images / channel_intensity[:, None, None, :]
+
+    if mask_name is not None:
+        mask = read_mask(folder / mask_name, (h, w))
+    else:
+        mask = np.ones((h, w), bool)
+    if np.any(radii > 0):
+        warnings.warn(f"{light_file}: light radii are kept in scene.meta['light_radii']; the lights "
+                      "are built as point lights", stacklevel=2)
+    scene = Scene(
+        images=images.astype(np.float32),
+        mask=mask,
+        camera=_camera(cfg, h, w, light_file),
+        lights=lights,
+        valid=valid,
+        name=name or folder.name,
+        meta={"source": "folder", "path": str(folder), "filenames": [p.name for p in paths],
+              "light_radii": radii, "channel_intensity": channel_intensity, "gamma": gamma},
+    )
+    return scene.validate()
