@@ -1,0 +1,182 @@
+"""Preparing captures for the fit: masks, resolution, lens distortion, direct/global separation.
+
+All functions take and return NumPy arrays or :class:`~sfs_jax.scene.Scene` objects; none
+modifies its input.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .camera import Distortion, OrthographicCamera, PinholeCamera, undistort_image
+from .scene import DataError, Scene
+
+__all__ = ["auto_mask", "downsample", "block_mean", "undistort_scene", "separate_direct_global"]
+
+
+def auto_mask(images, threshold=None, min_size: int = 64, closing: int = 2, fill_holes: bool = True,
+              largest: bool = True) -> np.ndarray:
+    """Object mask (H, W) from a stack (K, H, W), (K, H, W, C) or one image (H, W): threshold the per-pixel maximum
+    over images (and channels) — at ``threshold``, or Otsu's if None — then a morphological
+    closing with a disc of radius ``closing``, small objects (< ``min_size`` pixels) removed,
+    holes filled, and (``largest``) only the largest connected component kept."""
+    from scipy import ndimage
+    from skimage import filters, measure, morphology
+
+    a = np.asarray(images, np.float64)
+    if a.ndim not in (2, 3, 4):
+        raise ValueError(f"auto_mask: images must be (H, W), (K, H, W) or (K, H, W, C), got shape {a.shape}")
+    bright = {2: lambda: a, 3: lambda: a.max(axis=0), 4: lambda: a.max(axis=(0, 3))}[a.ndim]()
+    if not np.isfinite(bright).all():
+        raise DataError("auto_mask: images contain NaN/Inf; fix them before masking")
+    t = filters.threshold_otsu(bright) if threshold is None else float(threshold)
+    mask = bright > t
+    if closing > 0:
+        mask = morphology.closing(mask, morphology.disk(closing)).astype(bool)
+    if min_size > 0:
+        mask = morphology.remove_small_objects(mask, max_size=min_size - 1) if _has_max_size() else \
+            morphology.remove_small_objects(mask, min_size=min_size)
+    if fill_holes:
+        mask = ndimage.binary_fill_holes(mask)
+    if largest and mask.any():
+        lab = measure.label(mask)
+        mask = lab == np.argmax(np.bincount(lab.ravel())[1:]) + 1
+    if not mask.any():
+        raise DataError(f"auto_mask: no pixel above the threshold {t:.4g}; give a lower threshold")
+    return mask
+
+
+def _has_max_size() -> bool:
+    import inspect
+
+    from skimage import morphology
+
+    return "max_size" in inspect.signature(morphology.remove_small_objects).parameters
+
+
+# --------------------------------------------------------------------------- resolution
+
+
+def block_mean(a, factor: int, axes=(0, 1)):
+    """Mean over non-overlapping factor×factor blocks of the two ``axes`` (cropped to multiples)."""
+    a = np.asarray(a)
+    i, j = axes
+    h, w = (a.shape[i] // factor) * factor, (a.shape[j] // factor) * factor
+    a = np.take(np.take(a, np.arange(h), axis=i), np.arange(w), axis=j)
+    shape = list(a.shape)
+    shape[j : j + 1] = [w // factor, factor]
+    shape[i : i + 1] = [h // factor, factor]
+    return a.reshape(shape).mean(axis=(i + 1, j + 2))
+
+
+def _block_all(a, factor: int, axes=(0, 1)):
+    return block_mean(np.asarray(a, np.float64), factor, axes) >= 1.0 - 1e-9
+
+
+def _downsampled_camera(camera, factor: int):
+    """Intrinsics for block-averaged pixels: new pixel centre u' ↔ old u = f·u' + (f − 1)/2."""
+    shift = (factor - 1) / 2.0
+    if camera.orthographic:
+        return OrthographicCamera(camera.scale * factor, (camera.cx - shift) / factor, (camera.cy - shift) / factor)
+    return PinholeCamera(camera.fx / factor, camera.fy / factor, (camera.cx - shift) / factor,
+                         (camera.cy - shift) / factor, camera.distortion)
+
+
+def downsample(scene: Scene, factor: int) -> Scene:
+    """A scene at 1/``factor`` resolution: images, depth, albedo and visibility block-averaged,
+    normals averaged and renormalised, mask and valid kept where the whole block is, intrinsics
+    scaled so every 3D point still projects to the same (scaled) place."""
+    if int(factor) != factor or factor < 1:
+        raise ValueError(f"downsample: factor must be a positive integer, got {factor}")
+    factor = int(factor)
+    if factor == 1:
+        return scene
+    mask = _block_all(scene.mask, factor)
+    if not mask.any():
+        raise DataError(f"downsample: no block of {factor}×{factor} pixels lies wholly in the mask; use a smaller factor")
+
+    def opt(x, fn):
+        return None if x is None else fn(x)
+
+    normals = None
+    if scene.normals is not None:
+        n = block_mean(scene.normals, factor)
+        length = np.linalg.norm(n, axis=-1, keepdims=True)
+        normals = np.where(mask[..., None], n / np.maximum(length, 1e-12), 0.0).astype(np.float32)
+    return dataclasses.replace(
+        scene,
+        images=block_mean(scene.images, factor, (1, 2)).astype(np.float32),
+        mask=mask,
+        camera=_downsampled_camera(scene.camera, factor),
+        valid=opt(scene.valid, lambda v: _block_all(v, factor, (1, 2))),
+        depth=opt(scene.depth, lambda d: block_mean(d, factor).astype(np.float32)),
+        normals=normals,
+        albedo=opt(scene.albedo, lambda a: block_mean(a, factor).astype(np.float32)),
+        specular=opt(scene.specular, lambda a: block_mean(a, factor).astype(np.float32)),
+        visibility=opt(scene.visibility, lambda v: block_mean(v, factor, (1, 2)).astype(np.float32)),
+        meta={**scene.meta, "downsample": scene.meta.get("downsample", 1) * factor},
+    ).validate()
+
+
+# --------------------------------------------------------------------------- lens distortion
+
+
+def undistort_scene(scene: Scene) -> Scene:
+    """Resample every image and map onto the ideal pinhole grid (:func:`sfs_jax.camera.undistort_image`);
+    the returned camera has no distortion.  Masks and validity use nearest-neighbour sampling."""
+    cam = scene.camera
+    if cam.orthographic or cam.distortion.is_identity:
+        return scene
+
+    def lin(a):
+        return None if a is None else undistort_image(cam, a, order=1)
+
+    def nearest(a):
+        return None if a is None else undistort_image(cam, np.asarray(a, np.float32), order=0) > 0.5
+
+    images = np.stack([undistort_image(cam, im, order=1) for im in scene.images])
+    valid = None if scene.valid is None else np.stack([nearest(v) for v in scene.valid])
+    vis = None if scene.visibility is None else np.stack([lin(v) for v in scene.visibility])
+    mask = nearest(scene.mask)
+    normals = lin(scene.normals)
+    if normals is not None:
+        normals = np.where(mask[..., None], normals / np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12), 0.0)
+    return dataclasses.replace(
+        scene,
+        images=images.astype(np.float32),
+        mask=mask,
+        camera=PinholeCamera(cam.fx, cam.fy, cam.cx, cam.cy, Distortion()),
+        valid=valid,
+        depth=lin(scene.depth),
+        normals=normals,
+        albedo=lin(scene.albedo),
+        specular=lin(scene.specular),
+        visibility=vis,
+        meta={**scene.meta, "undistorted": True},
+    ).validate()
+
+
+# --------------------------------------------------------------------------- direct / global
+
+
+def separate_direct_global(images_under_shifted_patterns, lit_fraction: float = 0.5):
+    """Direct and global radiance from images under shifted high-frequency patterns
+    (Nayar, Krishnan, Grossberg & Raskar, SIGGRAPH 2006).
+
+    With a fraction α of the source's pixels lit, a scene point sees, over the shifts,
+    L_max = L_d + α L_g (when it is lit) and L_min = α L_g (when it is not), so
+
+        L_d = L_max − L_min,   L_g = L_min / α        (α = ½: L_g = 2 L_min).
+
+    images_under_shifted_patterns: (N, H, W[, C]), N ≥ 2 shifts covering every point lit and unlit.
+    Returns (L_d, L_g), each (H, W[, C]).
+    """
+    a = np.asarray(images_under_shifted_patterns, np.float64)
+    if a.ndim < 3 or a.shape[0] < 2:
+        raise ValueError("separate_direct_global: give a stack (N, H, W[, C]) of N >= 2 pattern images")
+    if not 0.0 < lit_fraction < 1.0:
+        raise ValueError(f"separate_direct_global: lit_fraction must be in (0, 1), got {lit_fraction}")
+    l_max, l_min = a.max(axis=0), a.min(axis=0)
+    return l_max - l_min, l_min / lit_fraction
