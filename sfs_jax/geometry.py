@@ -65,9 +65,26 @@ def normals_from_gradients(camera, depth, zu, zv):
     return safe_normalize(m, fallback=jnp.array([0.0, 0.0, -1.0]))
 
 
+def _safe_reciprocal(z):
+    """1/z, with 0 (and a zero derivative) where z = 0 (pixels that carry no depth)."""
+    ok = z != 0
+    return jnp.where(ok, 1.0 / jnp.where(ok, z, 1.0), 0.0)
+
+
 def normals_from_depth(camera, depth, mask=None):
-    """Unit normals (H, W, 3) of a depth map, oriented towards the camera."""
-    zu, zv = depth_gradients(depth, mask)
+    """Unit normals (H, W, 3) of a depth map, oriented towards the camera.
+
+    Perspective: the differences are those of the inverse depth w = 1/z, converted by
+    z_u = -z²·w_u.  For a plane n·X = c, w = n·d/c is linear in (u, v), so its central *and*
+    one-sided differences are exact and planes get exact normals up to the mask borders
+    (differences of z itself are off by O(1/f) there).  Orthographic: differences of z, which
+    is linear in (u, v) for a plane.
+    """
+    if camera.orthographic:
+        zu, zv = depth_gradients(depth, mask)
+    else:
+        wu, wv = depth_gradients(_safe_reciprocal(depth), mask)
+        zu, zv = -wu * depth**2, -wv * depth**2
     return normals_from_gradients(camera, depth, zu, zv)
 
 

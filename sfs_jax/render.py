@@ -11,7 +11,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .camera import backproject, view_directions
-from .geometry import depth_gradients, normals_from_gradients
+from .geometry import normals_from_depth
 from .lights import Light
 from .reflectance import Material, shade_pixel
 
@@ -50,8 +50,7 @@ def render_terms(params: SceneParams, camera, mask=None, visibility=None):
     if mask is None:
         mask = jnp.ones(z.shape, bool)
     points = backproject(camera, z)
-    zu, zv = depth_gradients(z, mask)
-    normals = normals_from_gradients(camera, z, zu, zv)
+    normals = normals_from_depth(camera, z, mask)
     view = view_directions(camera, points)
     images, E = shade_images(points, normals, view, params.material, params.lights, params.gain, visibility)
     m = mask[None, :, :, None] if images.ndim == 4 else mask[None]
