@@ -61,7 +61,7 @@ def write_png(path, img, filters=(0, 1, 2, 3, 4)):
     for r in range(h):
         f = filters[r % len(filters)]
         rows.append(bytes([f]) + ((raw[r] - pred[f][r]) % 256).astype(np.uint8).tobytes())
-    color = {1: 0, 3: 2}[planes]
+    color = {1: 0, 2: 4, 3: 2, 4: 6}[planes]
     ihdr = struct.pack(">IIBBBBB", w, h, depth, color, 0, 0, 0)
     Path(path).write_bytes(b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr)
                            + _chunk(b"IDAT", zlib.compress(b"".join(rows))) + _chunk(b"IEND", b""))
@@ -90,6 +90,17 @@ def test_png16_grey_and_png8_read_exactly(tmp_path):
     write_png(tmp_path / "c.png", c8)
     np.testing.assert_array_equal(read_image(tmp_path / "g.png", as_float=False), g16)
     np.testing.assert_array_equal(read_image(tmp_path / "c.png", as_float=False), c8)
+
+
+def test_png16_with_alpha(tmp_path):
+    rng = np.random.default_rng(4)
+    rgba = rng.integers(0, 65536, (6, 5, 4), dtype=np.uint16)
+    write_png(tmp_path / "rgba.png", rgba)
+    np.testing.assert_array_equal(read_image(tmp_path / "rgba.png", as_float=False), rgba[..., :3])
+    pytest.importorskip("png")  # grey + alpha at 16 bits is decoded by pypng
+    la = rng.integers(0, 65536, (6, 5, 2), dtype=np.uint16)
+    write_png(tmp_path / "la.png", la)
+    np.testing.assert_array_equal(read_image(tmp_path / "la.png", as_float=False), la[..., 0])
 
 
 def test_diligent_png_keeps_16_bits():
@@ -135,6 +146,9 @@ def test_missing_and_bad_image_files(tmp_path):
     (tmp_path / "bad.png").write_bytes(b"not a png at all, sorry")
     with pytest.raises(DataError, match="bad.png"):
         read_image(tmp_path / "bad.png")
+    (tmp_path / "bad.exr").write_bytes(b"not an exr")
+    with pytest.raises(DataError, match="(?s)bad.exr.*EXR needs"):
+        read_image(tmp_path / "bad.exr")
 
 
 def test_linearize():

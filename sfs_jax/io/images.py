@@ -83,7 +83,9 @@ def _read_other(path: Path) -> np.ndarray:
         if suffix in (".tif", ".tiff"):
             return np.asarray(iio.imread(path, plugin="tifffile"))
         if suffix == ".exr":
-            return np.asarray(iio.imread(path))
+            with warnings.catch_warnings():  # imageio's probing of legacy plugins is noisy
+                warnings.simplefilter("ignore", DeprecationWarning)
+                return np.asarray(iio.imread(path))
         return np.asarray(iio.imread(path, plugin="pillow"))
     except DataError:
         raise
