@@ -401,9 +401,10 @@ def test_folder_point_lights_json(tmp_path):
         {"position": [-0.1, 0.0, 0.0], "attenuation": [1.0, 0.0, 1.0]},
     ]}
     (tmp_path / "lights.json").write_text(json.dumps(cfg))
-    with pytest.warns(UserWarning, match="radii"):
-        s = load_folder(tmp_path)
+    s = load_folder(tmp_path)
     lights = s.lights
+    assert type(lights).__name__ == "SphereLight"
+    np.testing.assert_allclose(np.asarray(lights.radius), [0.01, 0.0])
     np.testing.assert_allclose(np.asarray(lights.position), [[0.1, 0, 0], [-0.1, 0, 0]])
     np.testing.assert_allclose(np.asarray(lights.intensity), [2.0, 1.0])
     np.testing.assert_allclose(np.asarray(lights.falloff.exponent), [3.0, 0.0])

@@ -29,7 +29,8 @@ TGA.  The light file (``lights.yaml``, ``lights.yml`` or ``lights.json`` in the 
         attenuation: [0.0, 0.0, 1.0]   # att(r) = a + b r + c r^2 (default: the physical r^2)
         axis: [0.0, 0.0, 1.0]          # spotlight axis S, with
         falloff: 2.0                   # exponent e of f = max(-l.S, 0)^e (default 0: isotropic)
-        radius: 0.0                    # spherical emitter radius (kept in meta["light_radii"])
+        radius: 0.0                    # spherical emitter radius R: if any light has R > 0, all
+                                       # are SphereLights (R = 0 is the point light)
 
 All lights of one file are of one kind (all ``direction`` or all ``position``); there must be as
 many lights as images.  Processing order: read → valid = raw < saturation → linearise (gamma or
@@ -39,13 +40,12 @@ response) → subtract the linearised dark image (clipped at 0) → divide by RG
 from __future__ import annotations
 
 import json
-import warnings
 from pathlib import Path
 
 import numpy as np
 
 from ..camera import Distortion, OrthographicCamera, PinholeCamera
-from ..lights import DirectionalLight, PointLight, PowerFalloff, stack
+from ..lights import DirectionalLight, PointLight, PowerFalloff, SphereLight, stack
 from ..scene import DataError, Scene
 from ._common import read_mask, require_file, stack_images, unit_directions, y_up_to_opencv
 from .images import linearize, read_image
@@ -145,7 +145,11 @@ def _build_lights(entries, frame, source):
             if exponent < 0:
                 raise DataError(f"{where}: 'falloff' exponent must be >= 0, got {exponent}")
             falloff = PowerFalloff(axis / np.linalg.norm(axis), exponent)
-        lights.append(PointLight(conv(_vec(e, "position", where)), scalar[i], att, falloff))
+        position = conv(_vec(e, "position", where))
+        if np.any(radii > 0):  # one kind per rig: R = 0 is the point light of the same family
+            lights.append(SphereLight(position, radii[i], scalar[i], att, falloff))
+        else:
+            lights.append(PointLight(position, scalar[i], att, falloff))
     return stack(lights), channel_intensity, radii
 
 
@@ -237,9 +241,6 @@ def load_folder(path, light_file=None, name: str | None = None) -> Scene:
         mask = read_mask(folder / mask_name, (h, w))
     else:
         mask = np.ones((h, w), bool)
-    if np.any(radii > 0):
-        warnings.warn(f"{light_file}: light radii are kept in scene.meta['light_radii']; the lights "
-                      "are built as point lights", stacklevel=2)
     scene = Scene(
         images=images.astype(np.float32),
         mask=mask,
