@@ -72,5 +72,5 @@ def shade_pixel(material: Material, normals, view, irradiance, l, e_spec, gain=1
         lobe = lobe_fn(normals, l, view, material.shininess)
         # the lobe only lights the front side (n·l > 0)
         lobe = jnp.where(dot(normals, l) > 0, lobe, 0.0)
-        out = out + _expand(material.specular * lobe * e_spec, a)
+        out = out + _expand(material.specular, a) * _expand(lobe * e_spec, a)
     return gain * out
