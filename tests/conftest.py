@@ -1,0 +1,33 @@
+"""Shared test fixtures: the location of ``../shared/data`` and the persistent JAX compile cache."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import pytest
+
+import sfs_jax  # noqa: F401  (sets the XLA:CPU workaround before any computation runs)
+
+REPO = Path(__file__).resolve().parents[1]
+SHARED_DATA = REPO.parent / "shared" / "data"
+
+# Compiled XLA programs are reused between test runs (``.jax_cache/`` is git-ignored).
+jax.config.update("jax_compilation_cache_dir", str(REPO / ".jax_cache"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+
+def shared_data_dir(*parts: str) -> Path:
+    """``../shared/data[/parts...]`` beside the clone; skips the calling test when it is absent."""
+    path = SHARED_DATA.joinpath(*parts)
+    if not SHARED_DATA.is_dir():
+        pytest.skip("../shared/data not found (CI places it beside the clone)")
+    if not path.exists():
+        pytest.skip(f"{path} not found in ../shared/data")
+    return path
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """The ``../shared/data`` folder; tests using it skip when it is absent."""
+    return shared_data_dir()
