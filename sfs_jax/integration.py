@@ -141,18 +141,39 @@ def frankot_chellappa(p, q, mask=None):
 # --------------------------------------------------------------------------- masked solver
 
 
+def _component_roots(mask):
+    """One pixel per 4-connected component of ``mask`` (its lowest flat index), found by
+    propagating the minimum index to neighbours inside the mask until nothing changes."""
+    h, w = mask.shape
+    none = h * w
+    index = jnp.arange(h * w).reshape(h, w)
+
+    def spread(state):
+        label, _ = state
+        low = label
+        for du, dv in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            low = jnp.minimum(low, shift(label, du, dv, none))
+        low = jnp.where(mask, low, none)
+        return low, jnp.any(low != label)
+
+    label, _ = jax.lax.while_loop(lambda s: s[1], spread, (jnp.where(mask, index, none), jnp.array(True)))
+    return mask & (label == index)
+
+
 def _masked_cg(p, q, mask, tol, maxiter):
-    """Matrix-free conjugate gradients on DᵀD z = Dᵀb over the mask, Jacobi-preconditioned.
-    Each connected component's constant is left as CG finds it (the system is consistent)."""
+    """Matrix-free conjugate gradients on (DᵀD + Σ_c e_c e_cᵀ) z = Dᵀb over the mask: one root
+    pixel e_c per connected component is pinned to 0 (the same system as the sparse solve), so
+    the matrix is positive definite and its implicit derivative (the transposed solve) exists.
+    Pixels outside the mask carry the identity.  Jacobi-preconditioned."""
     bu, bv, ok_u, ok_v = _pair_targets(p, q, mask)
     rhs = _forward_differences_T(bu, bv)
+    pinned = (_component_roots(mask) | ~mask).astype(p.dtype)
 
     def normal_matrix(z):
-        return _forward_differences_T(*_forward_differences(z, ok_u, ok_v))
+        return _forward_differences_T(*_forward_differences(z, ok_u, ok_v)) + pinned * z
 
-    degree = (ok_u.astype(p.dtype) + shift(ok_u, -1, 0, False) + ok_v + shift(ok_v, 0, -1, False))
-    inv_diag = jnp.where(degree > 0, 1.0 / jnp.where(degree > 0, degree, 1.0), 0.0)
-    z, _ = jax.scipy.sparse.linalg.cg(normal_matrix, rhs, tol=tol, maxiter=maxiter, M=lambda r: inv_diag * r)
+    degree = ok_u.astype(p.dtype) + shift(ok_u, -1, 0, False) + ok_v + shift(ok_v, 0, -1, False) + pinned
+    z, _ = jax.scipy.sparse.linalg.cg(normal_matrix, rhs, tol=tol, maxiter=maxiter, M=lambda r: r / degree)
     return jnp.where(mask, z, 0.0)
 
 
@@ -199,7 +220,8 @@ def masked_poisson(p, q, mask, solver: str = "spsolve", tol: float = 1e-10, maxi
     ``solver="spsolve"``: SciPy sparse direct solve (NumPy in and out, float64).
     ``solver="cg"``: matrix-free Jacobi-preconditioned conjugate gradients in JAX (jit-able,
     differentiable); ``maxiter`` defaults to 20·(H + W).
-    Returns z (H, W), 0 outside the mask, each connected component up to its own constant.
+    Both pin one pixel per 4-connected component to 0 (each component's constant is free).
+    Returns z (H, W), 0 outside the mask.
     With a full mask this is exactly the problem :func:`poisson_dct` solves.
     """
     if solver == "spsolve":
@@ -245,11 +267,11 @@ def integrate_normals(normals, mask, camera, method: str = "poisson", median_dep
         s = frankot_chellappa(p, q)
     else:
         s = jnp.asarray(masked_poisson(p, q, mask, solver=solver), normals.dtype)
-    s = s - _masked_median(s, mask)
     if camera.orthographic:
-        z = s + (0.0 if median_depth is None else median_depth)
+        z = s - _masked_median(s, mask) + (0.0 if median_depth is None else median_depth)
     else:
-        z = jnp.exp(s) * (1.0 if median_depth is None else median_depth)
+        z = jnp.exp(s - jnp.max(jnp.where(mask, s, -jnp.inf)))  # ≤ 1: no overflow
+        z = z * ((1.0 if median_depth is None else median_depth) / _masked_median(z, mask))
     fill = _masked_median(z, mask)
     return jnp.where(mask, z, fill)
 
