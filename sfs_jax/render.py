@@ -1,6 +1,8 @@
 """The renderer: (parameters, camera, mask) → images (K, H, W[, C]).
 
 One jitted, differentiable function, vectorised over the lights with :func:`jax.vmap`.
+:func:`render` itself stays pure and unchecked (it runs inside fits, under grad and vmap);
+:func:`checked_render` is the front door that first runs :func:`validate_params`.
 """
 
 from __future__ import annotations
@@ -8,6 +10,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from .camera import backproject, view_directions
@@ -15,7 +18,7 @@ from .geometry import normals_from_depth
 from .lights import Light
 from .reflectance import Material, shade_pixel
 
-__all__ = ["SceneParams", "render", "shade_images", "render_terms"]
+__all__ = ["SceneParams", "render", "shade_images", "render_terms", "validate_params", "checked_render"]
 
 
 class SceneParams(eqx.Module):
@@ -62,3 +65,95 @@ def render_terms(params: SceneParams, camera, mask=None, visibility=None):
 def render(params: SceneParams, camera, mask=None, visibility=None):
     """Render K images (K, H, W[, C]); zero outside the mask."""
     return render_terms(params, camera, mask, visibility)["images"]
+
+
+# --------------------------------------------------------------------------- input checks
+
+
+def _is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def _rig_size(lights) -> int:
+    """K, the common leading axis of every array in a stacked light rig."""
+    leaves = [x for x in jax.tree.leaves(lights) if hasattr(x, "shape")]
+    sizes = {x.shape[0] if x.ndim > 0 else None for x in leaves}
+    if not leaves or len(sizes) != 1 or None in sizes:
+        raise ValueError(
+            "params.lights must be a rig of K lights stacked along a leading axis (leading sizes "
+            f"{sorted(str(k) for k in sizes)} found); build it with sfs_jax.lights.stack([...])"
+        )
+    return sizes.pop()
+
+
+def _check_map(name, x, hw):
+    """A material map is a scalar, a per-channel vector (C,), (H, W) or (H, W, C)."""
+    shape = tuple(np.shape(x))
+    if len(shape) <= 1 or (len(shape) in (2, 3) and shape[:2] == hw):
+        return
+    raise ValueError(
+        f"params.material.{name} has shape {shape}, which does not match the depth map {hw}: "
+        f"give a scalar, a per-channel (C,) vector, an (H, W) = {hw} map or an (H, W, C) map"
+    )
+
+
+def validate_params(params: SceneParams, camera, mask=None, visibility=None) -> SceneParams:
+    """Check that ``params`` can be rendered with ``camera`` over ``mask``; raise a ValueError
+    that names the offending parameter and the fix.  Returns ``params`` unchanged.
+
+    Shapes are always checked (they are static, even for traced arrays); values (finite,
+    signs, depth in front of the camera) only where the arrays are concrete, so this may also
+    be called inside jit.  Lights validate their own radii and exponents at construction.
+    """
+    depth = params.depth
+    if np.ndim(depth) != 2:
+        raise ValueError(
+            f"params.depth must be one (H, W) depth map, got shape {tuple(np.shape(depth))}; "
+            "to render a batch of depth maps, jax.vmap over render"
+        )
+    hw = tuple(np.shape(depth))
+    if mask is not None and tuple(np.shape(mask)) != hw:
+        raise ValueError(f"mask has shape {tuple(np.shape(mask))} but params.depth is {hw}; give a mask of the depth map's size")
+    mat = params.material
+    albedo_shape = tuple(np.shape(mat.albedo))
+    if not (albedo_shape == () or (len(albedo_shape) in (2, 3) and albedo_shape[:2] == hw)):
+        raise ValueError(
+            f"params.material.albedo has shape {albedo_shape} but params.depth is {hw}: give a "
+            f"scalar, an (H, W) = {hw} grey map or an (H, W, C) colour map"
+        )
+    for name in ("specular", "ambient", "emission"):
+        _check_map(name, getattr(mat, name), hw)
+    if np.ndim(mat.shininess) != 0:
+        raise ValueError(f"params.material.shininess must be a scalar exponent, got shape {tuple(np.shape(mat.shininess))}")
+    k = _rig_size(params.lights)
+    gain_shape = tuple(np.shape(params.gain))
+    if gain_shape != (k,):
+        raise ValueError(f"params.gain has shape {gain_shape} but there are {k} lights: give one gain per image, shape ({k},)")
+    if visibility is not None and tuple(np.shape(visibility)) != (k,) + hw:
+        raise ValueError(f"visibility has shape {tuple(np.shape(visibility))}, expected (K, H, W) = {(k,) + hw}")
+
+    # values: only where concrete
+    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        if not hasattr(leaf, "shape") or _is_traced(leaf):
+            continue
+        bad = int(np.size(leaf) - np.isfinite(np.asarray(leaf)).sum())
+        if bad:
+            where = " (outside the mask too: NaN there poisons the gradients; fill it with any finite depth)" if path[0].name == "depth" else ""
+            raise ValueError(f"params{jax.tree_util.keystr(path)} contains {bad} non-finite value(s) (NaN/Inf){where}")
+    if not _is_traced(mat.shininess) and float(np.asarray(mat.shininess)) < 0:
+        raise ValueError(f"params.material.shininess must be >= 0 (got {float(np.asarray(mat.shininess))}); it is the lobe's exponent α")
+    if not camera.orthographic and not _is_traced(depth):
+        inside = np.ones(hw, bool) if mask is None or _is_traced(mask) else np.asarray(mask, bool)
+        behind = int((np.asarray(depth)[inside] <= 0).sum())
+        if behind:
+            raise ValueError(
+                f"params.depth has {behind} pixel(s) with z <= 0 inside the mask: a perspective camera "
+                "sees only points in front of it (z > 0); check the depth units or the mask"
+            )
+    return params
+
+
+def checked_render(params: SceneParams, camera, mask=None, visibility=None):
+    """:func:`render` after :func:`validate_params`: the entry point for user input."""
+    validate_params(params, camera, mask, visibility)
+    return render(params, camera, mask, visibility)
