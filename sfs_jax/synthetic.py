@@ -451,8 +451,11 @@ def cast_shadows(camera, depth, mask, lights, steps: int = 64, tolerance_px: flo
     there (bilinear over in-mask pixels).  S is occluded when the surface is in front of it by
     more than ``tolerance_px`` pixel footprints (z/fx perspective, the pixel size orthographic):
     the depth map is taken as the front of a solid.  Samples within ``skip_px`` pixels of X's own
-    pixel, outside the image or the mask, or behind the camera are never occluded.  Attached
-    shadows (n·l < 0) come out occluded too, which changes nothing since the shading is 0 there.
+    pixel, outside the image or the mask, or behind the camera are never occluded, so occluders
+    out of view cast no shadow, and the found shadow is the true one thinned by about
+    ``tolerance_px`` pixels at its edges.  Attached shadows (n·l < 0) mostly come out occluded
+    too (all of them once the ray dips deeper than the tolerance), which changes nothing since
+    the shading is 0 there.
     """
     depth = np.asarray(depth, np.float64)
     mask = np.asarray(mask, bool)
