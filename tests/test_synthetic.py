@@ -251,7 +251,8 @@ def _ramp_shadow_truth(cam, surf, P, edge, step, size):
     behind = (Q - [0.0, 0.0, OBJECT_DEPTH - step]) @ n < 0
     low = np.arange(size)[None, :] < edge
     # the depth map only knows occluders in view: the crossing must project into the image
-    v = float(cam.fy) * Q[..., 1] / Q[..., 2] + float(cam.cy)
+    with np.errstate(divide="ignore", invalid="ignore"):  # pixels off the mask have X = 0
+        v = float(cam.fy) * Q[..., 1] / Q[..., 2] + float(cam.cy)
     in_view = (v > -0.5) & (v < size - 0.5)
     return surf.mask & low & (s > 0) & (s < 1) & behind & in_view
 
