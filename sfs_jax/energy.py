@@ -22,7 +22,7 @@ from jaxtyping import Array, Bool, Float
 
 from ._math import safe_normalize
 from .camera import backproject, view_directions
-from .geometry import depth_gradients, neighbour_distances, normals_from_gradients
+from .geometry import _safe_reciprocal, depth_gradients, neighbour_distances, normals_from_gradients
 from .losses import robust_residual, smoothness_residuals
 from .render import SceneParams, shade_images
 
@@ -38,6 +38,8 @@ __all__ = [
     "residuals",
     "local_images",
     "local_quantities",
+    "local_normals",
+    "differenced_depth",
     "energy",
     "prior_terms",
     "prior_residuals",
@@ -216,18 +218,32 @@ def to_physical(raw: dict, problem: Problem) -> SceneParams:
 # --------------------------------------------------------------------------- residuals
 
 
-def local_quantities(depth, mask):
-    """The per-pixel quantities the images depend on: q = (z, ∂z/∂u, ∂z/∂v)."""
-    zu, zv = depth_gradients(depth, mask)
-    return depth, zu, zv
+def differenced_depth(camera, depth):
+    """The field whose finite differences give the normals (as :func:`normals_from_depth`):
+    the inverse depth 1/z under perspective (exact for planes), z itself orthographically."""
+    return depth if camera.orthographic else _safe_reciprocal(depth)
+
+
+def local_quantities(depth, mask, camera):
+    """The per-pixel quantities the images depend on: q = (z, g_u, g_v), the depth and the
+    pixel differences of :func:`differenced_depth` — linear in that field for a fixed mask."""
+    gu, gv = depth_gradients(differenced_depth(camera, depth), mask)
+    return depth, gu, gv
+
+
+def local_normals(camera, z, gu, gv):
+    """Normals from the local quantities (∂z/∂u = -z²·∂(1/z)/∂u under perspective)."""
+    if camera.orthographic:
+        return normals_from_gradients(camera, z, gu, gv)
+    return normals_from_gradients(camera, z, -z * z * gu, -z * z * gv)
 
 
 def local_images(z, zu, zv, params: SceneParams, problem: Problem):
-    """Rendered images from per-pixel depth, depth gradients and the material: a pointwise
+    """Rendered images from per-pixel depth, depth differences and the material: a pointwise
     function of the pixels (no neighbours), which is what the structured solver exploits."""
     cam = problem.camera
     points = backproject(cam, z)
-    normals = normals_from_gradients(cam, z, zu, zv)
+    normals = local_normals(cam, z, zu, zv)
     view = view_directions(cam, points)
     images, _ = shade_images(points, normals, view, params.material, params.lights, params.gain, problem.visibility)
     return images
@@ -284,7 +300,7 @@ def residuals(free: dict, problem: Problem):
     (data (K, H, W[, C]), *priors)."""
     raw = {**problem.init_raw, **free}
     params = to_physical(raw, problem)
-    z, zu, zv = local_quantities(params.depth, problem.mask)
+    z, zu, zv = local_quantities(params.depth, problem.mask, problem.camera)
     data = data_residuals_local(z, zu, zv, params, problem)
     return (data,) + prior_residuals(params, problem, free)
 

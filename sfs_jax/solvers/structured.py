@@ -34,6 +34,15 @@ from jaxtyping import Array
 
 from ..energy import PIXEL_FIELDS, Problem, data_residuals_local, local_quantities, prior_terms, to_physical
 from ..geometry import depth_gradients, shift
+from .multigrid import build_hierarchy, v_cycle
+
+
+def num_coarse_levels(shape, max_levels: int, coarsest: int = 8) -> int:
+    """Coarse grids to build: halve until the grid is about ``coarsest`` pixels across."""
+    n, k = min(shape), 0
+    while n > coarsest and k < max_levels:
+        n, k = (n + 1) // 2, k + 1
+    return k
 
 __all__ = ["PixelLayout", "StructuredDescent", "StructuredLevenbergMarquardt", "pcg", "gauss_newton_blocks"]
 
@@ -85,13 +94,14 @@ def _phys_derivative(name, raw, problem: Problem):
     raise ValueError(name)
 
 
-def _local_tangent(layout: PixelLayout, dphys: dict, mask):
-    """q̇ = B·ẋ: local-quantity tangents (H, W, P) from physical field tangents."""
+def _local_tangent(layout: PixelLayout, dphys: dict, mask, dg_dz):
+    """q̇ = B·ẋ: local-quantity tangents (H, W, P) from physical field tangents; ``dg_dz`` is
+    the derivative of the differenced field (1/z or z) with respect to z."""
     parts = []
     for n in layout.names:
         x = dphys[n]
         if n == "depth":
-            zu, zv = depth_gradients(x, mask)
+            zu, zv = depth_gradients(x * dg_dz, mask)
             parts += [x[..., None], zu[..., None], zv[..., None]]
         else:
             parts.append(x if x.ndim == 3 else x[..., None])
@@ -105,7 +115,7 @@ def _data_fn(layout: PixelLayout, y: dict, problem: Problem):
     """Data residuals as a function of the local quantities q (H, W, P), plus q at y."""
     raw = {**problem.init_raw, **y}
     params = to_physical(raw, problem)
-    z, zu, zv = local_quantities(params.depth, problem.mask)
+    z, zu, zv = local_quantities(params.depth, problem.mask, problem.camera)
     parts = []
     if "depth" in layout.names:
         parts += [z[..., None], zu[..., None], zv[..., None]]
@@ -167,44 +177,46 @@ def _prior_linearisation(layout, y, problem):
     return kinds, lin, lin_t, res
 
 
-def _colour_masks(shape):
-    v, u = jnp.meshgrid(jnp.arange(shape[0]), jnp.arange(shape[1]), indexing="ij")
-    return [(u % 3 == cu) & (v % 3 == cv) for cv in range(3) for cu in range(3)]
-
-
 def _plus_sum(x):
     """x summed over each pixel's 4-neighbourhood and itself (first two axes)."""
     return x + shift(x, 1, 0) + shift(x, -1, 0) + shift(x, 0, 1) + shift(x, 0, -1)
 
 
-def diagonal_blocks(layout: PixelLayout, y: dict, problem: Problem, H, tprime, prior):
+def differenced_derivative(y: dict, problem: Problem):
+    """d(differenced field)/dz at the current depth: 1 orthographic, -1/z² perspective."""
+    z = to_physical({**problem.init_raw, **y}, problem).depth
+    if problem.camera.orthographic:
+        return jnp.ones_like(z)
+    return -1.0 / (z * z)
+
+
+def diagonal_blocks(layout: PixelLayout, y: dict, problem: Problem, H, tprime, prior, dg_dz):
     """Exact per-pixel F × F diagonal blocks of JᵀJ, by probing with 9 colours."""
     kinds, lin, _, _ = prior
     mask = problem.mask
     F = layout.num_fields
     hw = mask.shape
     dtype = H.dtype
-    blocks = jnp.zeros(hw + (F, F), dtype)
     eye = jnp.eye(F, dtype=dtype)
-    for cm in _colour_masks(hw):
+    tp = layout.stack(tprime)
+    v, u = jnp.meshgrid(jnp.arange(hw[0]), jnp.arange(hw[1]), indexing="ij")
+
+    def local(t):
+        return _local_tangent(layout, layout.unstack(t * tp, y), mask, dg_dz)
+
+    def colour(blocks, c):
+        cm = (u % 3 == c % 3) & (v % 3 == c // 3)
         ind = (cm & mask).astype(dtype)
         # F tangents, each one field channel set on this colour's pixels
         tangents = eye[:, None, None, :] * ind[None, :, :, None]  # (F, H, W, F)
-        tp = layout.stack(tprime)
-
-        def local(t):
-            d = layout.unstack(t * tp, y)
-            return _local_tangent(layout, d, mask)
-
         qd = jax.vmap(local)(tangents)  # (F, H, W, P)
-        M = jnp.einsum("fhwp,hwpq,ghwq->hwfg", qd, H, qd)
-        acc = _plus_sum(M)
+        acc = _plus_sum(jnp.einsum("fhwp,hwpq,ghwq->hwfg", qd, H, qd))
         if lin is not None:
             outs = jax.vmap(lambda t: lin(layout.unstack(t, y)))(tangents)
             for kind, o in zip(kinds, outs):
-                o = o.reshape(o.shape[:3] + (-1,)) if o.ndim >= 3 else None
-                if o is None:  # global terms: negligible on the diagonal
+                if kind == "global":  # negligible on the diagonal
                     continue
+                o = o.reshape(o.shape[:3] + (-1,))
                 e = jnp.einsum("fhwc,ghwc->hwfg", o, o)
                 if kind == "right":
                     acc = acc + e + shift(e, -1, 0)
@@ -212,8 +224,9 @@ def diagonal_blocks(layout: PixelLayout, y: dict, problem: Problem, H, tprime, p
                     acc = acc + e + shift(e, 0, -1)
                 else:
                     acc = acc + e
-        blocks = jnp.where(cm[..., None, None], acc, blocks)
-    return blocks
+        return jnp.where(cm[..., None, None], acc, blocks), None
+
+    return jax.lax.scan(colour, jnp.zeros(hw + (F, F), dtype), jnp.arange(9))[0]
 
 
 # --------------------------------------------------------------------------- CG
@@ -265,6 +278,7 @@ class _StructuredState(eqx.Module):
     H: Array
     blocks: Array
     tprime: dict
+    dg_dz: Array
     cg_steps: Array
 
 
@@ -293,19 +307,20 @@ class StructuredDescent(optx.AbstractDescent):
             H=jnp.zeros(hw + (P, P), dt),
             blocks=jnp.zeros(hw + (F, F), dt),
             tprime=jax.tree.map(jnp.ones_like, y),
+            dg_dz=jnp.ones(hw, dt),
             cg_steps=jnp.array(0),
         )
 
     def _tprime(self, y):
         return {n: _phys_derivative(n, y[n], self.problem) for n in self.layout.names}
 
-    def _jtj_data(self, v, y, H, tprime):
+    def _jtj_data(self, v, y, H, tprime, dg_dz):
         """T' Bᵀ H B T' v for field tangents v."""
         mask = self.problem.mask
         dphys = {n: v[n] * tprime[n] for n in self.layout.names}
-        qd = _local_tangent(self.layout, dphys, mask)
+        qd = _local_tangent(self.layout, dphys, mask, dg_dz)
         hq = jnp.einsum("hwpq,hwq->hwp", H, qd)
-        back = jax.linear_transpose(lambda d: _local_tangent(self.layout, d, mask), dphys)(hq)[0]
+        back = jax.linear_transpose(lambda d: _local_tangent(self.layout, d, mask, dg_dz), dphys)(hq)[0]
         return {n: back[n] * tprime[n] for n in self.layout.names}
 
     def query(self, y, f_info, state):
@@ -314,15 +329,16 @@ class StructuredDescent(optx.AbstractDescent):
         H, b = gauss_newton_blocks(self.layout, y, problem)
         mask = problem.mask
         dphys_like = {n: jnp.zeros_like(y[n]) for n in self.layout.names}
-        back = jax.linear_transpose(lambda d: _local_tangent(self.layout, d, mask), dphys_like)(b)[0]
+        dg_dz = differenced_derivative(y, problem)
+        back = jax.linear_transpose(lambda d: _local_tangent(self.layout, d, mask, dg_dz), dphys_like)(b)[0]
         grad = {n: back[n] * tprime[n] for n in self.layout.names}
         prior = _prior_linearisation(self.layout, y, problem)
         kinds, lin, lin_t, res = prior
         if lin is not None:
             gp = lin_t(res)[0]
             grad = {n: grad[n] + gp[n] for n in grad}
-        blocks = diagonal_blocks(self.layout, y, problem, H, tprime, prior)
-        return _StructuredState(y=y, grad=grad, H=H, blocks=blocks, tprime=tprime, cg_steps=state.cg_steps)
+        blocks = diagonal_blocks(self.layout, y, problem, H, tprime, prior, dg_dz)
+        return _StructuredState(y=y, grad=grad, H=H, blocks=blocks, tprime=tprime, dg_dz=dg_dz, cg_steps=state.cg_steps)
 
     def step(self, step_size, state):
         problem, layout = self.problem, self.layout
@@ -349,17 +365,31 @@ class StructuredDescent(optx.AbstractDescent):
 
         def matvec(v):
             v = {n: jnp.where(mask if v[n].ndim == 2 else mask[..., None], v[n], 0.0) for n in v}
-            out = self._jtj_data(v, y, H, tprime)
+            out = self._jtj_data(v, y, H, tprime, state.dg_dz)
             if lin is not None:
                 jp = lin_t(lin(v))[0]
                 out = {n: out[n] + jp[n] for n in out}
             out = {n: out[n] + damp_tree[n] * v[n] for n in out}
             return {n: jnp.where(mask if out[n].ndim == 2 else mask[..., None], out[n], 0.0) for n in out}
 
-        def precond(r):
-            x = layout.stack(r)
-            z = jnp.einsum("hwfg,hwg->hwf", pre_inv, x) * fmask
-            return layout.unstack(z, r)
+        if self.multigrid:
+            like = y
+
+            def fine_apply(x):
+                return layout.stack(matvec(layout.unstack(x, like)))
+
+            levels = num_coarse_levels(mask.shape, self.multigrid)
+            hier = build_hierarchy(fine_apply, mask.shape, mask, F, H.dtype, levels)
+
+            def precond(r):
+                z = v_cycle(hier, fine_apply, pre_inv, mask, layout.stack(r))
+                return layout.unstack(z * fmask, r)
+        else:
+
+            def precond(r):
+                x = layout.stack(r)
+                z = jnp.einsum("hwfg,hwg->hwf", pre_inv, x) * fmask
+                return layout.unstack(z, r)
 
         rhs = {n: -state.grad[n] for n in layout.names}
         delta, k = pcg(matvec, rhs, precond, self.cg_steps, self.cg_rtol)
