@@ -1,18 +1,20 @@
-"""Geometric multigrid V-cycle used as the CG preconditioner of the structured LM step.
+"""Stencil operators and a geometric multigrid V-cycle, used as the CG preconditioner of the
+structured LM step.
 
 The slow modes of a depth-map shading problem are smooth (a tilt, a bulge, the depth scale), so
 a per-pixel preconditioner barely helps; a multigrid cycle removes them on coarse grids.
 
+* Operators are 5 × 5 stencils of F × F blocks, stored channel-first as S (25, F, F, H, W) so
+  every operation is an elementwise product of whole image planes (XLA:CPU vectorises those;
+  layouts with tiny trailing axes ran ~10× slower).  Fields are (F, H, W).
 * Prolongation P: bilinear interpolation from the coarse grid (node i ↔ fine node 2i);
   restriction R = Pᵀ, written out by hand (full weighting), since a ``linear_transpose`` of
   P is much slower on XLA's CPU backend.
-* Coarse operators are Galerkin products A_{ℓ+1} = R A_ℓ P, assembled once per LM step as
-  5 × 5 stencils of F × F blocks by probing with a 5 × 5 colouring (a Galerkin stencil of a
-  radius-2 operator with bilinear transfer has radius 2 again).
-* Smoother: damped block Jacobi (symmetric pre/post sweeps, so the cycle is a symmetric
-  positive definite preconditioner); coarsest grid: a dense solve.
-
-Arrays are stacked fields (H, W, F) throughout.
+* Coarse operators are Galerkin products A_{ℓ+1} = R A_ℓ P, assembled as stencils by probing
+  with a 5 × 5 colouring (a Galerkin product of a radius-2 stencil with bilinear transfer has
+  radius 2 again).
+* Smoother: damped block Jacobi, symmetric pre/post sweeps, so the cycle is a symmetric
+  positive definite preconditioner; coarsest grid: a Cholesky solve.
 """
 
 from __future__ import annotations
@@ -24,15 +26,36 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from ..geometry import shift
+__all__ = [
+    "OFFSETS",
+    "shift_plane",
+    "prolong",
+    "restrict",
+    "coarse_shape",
+    "extract_stencil",
+    "apply_stencil",
+    "block_inverse",
+    "apply_blocks",
+    "Hierarchy",
+    "build_hierarchy",
+    "v_cycle",
+]
 
-__all__ = ["prolong", "restrict", "coarse_shape", "extract_stencil", "apply_stencil", "Hierarchy", "build_hierarchy", "v_cycle"]
-
-_OFFSETS = [(du, dv) for dv in range(-2, 3) for du in range(-2, 3)]
+#: stencil slot k ↔ offset (du, dv); slot 12 is the centre
+OFFSETS = [(du, dv) for dv in range(-2, 3) for du in range(-2, 3)]
 
 
 def coarse_shape(shape):
     return ((shape[0] + 1) // 2, (shape[1] + 1) // 2)
+
+
+def shift_plane(x, du: int, dv: int):
+    """y[..., v, u] = x[..., v + dv, u + du] on the last two axes, 0 outside."""
+    h, w = x.shape[-2:]
+    pad = [(0, 0)] * (x.ndim - 2) + [(max(-dv, 0), max(dv, 0)), (max(-du, 0), max(du, 0))]
+    xp = jnp.pad(x, pad)
+    v0, u0 = max(dv, 0), max(du, 0)
+    return xp[..., v0 : v0 + h, u0 : u0 + w]
 
 
 def _prolong_axis(c, n, axis):
@@ -54,50 +77,67 @@ def _restrict_axis(f, nc, axis):
 
 
 def prolong(c, fine_shape):
-    """Bilinear prolongation of (Hc, Wc, ...) to (H, W, ...)."""
-    return _prolong_axis(_prolong_axis(c, fine_shape[0], 0), fine_shape[1], 1)
+    """Bilinear prolongation of (..., Hc, Wc) to (..., H, W)."""
+    return _prolong_axis(_prolong_axis(c, fine_shape[0], -2), fine_shape[1], -1)
 
 
 def restrict(f, shape_c):
-    """Full-weighting restriction Pᵀ of (H, W, ...) to (Hc, Wc, ...)."""
-    return _restrict_axis(_restrict_axis(f, shape_c[0], 0), shape_c[1], 1)
+    """Full-weighting restriction Pᵀ of (..., H, W) to (..., Hc, Wc)."""
+    return _restrict_axis(_restrict_axis(f, shape_c[0], -2), shape_c[1], -1)
 
 
 def apply_stencil(S, v):
-    """(A v)_i = Σ_o S[i, o] v_{i+o} for a 5 × 5 stencil S (H, W, 25, F, F) and v (H, W, F)."""
-    vp = jnp.pad(v, ((2, 2), (2, 2), (0, 0)))
-    h, w = v.shape[:2]
-    shifted = jnp.stack([vp[2 + dv : 2 + dv + h, 2 + du : 2 + du + w] for du, dv in _OFFSETS], axis=2)
-    return jnp.einsum("hwkfg,hwkg->hwf", S, shifted)
+    """(A v)_i = Σ_o S[o, :, :, i] v_{i+o}: S (25, F, F, H, W), v (F, H, W)."""
+    h, w = v.shape[-2:]
+    vp = jnp.pad(v, ((0, 0), (2, 2), (2, 2)))
+    out = jnp.zeros_like(v)
+    for k, (du, dv) in enumerate(OFFSETS):
+        vk = vp[:, 2 + dv : 2 + dv + h, 2 + du : 2 + du + w]
+        out = out + jnp.sum(S[k] * vk[None], axis=1)
+    return out
+
+
+def apply_blocks(B, v):
+    """Per-pixel block product (B v)_i = B[:, :, i] v_i: B (F, F, H, W), v (F, H, W)."""
+    return jnp.sum(B * v[None], axis=1)
+
+
+def block_inverse(B, mask):
+    """Per-pixel inverse of F × F blocks (F, F, H, W); 0 where ``mask`` is off or the block
+    has no positive diagonal."""
+    F = B.shape[0]
+    Bt = jnp.moveaxis(B, (0, 1), (-2, -1))
+    d = jnp.diagonal(Bt, axis1=-2, axis2=-1)
+    ok = mask & (jnp.min(d, -1) > 0)
+    eye = jnp.eye(F, dtype=B.dtype)
+    inv = jnp.where(ok[..., None, None], jnp.linalg.inv(jnp.where(ok[..., None, None], Bt, eye)), 0.0)
+    return jnp.moveaxis(inv, (-2, -1), (0, 1))
 
 
 def extract_stencil(apply_fn: Callable, shape, F: int, dtype):
-    """The 5 × 5 stencil of a linear operator of radius ≤ 2 on (H, W, F) fields, by probing:
-    25 colours × F fields.  For pixel i and the unique colour-c pixel j = i + o within radius
-    2, S[i, o, :, f] = (A e_{c,f})_i."""
+    """The 5 × 5 stencil (25, F, F, H, W) of a linear operator of radius ≤ 2 on (F, H, W)
+    fields, by probing: 25 colours × F fields in one batch.  With colour c(i) = (u mod 5,
+    v mod 5), pixel i sees exactly one colour-c pixel j = i + o within radius 2, so
+    S[o, :, f, i] = (A e_{c(j), f})_i."""
     h, w = shape
     v, u = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
+    c = jnp.arange(25)[:, None, None]
+    ind = ((u[None] % 5 == c % 5) & (v[None] % 5 == c // 5)).astype(dtype)  # (25, H, W)
     eye = jnp.eye(F, dtype=dtype)
-
-    def colour(S, c):
-        cv, cu = c // 5, c % 5
-        ind = ((u % 5 == cu) & (v % 5 == cv)).astype(dtype)
-        tangents = eye[:, None, None, :] * ind[None, :, :, None]
-        cols = jnp.moveaxis(jax.vmap(apply_fn)(tangents), 0, -1)  # (H, W, F_out, F_in)
-        # offset of the colour-c pixel seen from pixel i, in [-2, 2]
-        ou = (cu - u + 2) % 5 - 2
-        ov = (cv - v + 2) % 5 - 2
-        onehot = jax.nn.one_hot((ov + 2) * 5 + (ou + 2), 25, dtype=dtype)  # (H, W, 25)
-        return S + onehot[..., None, None] * cols[:, :, None], None
-
-    S0 = jnp.zeros((h, w, 25, F, F), dtype)
-    return jax.lax.scan(colour, S0, jnp.arange(25))[0]
+    tangents = ind[:, None, None] * eye[None, :, :, None, None]  # (25 colours, F_in, F, H, W)
+    # all 25·F probes in one batch (a loop over colours runs far slower on XLA:CPU)
+    cols = jax.vmap(jax.vmap(apply_fn))(tangents)  # (25 colours, F_in, F_out, H, W)
+    du = jnp.array([o[0] for o in OFFSETS])[:, None, None]
+    dv = jnp.array([o[1] for o in OFFSETS])[:, None, None]
+    colour = (u[None] + du) % 5 + 5 * ((v[None] + dv) % 5)  # (25 slots, H, W)
+    S = jnp.take_along_axis(cols, colour[:, None, None], axis=0)  # (25 slots, F_in, F_out, H, W)
+    return jnp.swapaxes(S, 1, 2)
 
 
 class Level(eqx.Module):
-    stencil: Array  # (H, W, 25, F, F)
-    inv_diag: Array  # (H, W, F, F)
-    mask: Array  # (H, W, 1)
+    stencil: Array  # (25, F, F, H, W)
+    inv_diag: Array  # (F, F, H, W)
+    mask: Array  # (1, H, W) float
 
 
 class Hierarchy(eqx.Module):
@@ -110,76 +150,64 @@ class Hierarchy(eqx.Module):
     omega: float = 0.6
 
 
-def _inv_blocks(blocks, mask):
-    F = blocks.shape[-1]
-    eye = jnp.eye(F, dtype=blocks.dtype)
-    d = jnp.diagonal(blocks, axis1=-2, axis2=-1)
-    ok = mask & (jnp.min(d, -1) > 0)
-    safe = jnp.where(ok[..., None, None], blocks, eye)
-    return jnp.where(ok[..., None, None], jnp.linalg.inv(safe), 0.0)
-
-
-def build_hierarchy(fine_apply: Callable, fine_shape, fine_mask, F: int, dtype, num_levels: int, omega=0.6):
-    """Galerkin coarse stencils for ``num_levels`` coarse grids below the fine one."""
+def build_hierarchy(fine_stencil, fine_mask, num_levels: int, omega=0.6):
+    """Galerkin coarse stencils for ``num_levels`` grids below the fine one, and a Cholesky
+    factor of the coarsest (dense) operator."""
+    F = fine_stencil.shape[1]
+    dtype = fine_stencil.dtype
     levels = []
-    shape, mask, apply_prev = fine_shape, fine_mask, fine_apply
+    S, mask = fine_stencil, fine_mask
     for _ in range(num_levels):
+        shape = mask.shape
         cshape = coarse_shape(shape)
         cmask = restrict(mask.astype(dtype), cshape) > 0
-        prev_apply, prev_shape = apply_prev, shape
+        m, cm = mask.astype(dtype)[None], cmask.astype(dtype)[None]
 
-        def galerkin(vc, prev_apply=prev_apply, prev_shape=prev_shape, cshape=cshape, cmask=cmask):
-            vc = vc * cmask[..., None]
-            return restrict(prev_apply(prolong(vc, prev_shape)), cshape) * cmask[..., None]
+        def galerkin(vc, S=S, m=m, cm=cm, shape=shape, cshape=cshape):
+            return restrict(apply_stencil(S, prolong(vc * cm, shape) * m) * m, cshape) * cm
 
         S = extract_stencil(galerkin, cshape, F, dtype)
-        inv = _inv_blocks(S[:, :, 12], cmask)
-        levels.append(Level(S, inv, cmask[..., None].astype(dtype)))
-        shape, mask = cshape, cmask
-        apply_prev = lambda v, S=S, m=cmask: apply_stencil(S, v * m[..., None]) * m[..., None]
-    # dense solve on the coarsest grid
-    n = shape[0] * shape[1] * F
-    basis = jnp.eye(n, dtype=dtype).reshape((n,) + shape + (F,))
-    A = jax.vmap(apply_prev)(basis).reshape(n, n).T
-    mflat = jnp.broadcast_to(mask[..., None], shape + (F,)).reshape(n)
+        levels.append(Level(S, block_inverse(S[12], cmask), cmask.astype(dtype)[None]))
+        mask = cmask
+    # dense Cholesky on the coarsest grid
+    shape = mask.shape
+    n = F * shape[0] * shape[1]
+    m = mask.astype(dtype)[None]
+    basis = jnp.eye(n, dtype=dtype).reshape((n, F) + shape)
+    A = jax.vmap(lambda e: (apply_stencil(S, e * m) * m).reshape(-1))(basis).T
+    mflat = jnp.broadcast_to(m, (F,) + shape).reshape(n) > 0
     A = jnp.where(mflat[:, None] & mflat[None, :], A, jnp.eye(n, dtype=dtype))
     A = 0.5 * (A + A.T)
-    # Cholesky (SPD: a Galerkin product of the damped normal operator); a jitter keeps it
+    # SPD (a Galerkin product of the damped normal operator); a jitter keeps the factor
     # defined when the coarsest operator is only semi-definite
     jitter = 1e-6 * jnp.mean(jnp.diagonal(A)) + jnp.finfo(dtype).tiny
     chol = jnp.linalg.cholesky(A + jitter * jnp.eye(n, dtype=dtype))
     return Hierarchy(tuple(levels), jnp.where(jnp.isfinite(chol), chol, 0.0), mflat.astype(dtype), omega)
 
 
-def _smooth(apply_fn, inv_diag, mask, x, b, omega, sweeps):
+def _smooth(S, inv, m, x, b, omega, sweeps):
     for _ in range(sweeps):
-        r = b - apply_fn(x)
-        x = x + omega * jnp.einsum("hwfg,hwg->hwf", inv_diag, r) * mask
+        x = x + omega * apply_blocks(inv, b - apply_stencil(S, x)) * m
     return x
 
 
-def v_cycle(h: Hierarchy, fine_apply: Callable, fine_inv_diag, fine_mask, b, sweeps: int = 2):
+def v_cycle(h: Hierarchy, fine_stencil, fine_inv, fine_mask, b, sweeps: int = 1):
     """One V-cycle for A x = b from x = 0 (symmetric: usable as a CG preconditioner)."""
-    applies = [fine_apply] + [
-        (lambda v, S=lv.stencil, m=lv.mask: apply_stencil(S, v * m) * m) for lv in h.levels
-    ]
-    invs = [fine_inv_diag] + [lv.inv_diag for lv in h.levels]
-    masks = [fine_mask[..., None].astype(b.dtype)] + [lv.mask for lv in h.levels]
-    shapes = [b.shape[:2]] + [lv.mask.shape[:2] for lv in h.levels]
+    stencils = [fine_stencil] + [lv.stencil for lv in h.levels]
+    invs = [fine_inv] + [lv.inv_diag for lv in h.levels]
+    masks = [fine_mask.astype(b.dtype)[None]] + [lv.mask for lv in h.levels]
 
     def cycle(level, rhs):
-        if level == len(applies):
-            return None
-        if level == len(applies) - 1:
-            # coarsest level: exact solve
+        if level == len(stencils) - 1:
             flat = rhs.reshape(-1) * h.coarsest_mask
             x = jax.scipy.linalg.cho_solve((h.coarsest_chol, True), flat)
             return (x * h.coarsest_mask).reshape(rhs.shape)
-        A, inv, m = applies[level], invs[level], masks[level]
-        x = _smooth(A, inv, m, jnp.zeros_like(rhs), rhs, h.omega, sweeps)
-        r = rhs - A(x)
-        ec = cycle(level + 1, restrict(r, shapes[level + 1]))
-        x = x + prolong(ec, shapes[level]) * m
-        return _smooth(A, inv, m, x, rhs, h.omega, sweeps)
+        S, inv, m = stencils[level], invs[level], masks[level]
+        x = _smooth(S, inv, m, jnp.zeros_like(rhs), rhs, h.omega, sweeps)
+        r = rhs - apply_stencil(S, x)
+        shape_c = masks[level + 1].shape[-2:]
+        ec = cycle(level + 1, restrict(r * m, shape_c) * masks[level + 1])
+        x = x + prolong(ec, rhs.shape[-2:]) * m
+        return _smooth(S, inv, m, x, rhs, h.omega, sweeps)
 
-    return cycle(0, b)
+    return cycle(0, b * masks[0])

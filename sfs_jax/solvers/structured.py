@@ -27,6 +27,7 @@ from collections.abc import Callable
 
 import equinox as eqx
 import jax
+import numpy as np
 import jax.numpy as jnp
 import optimistix as optx
 from equinox.internal import ω
@@ -34,7 +35,7 @@ from jaxtyping import Array
 
 from ..energy import PIXEL_FIELDS, Problem, data_residuals_local, local_quantities, prior_terms, to_physical
 from ..geometry import depth_gradients, shift
-from .multigrid import build_hierarchy, v_cycle
+from .multigrid import apply_blocks, apply_stencil, block_inverse, build_hierarchy, extract_stencil, v_cycle
 
 
 def num_coarse_levels(shape, max_levels: int, coarsest: int = 8) -> int:
@@ -44,7 +45,7 @@ def num_coarse_levels(shape, max_levels: int, coarsest: int = 8) -> int:
         n, k = (n + 1) // 2, k + 1
     return k
 
-__all__ = ["PixelLayout", "StructuredDescent", "StructuredLevenbergMarquardt", "pcg", "gauss_newton_blocks"]
+__all__ = ["PixelLayout", "StructuredDescent", "StructuredLevenbergMarquardt", "pcg", "gauss_newton_blocks", "num_coarse_levels"]
 
 
 # --------------------------------------------------------------------------- layout
@@ -67,18 +68,18 @@ class PixelLayout(eqx.Module):
         return sum(self.channels(n) for n in self.names)
 
     def stack(self, tree: dict):
-        """dict of fields → (H, W, F)."""
+        """dict of fields → channel-first (F, H, W)."""
         parts = []
         for n in self.names:
             x = tree[n]
-            parts.append(x if x.ndim == 3 else x[..., None])
-        return jnp.concatenate(parts, axis=-1)
+            parts.append(jnp.moveaxis(x, -1, 0) if x.ndim == 3 else x[None])
+        return jnp.concatenate(parts, axis=0)
 
     def unstack(self, x, like: dict):
         out, i = {}, 0
         for n in self.names:
             c = self.channels(n)
-            out[n] = x[..., i : i + c] if like[n].ndim == 3 else x[..., i]
+            out[n] = jnp.moveaxis(x[i : i + c], 0, -1) if like[n].ndim == 3 else x[i]
             i += c
         return out
 
@@ -95,17 +96,17 @@ def _phys_derivative(name, raw, problem: Problem):
 
 
 def _local_tangent(layout: PixelLayout, dphys: dict, mask, dg_dz):
-    """q̇ = B·ẋ: local-quantity tangents (H, W, P) from physical field tangents; ``dg_dz`` is
+    """q̇ = B·ẋ: local-quantity tangents (P, H, W) from physical field tangents; ``dg_dz`` is
     the derivative of the differenced field (1/z or z) with respect to z."""
     parts = []
     for n in layout.names:
         x = dphys[n]
         if n == "depth":
             zu, zv = depth_gradients(x * dg_dz, mask)
-            parts += [x[..., None], zu[..., None], zv[..., None]]
+            parts += [x[None], zu[None], zv[None]]
         else:
-            parts.append(x if x.ndim == 3 else x[..., None])
-    return jnp.concatenate(parts, axis=-1)
+            parts.append(jnp.moveaxis(x, -1, 0) if x.ndim == 3 else x[None])
+    return jnp.concatenate(parts, axis=0)
 
 
 # --------------------------------------------------------------------------- Gauss–Newton pieces
@@ -147,39 +148,18 @@ def _data_fn(layout: PixelLayout, y: dict, problem: Problem):
 
 
 def gauss_newton_blocks(layout: PixelLayout, y: dict, problem: Problem):
-    """Per-pixel H = Σ_k J_qᵀ J_q (H, W, P, P) and b = Σ_k J_qᵀ r (H, W, P)."""
+    """Per-pixel H = Σ_k J_qᵀ J_q (P, P, H, W) and b = Σ_k J_qᵀ r (P, H, W)."""
     fn, q0 = _data_fn(layout, y, problem)
     r, lin = jax.linearize(fn, q0)
     p = q0.shape[-1]
     basis = jnp.eye(p, dtype=q0.dtype)[:, None, None, :] * jnp.ones_like(q0)[None]
     jq = jax.vmap(lin)(basis)  # (P, K, H, W[, C])
     if jq.ndim == 5:  # colour channels are more residuals of the same pixel
-        jq = jnp.moveaxis(jq, -1, 1).reshape((p, -1) + jq.shape[3:5])
+        jq = jnp.moveaxis(jq, -1, 1).reshape((p, -1) + jq.shape[2:4])
         r = jnp.moveaxis(r, -1, 0).reshape((-1,) + r.shape[1:3])
-    H = jnp.einsum("pkhw,qkhw->hwpq", jq, jq)
-    b = jnp.einsum("pkhw,khw->hwp", jq, r)
+    H = jnp.sum(jq[:, None] * jq[None, :], axis=2)
+    b = jnp.sum(jq * r[None], axis=1)
     return H, b
-
-
-def _prior_linearisation(layout, y, problem):
-    names = tuple(y)
-
-    def fn(yy):
-        raw = {**problem.init_raw, **yy}
-        params = to_physical(raw, problem)
-        return tuple(r for _, r in prior_terms(params, problem, names))
-
-    kinds = tuple(k for k, _ in prior_terms(to_physical({**problem.init_raw, **y}, problem), problem, names))
-    if not kinds:
-        return kinds, None, None, ()
-    res, lin = jax.linearize(fn, y)
-    lin_t = jax.linear_transpose(lin, y)
-    return kinds, lin, lin_t, res
-
-
-def _plus_sum(x):
-    """x summed over each pixel's 4-neighbourhood and itself (first two axes)."""
-    return x + shift(x, 1, 0) + shift(x, -1, 0) + shift(x, 0, 1) + shift(x, 0, -1)
 
 
 def differenced_derivative(y: dict, problem: Problem):
@@ -188,45 +168,6 @@ def differenced_derivative(y: dict, problem: Problem):
     if problem.camera.orthographic:
         return jnp.ones_like(z)
     return -1.0 / (z * z)
-
-
-def diagonal_blocks(layout: PixelLayout, y: dict, problem: Problem, H, tprime, prior, dg_dz):
-    """Exact per-pixel F × F diagonal blocks of JᵀJ, by probing with 9 colours."""
-    kinds, lin, _, _ = prior
-    mask = problem.mask
-    F = layout.num_fields
-    hw = mask.shape
-    dtype = H.dtype
-    eye = jnp.eye(F, dtype=dtype)
-    tp = layout.stack(tprime)
-    v, u = jnp.meshgrid(jnp.arange(hw[0]), jnp.arange(hw[1]), indexing="ij")
-
-    def local(t):
-        return _local_tangent(layout, layout.unstack(t * tp, y), mask, dg_dz)
-
-    def colour(blocks, c):
-        cm = (u % 3 == c % 3) & (v % 3 == c // 3)
-        ind = (cm & mask).astype(dtype)
-        # F tangents, each one field channel set on this colour's pixels
-        tangents = eye[:, None, None, :] * ind[None, :, :, None]  # (F, H, W, F)
-        qd = jax.vmap(local)(tangents)  # (F, H, W, P)
-        acc = _plus_sum(jnp.einsum("fhwp,hwpq,ghwq->hwfg", qd, H, qd))
-        if lin is not None:
-            outs = jax.vmap(lambda t: lin(layout.unstack(t, y)))(tangents)
-            for kind, o in zip(kinds, outs):
-                if kind == "global":  # negligible on the diagonal
-                    continue
-                o = o.reshape(o.shape[:3] + (-1,))
-                e = jnp.einsum("fhwc,ghwc->hwfg", o, o)
-                if kind == "right":
-                    acc = acc + e + shift(e, -1, 0)
-                elif kind == "down":
-                    acc = acc + e + shift(e, 0, -1)
-                else:
-                    acc = acc + e
-        return jnp.where(cm[..., None, None], acc, blocks), None
-
-    return jax.lax.scan(colour, jnp.zeros(hw + (F, F), dtype), jnp.arange(9))[0]
 
 
 # --------------------------------------------------------------------------- CG
@@ -275,125 +216,146 @@ def pcg(matvec: Callable, b, precond: Callable, max_steps: int, rtol: float):
 class _StructuredState(eqx.Module):
     y: dict
     grad: dict
-    H: Array
-    blocks: Array
-    tprime: dict
-    dg_dz: Array
-    cg_steps: Array
+    stencil: Array  # undamped JᵀJ without global terms, (25, F, F, H, W)
+    global_rows: Array  # Jacobian rows of global residuals, (M, F, H, W)
+
+
+def _split_prior(layout, y, problem):
+    """Prior residuals split into local ones (a stencil) and global ones (low rank)."""
+    names = tuple(y)
+    params0 = to_physical({**problem.init_raw, **y}, problem)
+    kinds = tuple(k for k, _ in prior_terms(params0, problem, names))
+
+    def fn(yy, want_global):
+        params = to_physical({**problem.init_raw, **yy}, problem)
+        return tuple(r for k, r in prior_terms(params, problem, names) if (k == "global") == want_global)
+
+    return kinds, fn
 
 
 class StructuredDescent(optx.AbstractDescent):
-    """The damped Gauss–Newton step of a depth-map problem, solved by block-preconditioned CG.
+    """The damped Gauss–Newton step of a depth-map problem, solved by preconditioned CG.
 
-    ``problem`` is the :class:`~sfs_jax.energy.Problem`; ``layout`` the free pixel fields.
-    ``lambda0`` scales Marquardt's damping (λ = lambda0/step size); ``cg_steps`` and
-    ``cg_rtol`` bound the inner solve; ``multigrid`` levels (0: block-Jacobi only)."""
+    Once per accepted LM step (``query``) the undamped JᵀJ is assembled as a 5 × 5 stencil of
+    F × F blocks by probing the matrix-free product T'BᵀHBT' + J_pᵀJ_p with 25 colours; each
+    trial step (``step``) adds Marquardt's damping λ·diag(JᵀJ) and runs CG on the stencil,
+    preconditioned by block Jacobi or a multigrid V-cycle built from it by Galerkin products.
+
+    ``problem`` is the :class:`~sfs_jax.energy.Problem`; ``layout`` the free pixel fields;
+    ``lambda0`` scales the damping (λ = lambda0/step size); ``cg_steps``, ``cg_rtol`` bound the
+    inner solve; ``multigrid`` the most coarse levels (0: block Jacobi only)."""
 
     problem: Problem
     layout: PixelLayout
     lambda0: float = 1e-3
-    cg_steps: int = eqx.field(static=True, default=50)
+    cg_steps: int = eqx.field(static=True, default=30)
     cg_rtol: float = 1e-3
-    multigrid: int = eqx.field(static=True, default=0)
+    multigrid: int = eqx.field(static=True, default=6)
 
     def init(self, y, f_info_struct):
         hw = self.problem.mask.shape
-        P = sum(3 if n == "depth" else self.layout.channels(n) for n in self.layout.names)
         F = self.layout.num_fields
         dt = jax.tree.leaves(y)[0].dtype
+        kinds, _ = _split_prior(self.layout, y, self.problem)
+        m = self._num_global(y)
         return _StructuredState(
             y=y,
             grad=jax.tree.map(jnp.zeros_like, y),
-            H=jnp.zeros(hw + (P, P), dt),
-            blocks=jnp.zeros(hw + (F, F), dt),
-            tprime=jax.tree.map(jnp.ones_like, y),
-            dg_dz=jnp.ones(hw, dt),
-            cg_steps=jnp.array(0),
+            stencil=jnp.zeros((25, F, F) + hw, dt),
+            global_rows=jnp.zeros((m, F) + hw, dt),
         )
+
+    def _num_global(self, y):
+        _, fn = _split_prior(self.layout, y, self.problem)
+        out = jax.eval_shape(lambda yy: fn(yy, True), y)
+        return sum(int(np.prod(o.shape)) for o in out)
 
     def _tprime(self, y):
         return {n: _phys_derivative(n, y[n], self.problem) for n in self.layout.names}
 
-    def _jtj_data(self, v, y, H, tprime, dg_dz):
-        """T' Bᵀ H B T' v for field tangents v."""
-        mask = self.problem.mask
-        dphys = {n: v[n] * tprime[n] for n in self.layout.names}
-        qd = _local_tangent(self.layout, dphys, mask, dg_dz)
-        hq = jnp.einsum("hwpq,hwq->hwp", H, qd)
-        back = jax.linear_transpose(lambda d: _local_tangent(self.layout, d, mask, dg_dz), dphys)(hq)[0]
-        return {n: back[n] * tprime[n] for n in self.layout.names}
-
     def query(self, y, f_info, state):
-        problem = self.problem
-        tprime = self._tprime(y)
-        H, b = gauss_newton_blocks(self.layout, y, problem)
+        problem, layout = self.problem, self.layout
         mask = problem.mask
-        dphys_like = {n: jnp.zeros_like(y[n]) for n in self.layout.names}
+        tprime = self._tprime(y)
         dg_dz = differenced_derivative(y, problem)
-        back = jax.linear_transpose(lambda d: _local_tangent(self.layout, d, mask, dg_dz), dphys_like)(b)[0]
-        grad = {n: back[n] * tprime[n] for n in self.layout.names}
-        prior = _prior_linearisation(self.layout, y, problem)
-        kinds, lin, lin_t, res = prior
-        if lin is not None:
-            gp = lin_t(res)[0]
-            grad = {n: grad[n] + gp[n] for n in grad}
-        blocks = diagonal_blocks(self.layout, y, problem, H, tprime, prior, dg_dz)
-        return _StructuredState(y=y, grad=grad, H=H, blocks=blocks, tprime=tprime, dg_dz=dg_dz, cg_steps=state.cg_steps)
+        H, b = gauss_newton_blocks(layout, y, problem)
+        local = lambda d: _local_tangent(layout, d, mask, dg_dz)  # noqa: E731
+        zeros = {n: jnp.zeros_like(y[n]) for n in layout.names}
+        local_t = jax.linear_transpose(local, zeros)
+        back = local_t(b)[0]
+        grad = {n: back[n] * tprime[n] for n in layout.names}
+        kinds, pfn = _split_prior(layout, y, problem)
+        lin_l = lin_lt = None
+        if any(k != "global" for k in kinds):
+            res_l, lin_l = jax.linearize(lambda yy: pfn(yy, False), y)
+            lin_lt = jax.linear_transpose(lin_l, y)
+            gl = lin_lt(res_l)[0]
+            grad = {n: grad[n] + gl[n] for n in grad}
+        m = self._num_global(y)
+        rows = state.global_rows
+        if m:
+            res_g, vjp_g = jax.vjp(lambda yy: jnp.concatenate([jnp.ravel(r) for r in pfn(yy, True)]), y)
+            jg = jax.vmap(lambda e: vjp_g(e)[0])(jnp.eye(m, dtype=res_g.dtype))
+            rows = jax.vmap(layout.stack)(jg) * mask
+            grad = {n: grad[n] + jnp.tensordot(res_g, jg[n], 1) for n in grad}
+
+        def jtj(x):
+            v = layout.unstack(x * mask, y)
+            dphys = {n: v[n] * tprime[n] for n in layout.names}
+            hq = jnp.sum(H * local(dphys)[None], axis=1)
+            back = local_t(hq)[0]
+            out = {n: back[n] * tprime[n] for n in layout.names}
+            if lin_l is not None:
+                jp = lin_lt(lin_l(v))[0]
+                out = {n: out[n] + jp[n] for n in out}
+            return layout.stack(out) * mask
+
+        F = layout.num_fields
+        S = extract_stencil(jtj, mask.shape, F, H.dtype)
+        grad = {n: jnp.where(mask if grad[n].ndim == 2 else mask[..., None], grad[n], 0.0) for n in grad}
+        return _StructuredState(y=y, grad=grad, stencil=S, global_rows=rows)
 
     def step(self, step_size, state):
         problem, layout = self.problem, self.layout
-        y, H, tprime = state.y, state.H, state.tprime
+        y, S = state.y, state.stencil
         mask = problem.mask
         F = layout.num_fields
-        eps = jnp.finfo(H.dtype).eps
+        dt = S.dtype
+        eps = jnp.finfo(dt).eps
         pred = step_size > eps
         lam = jnp.where(pred, self.lambda0 / jnp.where(pred, step_size, 1.0), 1.0 / eps)
-        blocks = state.blocks
-        diag = jnp.diagonal(blocks, axis1=-2, axis2=-1)  # (H, W, F)
+        diag = jnp.diagonal(S[12], axis1=0, axis2=1)  # (H, W, F)
+        diag = jnp.moveaxis(diag, -1, 0)  # (F, H, W)
         # floor the diagonal (pixels no image constrains) at a small fraction of its scale
-        scale = jnp.sum(jnp.where(mask[..., None], diag, 0.0), axis=(0, 1)) / jnp.maximum(jnp.sum(mask), 1)
-        dfloor = jnp.maximum(diag, 1e-6 * scale + jnp.finfo(H.dtype).tiny ** 0.5)
-        damp = lam * dfloor
-        pre = blocks + jnp.eye(F, dtype=H.dtype) * (damp + 1e-6 * dfloor)[..., None, :]
-        pre = jnp.where(mask[..., None, None], pre, jnp.eye(F, dtype=H.dtype))
-        pre_inv = jnp.linalg.inv(pre)
-        fmask = mask[..., None].astype(H.dtype)
-        _, lin, _, _ = _prior_linearisation(layout, y, problem)
-        if lin is not None:
-            lin_t = jax.linear_transpose(lin, y)
-        damp_tree = layout.unstack(damp * fmask, y)
+        scale = jnp.sum(jnp.where(mask, diag, 0.0), axis=(1, 2)) / jnp.maximum(jnp.sum(mask), 1)
+        dfloor = jnp.maximum(diag, 1e-6 * scale[:, None, None] + jnp.finfo(dt).tiny ** 0.5)
+        fmask = mask.astype(dt)
+        damp = (lam + 1e-7) * dfloor * fmask
+        eye = jnp.eye(F, dtype=dt)[:, :, None, None]
+        Sd = S.at[12].add(eye * damp[None])
+        rows = state.global_rows
 
-        def matvec(v):
-            v = {n: jnp.where(mask if v[n].ndim == 2 else mask[..., None], v[n], 0.0) for n in v}
-            out = self._jtj_data(v, y, H, tprime, state.dg_dz)
-            if lin is not None:
-                jp = lin_t(lin(v))[0]
-                out = {n: out[n] + jp[n] for n in out}
-            out = {n: out[n] + damp_tree[n] * v[n] for n in out}
-            return {n: jnp.where(mask if out[n].ndim == 2 else mask[..., None], out[n], 0.0) for n in out}
+        def matvec(x):
+            out = apply_stencil(Sd, x * fmask)
+            if rows.shape[0]:
+                out = out + jnp.tensordot(jnp.tensordot(rows, x, axes=3), rows, axes=1)
+            return out * fmask
 
+        inv_center = block_inverse(Sd[12], mask)
         if self.multigrid:
-            like = y
-
-            def fine_apply(x):
-                return layout.stack(matvec(layout.unstack(x, like)))
-
             levels = num_coarse_levels(mask.shape, self.multigrid)
-            hier = build_hierarchy(fine_apply, mask.shape, mask, F, H.dtype, levels)
+            hier = build_hierarchy(Sd, mask, levels)
 
             def precond(r):
-                z = v_cycle(hier, fine_apply, pre_inv, mask, layout.stack(r))
-                return layout.unstack(z * fmask, r)
+                return v_cycle(hier, Sd, inv_center, mask, r) * fmask
         else:
 
             def precond(r):
-                x = layout.stack(r)
-                z = jnp.einsum("hwfg,hwg->hwf", pre_inv, x) * fmask
-                return layout.unstack(z, r)
+                return apply_blocks(inv_center, r) * fmask
 
-        rhs = {n: -state.grad[n] for n in layout.names}
+        rhs = -layout.stack(state.grad) * fmask
         delta, k = pcg(matvec, rhs, precond, self.cg_steps, self.cg_rtol)
-        return delta, optx.RESULTS.successful
+        return layout.unstack(delta, y), optx.RESULTS.successful
 
 
 class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
@@ -407,8 +369,8 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
     search: optx.ClassicalTrustRegion
     verbose: Callable
 
-    def __init__(self, problem, layout, rtol=1e-6, atol=1e-8, lambda0=1e-3, cg_steps=50, cg_rtol=1e-3,
-                 multigrid=0, verbose=None, norm=optx.rms_norm):
+    def __init__(self, problem, layout, rtol=1e-5, atol=1e-6, lambda0=1e-3, cg_steps=30, cg_rtol=1e-3,
+                 multigrid=6, verbose=None, norm=optx.rms_norm):
         self.rtol, self.atol, self.norm = rtol, atol, norm
         self.descent = StructuredDescent(problem, layout, lambda0, cg_steps, cg_rtol, multigrid)
         self.search = optx.ClassicalTrustRegion(high_cutoff=0.5, low_cutoff=0.01, high_constant=4.0, low_constant=0.25)

@@ -1,0 +1,238 @@
+"""YAML run configuration, validated with pydantic: unknown keys are errors, and every error
+names the key, the bad value and what is allowed.
+
+Sections: ``data`` (where the images come from), ``camera`` (overrides), ``model`` (light and
+reflectance models), ``fit`` (method, solver, stages), ``loss`` (robust-loss and prior
+weights), ``render`` (for ``sfs-jax render``), ``output``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+__all__ = ["Config", "ConfigError", "load_config", "apply_overrides", "FREE_VARIABLES", "SOLVERS"]
+
+FREE_VARIABLES = (
+    "depth",
+    "albedo",
+    "specular",
+    "shininess",
+    "ambient",
+    "gain",
+    "light_intensity",
+    "light_position",
+    "light_axis",
+    "light_exponent",
+    "light_radius",
+)
+SOLVERS = ("lm", "lm_generic", "gauss_newton", "dogleg", "jaxopt_lm", "scipy_trf")
+
+
+class ConfigError(ValueError):
+    """A configuration problem, with a one-line message naming the key and the fix."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class DataConfig(_Strict):
+    """``format: synthetic`` takes the generator's options; the others take ``path``."""
+
+    format: Literal["synthetic", "mitsuba", "diligent", "uw_psm", "folder"] = "synthetic"
+    path: str | None = None
+    # synthetic
+    scene: Literal["sphere", "plane", "heightfield", "vase", "ramp"] = "sphere"
+    size: int = Field(64, ge=8, le=4096)
+    num_lights: int = Field(8, ge=1, le=512)
+    light: Literal["directional", "point", "spot", "sphere", "disc"] = "point"
+    light_radius: float = Field(0.0, ge=0.0)
+    light_distance: float = Field(5.0, gt=0.0)
+    light_polar_deg: float = Field(40.0, ge=0.0, lt=90.0)
+    reflectance: Literal["lambert", "blinn_phong", "phong"] = "lambert"
+    specular: float = Field(0.5, ge=0.0)
+    shininess: float = Field(30.0, gt=0.0)
+    albedo: Literal["uniform", "blobs", "checker"] = "uniform"
+    noise: float = Field(0.0, ge=0.0)
+    noise_kind: Literal["gaussian", "shot"] = "gaussian"
+    shadows: bool = False
+    seed: int = 0
+    channels: int | None = Field(None, ge=1)
+    # loaded data
+    object: str | None = None
+    skip: list[int | str] = []
+    channels_mode: Literal["mean", "rgb"] = "mean"
+    downsample: int = Field(1, ge=1)
+    saturation: float | None = Field(None, gt=0.0)
+
+    @model_validator(mode="after")
+    def _path_needed(self):
+        if self.format != "synthetic" and not self.path:
+            raise ValueError(f"data.path is required for format {self.format!r}: give the folder of the data set")
+        return self
+
+
+class CameraConfig(_Strict):
+    """Overrides of the camera the data came with (synthetic: replaces the default camera)."""
+
+    model: Literal["pinhole", "orthographic"] | None = None
+    fx: float | None = Field(None, gt=0)
+    fy: float | None = Field(None, gt=0)
+    cx: float | None = None
+    cy: float | None = None
+    scale: float | None = Field(None, gt=0)
+
+
+class ModelConfig(_Strict):
+    light: Literal["directional", "point", "spot", "sphere", "disc", "polygon", "auto", "data"] = "data"
+    reflectance: Literal["lambert", "blinn_phong", "phong", "auto"] = "lambert"
+    albedo: Literal["per_pixel", "uniform"] = "per_pixel"
+    specular: Literal["global", "per_pixel"] = "global"
+    light_radius_init: float = Field(0.1, gt=0.0)
+    shininess_init: float = Field(20.0, gt=0.0)
+    specular_init: float = Field(0.1, ge=0.0)
+
+
+class StageConfig(_Strict):
+    name: str = "stage"
+    free: list[str] = ["depth", "albedo"]
+    loss: Literal["l2", "geman_mcclure"] = "l2"
+    eta: float | None = Field(None, gt=0)
+    lambda_albedo: float | None = Field(None, ge=0)
+    lambda_specular: float | None = Field(None, ge=0)
+    max_steps: int | None = Field(None, ge=1)
+    solver: Literal[SOLVERS] | None = None  # type: ignore[valid-type]
+    rounds: int = Field(1, ge=1)
+
+    @field_validator("free")
+    @classmethod
+    def _known(cls, v):
+        bad = [x for x in v if x not in FREE_VARIABLES]
+        if bad:
+            raise ValueError(f"unknown free variable(s) {bad}; allowed: {list(FREE_VARIABLES)}")
+        if not v:
+            raise ValueError("a stage needs at least one free variable")
+        return v
+
+
+class FitConfig(_Strict):
+    method: Literal["lm", "baseline"] = "lm"
+    solver: Literal[SOLVERS] = "lm"  # type: ignore[valid-type]
+    init: Literal["baseline", "plane", "truth"] = "baseline"
+    init_depth: float | None = Field(None, gt=0)
+    baseline_iterations: int = Field(5, ge=1)
+    integrator: Literal["masked_poisson", "poisson", "fft"] = "masked_poisson"
+    stages: list[StageConfig] | None = None
+    coarse_to_fine: int = Field(0, ge=0, le=6)
+    max_steps: int = Field(40, ge=1)
+    rtol: float = Field(1e-5, gt=0)
+    atol: float = Field(1e-6, gt=0)
+    cg_steps: int = Field(30, ge=1)
+    cg_rtol: float = Field(1e-3, gt=0)
+    multigrid: int = Field(6, ge=0)
+    lambda0: float = Field(1e-3, gt=0)
+    log_depth: bool = False
+    dtype: Literal["float32", "float64"] = "float32"
+    shadow_threshold: float | None = Field(None, ge=0)
+
+
+class LossConfig(_Strict):
+    data: Literal["l2", "geman_mcclure"] = "geman_mcclure"
+    eta: float = Field(0.05, gt=0)
+    lambda_albedo: float = Field(0.0, ge=0)
+    eta_albedo: float | None = Field(None, gt=0)
+    lambda_specular: float = Field(0.0, ge=0)
+    eta_specular: float | None = Field(None, gt=0)
+    lambda_depth: float = Field(0.0, ge=0)
+    anneal_eta: list[float] | None = None
+    anneal_lambda: list[float] | None = None
+    relative_eta: bool = True
+
+
+class RenderConfig(_Strict):
+    geometry: Literal["synthetic", "ground_truth"] = "synthetic"
+
+
+class OutputConfig(_Strict):
+    dir: str = "runs/fit"
+    overwrite: bool = False
+    png: bool = True
+    ply: bool = True
+
+
+class Config(_Strict):
+    data: DataConfig = DataConfig()
+    camera: CameraConfig = CameraConfig()
+    model: ModelConfig = ModelConfig()
+    fit: FitConfig = FitConfig()
+    loss: LossConfig = LossConfig()
+    render: RenderConfig = RenderConfig()
+    output: OutputConfig = OutputConfig()
+
+
+def _format_error(err: ValidationError, source: str) -> str:
+    lines = []
+    for e in err.errors():
+        key = ".".join(str(p) for p in e["loc"])
+        if e["type"] == "extra_forbidden":
+            lines.append(f"{source}: unknown key '{key}' (check the spelling; see sfs_jax/config.py for the allowed keys)")
+        else:
+            val = e.get("input")
+            val = "" if isinstance(val, dict) else f" (got {val!r})"
+            lines.append(f"{source}: {key or 'config'}: {e['msg']}{val}")
+    return "; ".join(lines)
+
+
+def _parse_value(text: str) -> Any:
+    return yaml.safe_load(text) if text != "" else ""
+
+
+def apply_overrides(raw: dict, overrides: list[str]) -> dict:
+    """Apply ``key.sub=value`` overrides (values parsed as YAML) to a raw config dict."""
+    raw = dict(raw or {})
+    for item in overrides or []:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected key.sub=value")
+        key, value = item.split("=", 1)
+        parts = key.strip().split(".")
+        node = raw
+        for p in parts[:-1]:
+            nxt = node.get(p)
+            if not isinstance(nxt, dict):
+                nxt = {}
+                node[p] = nxt
+            node = nxt
+        node[parts[-1]] = _parse_value(value)
+    return raw
+
+
+def config_from_dict(raw: dict, source: str = "config") -> Config:
+    try:
+        return Config.model_validate(raw or {})
+    except ValidationError as err:
+        raise ConfigError(_format_error(err, source)) from None
+
+
+def load_config(path, overrides: list[str] | None = None) -> Config:
+    """Read and validate a YAML config; ``overrides`` are ``key.sub=value`` strings."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} not found: give the path of a YAML file (see configs/)")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping of sections (data, model, fit, ...)")
+    raw = apply_overrides(raw, overrides or [])
+    cfg = config_from_dict(raw, str(path))
+    if cfg.data.path and not Path(cfg.data.path).is_absolute():
+        # data paths are relative to the config file's folder unless they exist as given
+        cand = (path.parent / cfg.data.path).resolve()
+        if not Path(cfg.data.path).exists() and cand.exists():
+            cfg.data.path = str(cand)
+    return cfg

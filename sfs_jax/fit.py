@@ -1,0 +1,521 @@
+"""The fitter: from a Scene and a Config to fitted depth, albedo, specularity and lights.
+
+Pipeline (each step a small function):
+    scene → :func:`model_lights` (the light model to fit) → :func:`initial_params`
+    (Woodham / near-light least squares + normal integration, or a plane) → stages
+    (:func:`default_stages` or the config's), each an LM solve of :mod:`sfs_jax.energy`'s
+    residuals over its free variables → :class:`FitResult`.
+
+Solvers (``fit.solver``), all on the same residual function:
+    ``lm``           structured LM (:mod:`sfs_jax.solvers.structured`) for the pixel fields,
+                     alternating with a small dense LM for global / light parameters;
+    ``lm_generic``   optimistix LM with matrix-free truncated CG (the reference path);
+    ``gauss_newton``, ``dogleg``  optimistix's, matrix-free CG;
+    ``jaxopt_lm``    jaxopt's LevenbergMarquardt (CG);
+    ``scipy_trf``    scipy ``least_squares`` TRF with the exact sparse Jacobian.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from . import lights as L
+from .config import Config, StageConfig
+from .energy import (
+    GLOBAL_VARS,
+    PIXEL_FIELDS,
+    LossWeights,
+    Problem,
+    gauge_anchors,
+    residuals,
+    to_physical,
+    to_raw,
+)
+from .geometry import normals_from_depth
+from .reflectance import Material
+from .render import SceneParams
+from .scene import DataError, Scene
+from .solvers.structured import PixelLayout, StructuredLevenbergMarquardt
+
+__all__ = ["FitResult", "fit_scene", "initial_params", "model_lights", "default_stages", "metrics", "angular_error_deg"]
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def angular_error_deg(n_est, n_true, mask):
+    """Per-pixel angle between unit normals (degrees) inside ``mask``."""
+    c = np.clip(np.sum(np.asarray(n_est, np.float64) * np.asarray(n_true, np.float64), -1), -1.0, 1.0)
+    return np.degrees(np.arccos(c))[np.asarray(mask, bool)]
+
+
+def metrics(scene: Scene, depth, normals, albedo, images_pred=None) -> dict:
+    """DESIGN.md metrics against whatever ground truth the scene has."""
+    m = np.asarray(scene.mask, bool)
+    out = {}
+    if scene.normals is not None:
+        err = angular_error_deg(normals, scene.normals, m)
+        out["mean_angular_error_deg"] = float(np.mean(err))
+        out["median_angular_error_deg"] = float(np.median(err))
+    if scene.depth is not None and scene.normals is not None:
+        # against the normals of the true depth map as the model discretises them: what a
+        # perfect fit reaches (the analytic normals differ at silhouettes by the discretisation)
+        n_model = normals_from_depth(scene.camera, jnp.asarray(scene.depth, jnp.float32), jnp.asarray(m))
+        err_m = angular_error_deg(normals, np.asarray(n_model), m)
+        out["model_mean_angular_error_deg"] = float(np.mean(err_m))
+        out["model_median_angular_error_deg"] = float(np.median(err_m))
+    if scene.depth is not None:
+        d, g = np.asarray(depth, np.float64)[m], np.asarray(scene.depth, np.float64)[m]
+        out["depth_rmse"] = float(np.sqrt(np.mean((d - g) ** 2)))
+        out["depth_rel_rmse"] = float(np.sqrt(np.mean(((d - g) / g) ** 2)))
+        shift = np.mean(g - d)
+        out["depth_rmse_after_shift"] = float(np.sqrt(np.mean((d + shift - g) ** 2)))
+    if scene.albedo is not None and albedo is not None:
+        a, g = np.asarray(albedo, np.float64), np.asarray(scene.albedo, np.float64)
+        if a.ndim == 3 and g.ndim == 2:
+            a = a.mean(-1)
+        if g.ndim == 3 and a.ndim == 2:
+            g = g.mean(-1)
+        a, g = a[m], g[m]
+        out["albedo_rel_error"] = float(np.mean(np.abs(a - g) / np.maximum(np.abs(g), 1e-12)))
+        s = np.sum(a * g) / max(np.sum(a * a), 1e-30)
+        out["albedo_rel_error_after_scale"] = float(np.mean(np.abs(s * a - g) / np.maximum(np.abs(g), 1e-12)))
+    if images_pred is not None:
+        w = np.broadcast_to(m, scene.images.shape[:3])
+        r = (np.asarray(images_pred) - scene.images)
+        r = r[w] if r.ndim == 3 else r[w]
+        out["image_rmse"] = float(np.sqrt(np.mean(r**2)))
+    return out
+
+
+# --------------------------------------------------------------------------- model
+
+
+def _object_centre(scene: Scene):
+    cam = scene.camera
+    if scene.depth is not None:
+        z = float(np.median(np.asarray(scene.depth)[scene.mask]))
+    else:
+        z = float(scene.meta.get("working_distance", 1.0))
+    h, w = scene.shape
+    v, u = np.nonzero(scene.mask)
+    uc, vc = u.mean(), v.mean()
+    if cam.orthographic:
+        return np.array([float(cam.scale) * (uc - float(cam.cx)), float(cam.scale) * (vc - float(cam.cy)), z])
+    return np.array([(uc - float(cam.cx)) / float(cam.fx) * z, (vc - float(cam.cy)) / float(cam.fy) * z, z])
+
+
+def model_lights(lights, kind: str, radius_init: float = 0.1):
+    """The light model to fit, made from the lights the data came with.
+
+    ``data`` keeps them; ``point`` turns sphere lights into point lights at their centres (the
+    R = 0 member of the family); ``sphere`` turns point lights into sphere lights of radius
+    ``radius_init`` (a starting value, fitted when ``light_radius`` is free)."""
+    if kind in ("data", "auto"):
+        return lights
+    if kind == "point":
+        if isinstance(lights, L.SphereLight):
+            return L.PointLight(lights.position, lights.intensity, lights.attenuation, lights.falloff)
+        if isinstance(lights, L.PointLight):
+            return lights
+    if kind == "spot":
+        if isinstance(lights, L.PointLight) and not isinstance(lights.falloff, L.Isotropic):
+            return lights
+    if kind == "sphere":
+        if isinstance(lights, L.SphereLight):
+            return lights
+        if isinstance(lights, L.PointLight):
+            k = lights.intensity.shape[0]
+            r = jnp.full((k,), radius_init, lights.intensity.dtype)
+            return L.SphereLight(lights.position, r, lights.intensity, lights.attenuation, lights.falloff)
+    if kind == "directional" and isinstance(lights, L.DirectionalLight):
+        return lights
+    raise DataError(f"model.light = {kind!r} cannot be made from the data's {type(lights).__name__}s; "
+                    f"use model.light: data, or a light file with {kind} lights")
+
+
+def _material(scene: Scene, cfg: Config, albedo):
+    refl = cfg.model.reflectance
+    lobe = "none" if refl in ("lambert", "auto") else refl
+    spec = cfg.model.specular_init if lobe != "none" else 0.0
+    if cfg.model.specular == "per_pixel" and lobe != "none":
+        spec = jnp.full(scene.shape, spec)
+    return Material(albedo, spec, cfg.model.shininess_init, 0.0, 0.0, lobe=lobe)
+
+
+def _as_dtype(tree, dtype):
+    return jax.tree.map(lambda x: x.astype(dtype) if eqx.is_inexact_array(x) else x, tree)
+
+
+def _valid_weights(scene: Scene, cfg: Config):
+    """(K, H, W) float: 1 where a pixel carries a residual."""
+    w = np.broadcast_to(scene.mask, scene.images.shape[:3]).copy()
+    if scene.valid is not None:
+        w &= np.asarray(scene.valid, bool)
+    im = scene.images if scene.images.ndim == 3 else scene.images.mean(-1)
+    if cfg.data.saturation is not None:
+        w &= im < cfg.data.saturation
+    if cfg.fit.shadow_threshold is not None:
+        w &= im > cfg.fit.shadow_threshold
+    return w.astype(np.float32)
+
+
+def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict]:
+    """Starting depth and albedo: the baseline (least squares + integration), a plane, or (for
+    tests) the truth.  Returns the parameters and facts about the start."""
+    from .baselines import near_light_ps, woodham
+    from .integration import integrate_normals
+
+    mask = jnp.asarray(scene.mask)
+    images = jnp.asarray(scene.images)
+    k = scene.num_images
+    valid = jnp.asarray(_valid_weights(scene, cfg) > 0)
+    z0 = cfg.fit.init_depth or float(_object_centre(scene)[2])
+    info = {"init": cfg.fit.init, "init_depth": z0}
+    mode = cfg.fit.init
+    if mode == "truth":
+        if scene.depth is None:
+            raise DataError("fit.init: truth needs ground-truth depth in the data; use baseline or plane")
+        depth = jnp.asarray(scene.depth)
+        albedo = jnp.asarray(scene.albedo) if scene.albedo is not None else jnp.full(scene.shape, 0.5)
+    elif mode == "plane":
+        depth = jnp.full(scene.shape, z0)
+        albedo = None
+    else:
+        if isinstance(lights, L.DirectionalLight):
+            dirs = lights.direction * lights.intensity[:, None]
+            normals, albedo = woodham(images, dirs, mask, valid)
+            depth = integrate_normals(normals, mask, scene.camera, method=cfg.fit.integrator, median_depth=z0)
+        else:
+            normals, albedo, depth = near_light_ps(images, lights, scene.camera, mask, z0,
+                                                   iterations=cfg.fit.baseline_iterations, valid=valid,
+                                                   method=cfg.fit.integrator)
+        depth = jnp.where(mask, depth, z0)
+    if albedo is None or mode == "plane":
+        # albedo that matches the mean brightness at the starting depth
+        albedo = None
+    depth = jnp.where(mask & jnp.isfinite(depth) & (depth > 0), depth, z0)
+    if albedo is None:
+        ones = Material(jnp.ones(scene.shape), lobe="none")
+        from .render import render
+
+        pred = render(SceneParams(depth, ones, lights, jnp.ones(k)), scene.camera, mask)
+        pim = pred if pred.ndim == 3 else pred[..., 0]
+        im = images if images.ndim == 3 else images.mean(-1)
+        a = jnp.sum(jnp.where(valid, pim * im, 0.0)) / jnp.maximum(jnp.sum(jnp.where(valid, pim * pim, 0.0)), 1e-12)
+        albedo = jnp.full(scene.shape, a)
+        if images.ndim == 4:
+            albedo = jnp.repeat(albedo[..., None], images.shape[-1], -1)
+    albedo = jnp.where(jnp.isfinite(albedo) & (albedo > 1e-4), albedo, 1e-4)
+    if cfg.model.albedo == "uniform":
+        am = jnp.where(mask if albedo.ndim == 2 else mask[..., None], albedo, jnp.nan)
+        albedo = jnp.broadcast_to(jnp.nanmedian(am, axis=(0, 1)), albedo.shape)
+    params = SceneParams(depth, _material(scene, cfg, albedo), lights, jnp.ones(k))
+    return params, info
+
+
+# --------------------------------------------------------------------------- stages
+
+
+def default_stages(cfg: Config) -> list[StageConfig]:
+    """An L2 warm start, then the robust loss (a cold Geman–McClure start stalls), each over
+    the variables the model has: depth, albedo and, for a specular model, specular strength
+    and shininess."""
+    free = ["depth", "albedo"]
+    if cfg.model.reflectance in ("blinn_phong", "phong"):
+        free += ["specular", "shininess"]
+    stages = [StageConfig(name="l2", free=free, loss="l2")]
+    if cfg.loss.data == "geman_mcclure":
+        etas = cfg.loss.anneal_eta or [cfg.loss.eta]
+        for i, eta in enumerate(etas):
+            stages.append(StageConfig(name=f"robust{i if len(etas) > 1 else ''}", free=free, loss="geman_mcclure", eta=eta))
+    return stages
+
+
+def _loss_weights(stage: StageConfig, cfg: Config, scale: float) -> LossWeights:
+    lc = cfg.loss
+    rel = scale if lc.relative_eta else 1.0
+    eta = None
+    if stage.loss == "geman_mcclure":
+        eta = (stage.eta or lc.eta) * rel
+    lam_a = lc.lambda_albedo if stage.lambda_albedo is None else stage.lambda_albedo
+    lam_s = lc.lambda_specular if stage.lambda_specular is None else stage.lambda_specular
+    return LossWeights(eta=eta, lambda_albedo=lam_a, eta_albedo=lc.eta_albedo, lambda_specular=lam_s,
+                       eta_specular=lc.eta_specular, lambda_depth=lc.lambda_depth)
+
+
+def _check_free(names, template: SceneParams):
+    lights = template.lights
+    need = {
+        "light_position": "position",
+        "light_radius": "radius",
+    }
+    for n, attr in need.items():
+        if n in names and not hasattr(lights, attr):
+            raise DataError(f"fit variable {n!r} is not a parameter of {type(lights).__name__}; "
+                            f"remove it from the stage's free list or change model.light")
+    if ("light_axis" in names or "light_exponent" in names) and not isinstance(getattr(lights, "falloff", None), L.PowerFalloff):
+        raise DataError("light_axis / light_exponent are free but the lights have no PowerFalloff (spot) model; "
+                        "use model.light: spot or remove them from the stage")
+
+
+# --------------------------------------------------------------------------- solving
+
+
+@dataclasses.dataclass
+class StageReport:
+    name: str
+    free: list
+    solver: str
+    steps: int
+    result: str
+    cost: float
+    seconds: float
+    compile_seconds: float
+
+
+def _verbose_printer(name: str, every: int = 1):
+    def verbose(**kw):
+        jax.debug.print(name + " step {s}: cost {c:.6e}  step size {ss:.3g}", s=kw["num_steps"][1],
+                        c=kw["loss_last_accepted_step"][1], ss=kw["step_size"][1])
+    return verbose
+
+
+@eqx.filter_jit
+def solve_least_squares(solver, free0, problem, max_steps: int):
+    """optimistix least squares of the energy's residuals: a pure, jittable function of arrays
+    (so it vmaps over batches); returns the value, the step count and the result code."""
+    sol = optx.least_squares(residuals, solver, free0, args=problem, max_steps=max_steps, throw=False)
+    return sol.value, sol.stats["num_steps"], sol.result
+
+
+def _result_name(res) -> str:
+    for name in ("successful", "max_steps_reached", "nonlinear_divergence", "nonlinear_max_steps_reached"):
+        if hasattr(optx.RESULTS, name) and res == getattr(optx.RESULTS, name):
+            return name
+    return str(res)
+
+
+def _make_optx_solver(kind, names, problem, cfg: Config, verbose):
+    f = cfg.fit
+    if kind == "lm":
+        pix = tuple(n for n in PIXEL_FIELDS if n in names)
+        ch = 1
+        if "albedo" in pix:
+            a = problem.template.material.albedo
+            ch = a.shape[-1] if a.ndim == 3 else 1
+        return StructuredLevenbergMarquardt(problem, PixelLayout(pix, ch), rtol=f.rtol, atol=f.atol, lambda0=f.lambda0,
+                                            cg_steps=f.cg_steps, cg_rtol=f.cg_rtol, multigrid=f.multigrid,
+                                            verbose=verbose)
+    cg = lx.Normal(lx.CG(rtol=0.0, atol=0.0, max_steps=max(f.cg_steps, 50)))
+    kw = dict(rtol=f.rtol, atol=f.atol, norm=optx.rms_norm, linear_solver=cg)
+    if verbose is not None:
+        kw["verbose"] = verbose
+    if kind in ("lm_generic", "lm_globals"):
+        if kind == "lm_globals":
+            kw["linear_solver"] = lx.Normal(lx.Cholesky())
+        return optx.LevenbergMarquardt(**kw)
+    if kind == "gauss_newton":
+        return optx.GaussNewton(**kw)
+    if kind == "dogleg":
+        return optx.Dogleg(**kw)
+    raise ValueError(kind)
+
+
+def _flat_problem(free0, problem):
+    from jax.flatten_util import ravel_pytree
+
+    x0, unravel = ravel_pytree(free0)
+
+    def fun(x, problem):
+        r = residuals(unravel(x), problem)
+        return jnp.concatenate([jnp.ravel(a) for a in r])
+
+    return x0, unravel, fun
+
+
+def _solve_jaxopt(free0, problem, cfg: Config, max_steps):
+    import jaxopt
+
+    x0, unravel, fun = _flat_problem(free0, problem)
+    lm = jaxopt.LevenbergMarquardt(residual_fun=fun, maxiter=max_steps, tol=cfg.fit.atol, xtol=cfg.fit.rtol,
+                                   gtol=cfg.fit.atol, materialize_jac=False, jit=True)
+
+    @jax.jit
+    def run(x0, problem):
+        res = lm.run(x0, problem)
+        return res.params, res.state.iter_num
+
+    x, it = run(x0, problem)
+    return unravel(x), int(it), "successful"
+
+
+def _solve_scipy(free0, problem, cfg: Config, max_steps):
+    """scipy least_squares TRF with the exact sparse Jacobian (JAX forward mode + colouring)."""
+    from .solvers.sparse_jacobian import scipy_least_squares
+
+    return scipy_least_squares(free0, problem, cfg, max_steps)
+
+
+def _run_solver(kind, free0, problem, cfg, max_steps, verbose, name):
+    t0 = time.perf_counter()
+    if kind in ("jaxopt_lm", "scipy_trf"):
+        fn = _solve_jaxopt if kind == "jaxopt_lm" else _solve_scipy
+        value, steps, res = fn(free0, problem, cfg, max_steps)
+        dt = time.perf_counter() - t0
+        return value, steps, res, dt, 0.0
+    solver = _make_optx_solver(kind, free0.keys(), problem, cfg, verbose)
+    compiled = solve_least_squares.lower(solver, free0, problem, max_steps).compile()
+    compile_s = time.perf_counter() - t0
+    t2 = time.perf_counter()
+    value, steps, res = jax.block_until_ready(compiled(solver, free0, problem, max_steps))
+    dt = time.perf_counter() - t2
+    return value, int(steps), _result_name(res), dt, compile_s
+
+
+def run_stage(stage: StageConfig, raw: dict, base_problem: Problem, cfg: Config, scale: float,
+              log: Callable | None = None, verbose: bool = False) -> tuple[dict, StageReport]:
+    """One stage: the variables in ``stage.free`` are solved, the others held at ``raw``."""
+    names = tuple(stage.free)
+    lw = _loss_weights(stage, cfg, scale)
+    problem = eqx.tree_at(lambda p: p.loss, base_problem, lw)
+    problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
+    kind = stage.solver or cfg.fit.solver
+    max_steps = stage.max_steps or cfg.fit.max_steps
+    pix = [n for n in names if n in PIXEL_FIELDS]
+    glob = [n for n in names if n in GLOBAL_VARS]
+    vb = _verbose_printer(stage.name) if verbose else None
+    groups = [names]
+    if kind == "lm" and pix and glob:
+        groups = [tuple(pix), tuple(glob)]  # alternation: shape/reflectance | globals
+    steps, total_t, comp_t, res = 0, 0.0, 0.0, "successful"
+    rounds = stage.rounds if len(groups) > 1 else 1
+    for _ in range(rounds):
+        for g in groups:
+            gkind = "lm_globals" if (kind == "lm" and not any(n in PIXEL_FIELDS for n in g)) else kind
+            problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
+            free0 = {n: raw[n] for n in g}
+            value, s, res, dt, ct = _run_solver(gkind, free0, problem, cfg, max_steps, vb, stage.name)
+            raw = {**raw, **value}
+            steps += s
+            total_t += dt
+            comp_t += ct
+    problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
+    cost = float(sum(jnp.sum(r * r) for r in residuals({n: raw[n] for n in names}, problem)))
+    rep = StageReport(stage.name, list(names), kind, steps, res, cost, total_t, comp_t)
+    if log:
+        log(f"  stage {stage.name:<10} solver {kind:<11} steps {steps:4d}  cost {cost:.4e}  "
+            f"fit {total_t:7.2f} s  compile {comp_t:6.2f} s  ({res})")
+    return raw, rep
+
+
+# --------------------------------------------------------------------------- the fit
+
+
+@dataclasses.dataclass
+class FitResult:
+    params: SceneParams
+    depth: np.ndarray
+    normals: np.ndarray
+    albedo: np.ndarray
+    specular: np.ndarray | None
+    images: np.ndarray
+    stages: list
+    timing: dict
+    model: dict
+    metrics: dict
+    init: dict
+
+
+def _image_scale(scene: Scene) -> float:
+    im = scene.images if scene.images.ndim == 3 else scene.images.mean(-1)
+    vals = im[:, scene.mask]
+    vals = vals[vals > 0]
+    return float(np.median(vals)) if vals.size else 1.0
+
+
+def _all_names(stages) -> tuple:
+    seen = []
+    for s in stages:
+        for n in s.free:
+            if n not in seen:
+                seen.append(n)
+    return tuple(seen)
+
+
+def build_problem(scene: Scene, cfg: Config, template: SceneParams, names) -> Problem:
+    dtype = template.depth.dtype
+    weights = jnp.asarray(_valid_weights(scene, cfg), dtype)
+    ortho_directional = scene.camera.orthographic and isinstance(template.lights, L.DirectionalLight)
+    return Problem(
+        images=jnp.asarray(scene.images, dtype),
+        mask=jnp.asarray(scene.mask),
+        weights=weights,
+        camera=_as_dtype(scene.camera, dtype),
+        template=template,
+        init_raw=to_raw(template, names, cfg.fit.log_depth),
+        visibility=None,
+        known_depth=None,
+        known_weight=None,
+        loss=LossWeights(),
+        log_depth=cfg.fit.log_depth,
+        specular_per_pixel=cfg.model.specular == "per_pixel",
+        gauge_depth=ortho_directional,
+        anchors=gauge_anchors(names),
+    )
+
+
+def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: bool = False) -> FitResult:
+    """Fit ``scene`` as ``cfg`` says; ``log`` receives one line per stage."""
+    t_start = time.perf_counter()
+    dtype = jnp.float64 if cfg.fit.dtype == "float64" else jnp.float32
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    lights = _as_dtype(model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
+    t0 = time.perf_counter()
+    template, init = initial_params(scene, cfg, lights)
+    template = _as_dtype(template, dtype)
+    init["seconds"] = time.perf_counter() - t0
+    stage_cfgs = cfg.fit.stages or default_stages(cfg)
+    reports = []
+    if cfg.fit.method == "baseline":
+        params = template
+    else:
+        names = _all_names(stage_cfgs)
+        _check_free(names, template)
+        problem = build_problem(scene, cfg, template, names)
+        raw = dict(problem.init_raw)
+        scale = _image_scale(scene)
+        for st in stage_cfgs:
+            raw, rep = run_stage(st, raw, problem, cfg, scale, log=log, verbose=verbose)
+            reports.append(rep)
+        params = to_physical(raw, problem)
+    mask = jnp.asarray(scene.mask)
+    from .render import render
+
+    pred = np.asarray(render(params, _as_dtype(scene.camera, dtype), mask))
+    depth = np.asarray(params.depth, np.float32)
+    normals = np.asarray(normals_from_depth(_as_dtype(scene.camera, dtype), params.depth, mask), np.float32)
+    albedo = np.asarray(jnp.broadcast_to(params.material.albedo, scene.shape + params.material.albedo.shape[2:]), np.float32)
+    lobe = params.material.lobe
+    spec = None
+    if lobe != "none":
+        spec = np.asarray(jnp.broadcast_to(params.material.specular, scene.shape), np.float32)
+    fit_s = sum(r.seconds for r in reports)
+    comp_s = sum(r.compile_seconds for r in reports)
+    timing = {"init_s": init["seconds"], "fit_s": fit_s, "compile_s": comp_s,
+              "total_s": time.perf_counter() - t_start}
+    model = {"light": type(params.lights).__name__.replace("Light", "").lower(),
+             "reflectance": "lambert" if lobe == "none" else lobe,
+             "albedo": cfg.model.albedo, "specular": cfg.model.specular if lobe != "none" else None}
+    return FitResult(params, depth, normals, albedo, spec, pred, reports, timing, model,
+                     metrics(scene, depth, normals, albedo, pred), init)
