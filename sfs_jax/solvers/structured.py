@@ -35,7 +35,7 @@ from jaxtyping import Array
 
 from ..energy import PIXEL_FIELDS, Problem, data_residuals_local, local_quantities, prior_terms, to_physical
 from ..geometry import depth_gradients, shift
-from .multigrid import apply_blocks, apply_stencil, block_inverse, build_hierarchy, extract_stencil, v_cycle
+from .multigrid import Hierarchy, apply_blocks, apply_stencil, block_inverse, build_hierarchy, extract_stencil, v_cycle
 
 
 def num_coarse_levels(shape, max_levels: int, coarsest: int = 8) -> int:
@@ -218,6 +218,7 @@ class _StructuredState(eqx.Module):
     grad: dict
     stencil: Array  # undamped JᵀJ without global terms, (25, F, F, H, W)
     global_rows: Array  # Jacobian rows of global residuals, (M, F, H, W)
+    hierarchy: Hierarchy | None  # multigrid levels, built once per accepted step
 
 
 def _split_prior(layout, y, problem):
@@ -263,7 +264,27 @@ class StructuredDescent(optx.AbstractDescent):
             grad=jax.tree.map(jnp.zeros_like, y),
             stencil=jnp.zeros((25, F, F) + hw, dt),
             global_rows=jnp.zeros((m, F) + hw, dt),
+            hierarchy=self._hierarchy(jnp.zeros((25, F, F) + hw, dt)),
         )
+
+    def _damped(self, S, lam):
+        """S + λ·diag(S) (Marquardt), the diagonal floored where no image constrains a pixel."""
+        mask = self.problem.mask
+        dt = S.dtype
+        F = S.shape[1]
+        diag = jnp.moveaxis(jnp.diagonal(S[12], axis1=0, axis2=1), -1, 0)  # (F, H, W)
+        scale = jnp.sum(jnp.where(mask, diag, 0.0), axis=(1, 2)) / jnp.maximum(jnp.sum(mask), 1)
+        dfloor = jnp.maximum(diag, 1e-6 * scale[:, None, None] + jnp.finfo(dt).tiny ** 0.5)
+        damp = (lam + 1e-7) * dfloor * mask.astype(dt)
+        return S.at[12].add(jnp.eye(F, dtype=dt)[:, :, None, None] * damp[None])
+
+    def _hierarchy(self, S):
+        """Coarse grids for the V-cycle, from the stencil damped with λ = lambda0 (reused by
+        every trial step of this LM step: any SPD preconditioner keeps CG correct)."""
+        if not self.multigrid:
+            return None
+        levels = num_coarse_levels(self.problem.mask.shape, self.multigrid)
+        return build_hierarchy(self._damped(S, self.lambda0), self.problem.mask, levels)
 
     def _num_global(self, y):
         _, fn = _split_prior(self.layout, y, self.problem)
@@ -313,7 +334,7 @@ class StructuredDescent(optx.AbstractDescent):
         F = layout.num_fields
         S = extract_stencil(jtj, mask.shape, F, H.dtype)
         grad = {n: jnp.where(mask if grad[n].ndim == 2 else mask[..., None], grad[n], 0.0) for n in grad}
-        return _StructuredState(y=y, grad=grad, stencil=S, global_rows=rows)
+        return _StructuredState(y=y, grad=grad, stencil=S, global_rows=rows, hierarchy=self._hierarchy(S))
 
     def step(self, step_size, state):
         problem, layout = self.problem, self.layout
@@ -324,15 +345,8 @@ class StructuredDescent(optx.AbstractDescent):
         eps = jnp.finfo(dt).eps
         pred = step_size > eps
         lam = jnp.where(pred, self.lambda0 / jnp.where(pred, step_size, 1.0), 1.0 / eps)
-        diag = jnp.diagonal(S[12], axis1=0, axis2=1)  # (H, W, F)
-        diag = jnp.moveaxis(diag, -1, 0)  # (F, H, W)
-        # floor the diagonal (pixels no image constrains) at a small fraction of its scale
-        scale = jnp.sum(jnp.where(mask, diag, 0.0), axis=(1, 2)) / jnp.maximum(jnp.sum(mask), 1)
-        dfloor = jnp.maximum(diag, 1e-6 * scale[:, None, None] + jnp.finfo(dt).tiny ** 0.5)
         fmask = mask.astype(dt)
-        damp = (lam + 1e-7) * dfloor * fmask
-        eye = jnp.eye(F, dtype=dt)[:, :, None, None]
-        Sd = S.at[12].add(eye * damp[None])
+        Sd = self._damped(S, lam)
         rows = state.global_rows
 
         def matvec(x):
@@ -343,11 +357,9 @@ class StructuredDescent(optx.AbstractDescent):
 
         inv_center = block_inverse(Sd[12], mask)
         if self.multigrid:
-            levels = num_coarse_levels(mask.shape, self.multigrid)
-            hier = build_hierarchy(Sd, mask, levels)
 
             def precond(r):
-                return v_cycle(hier, Sd, inv_center, mask, r) * fmask
+                return v_cycle(state.hierarchy, Sd, inv_center, mask, r) * fmask
         else:
 
             def precond(r):

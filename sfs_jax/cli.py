@@ -1,0 +1,236 @@
+"""Command line: ``sfs-jax fit | render | integrate``.
+
+    sfs-jax fit CONFIG.yaml [--set key.sub=value ...] [--out DIR] [--overwrite] [--verbose]
+    sfs-jax render CONFIG.yaml --out DIR [--set ...] [--overwrite]
+    sfs-jax integrate NORMALS --mask MASK [--K K.txt] --out DIR [--method ...] [--overwrite]
+
+Errors in the input (config keys and values, files, shapes) print one line naming the problem
+and the fix, and exit with status 2; nothing is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _setup_jax_cache():
+    """JAX's persistent compilation cache (fits compile for tens of seconds; reruns reuse it)."""
+    import jax
+
+    cache = os.environ.get("SFS_JAX_CACHE", str(Path.home() / ".cache" / "sfs_jax" / "jax"))
+    try:
+        jax.config.update("jax_compilation_cache_dir", cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    except Exception:  # pragma: no cover - older jax
+        pass
+
+
+def _load(args):
+    from .config import load_config
+
+    cfg = load_config(args.config, args.set)
+    if getattr(args, "out", None):
+        cfg.output.dir = args.out
+    if getattr(args, "overwrite", False):
+        cfg.output.overwrite = True
+    return cfg
+
+
+def _check_out(out: Path, overwrite: bool):
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"output folder {out} exists: pass --overwrite or choose another --out")
+
+
+def cmd_fit(args) -> int:
+    import numpy as np
+
+    from .fit import fit_scene
+    from .io.load import load_scene
+    from .outputs import write_outputs
+
+    cfg = _load(args)
+    out = Path(cfg.output.dir)
+    _check_out(out, cfg.output.overwrite)
+    t0 = time.perf_counter()
+    scene = load_scene(cfg)
+    load_s = time.perf_counter() - t0
+    h, w = scene.shape
+    print(f"sfs-jax fit: {scene.name}: {scene.num_images} images {h}x{w}, {int(np.sum(scene.mask))} mask pixels, "
+          f"model light={cfg.model.light} reflectance={cfg.model.reflectance}, method={cfg.fit.method} "
+          f"solver={cfg.fit.solver} (loaded in {load_s:.2f} s)")
+    result = fit_scene(scene, cfg, log=print, verbose=args.verbose)
+    path = write_outputs(result, scene, cfg, out, overwrite=cfg.output.overwrite, extra_report={"load_s": load_s})
+    m = result.metrics
+    line = f"done in {result.timing['total_s']:.2f} s (compile {result.timing['compile_s']:.2f} s, fit {result.timing['fit_s']:.2f} s)"
+    if "mean_angular_error_deg" in m:
+        line += f"; mean angular error {m['mean_angular_error_deg']:.3f} deg (median {m['median_angular_error_deg']:.3f})"
+    print(line)
+    print(f"model fitted: light={result.model['light']} reflectance={result.model['reflectance']}")
+    print(f"outputs in {path}")
+    return 0
+
+
+def cmd_render(args) -> int:
+    import jax.numpy as jnp
+    import numpy as np
+
+    from .fit import _material, model_lights
+    from .io.load import load_scene
+    from .outputs import write_images_npy
+    from .render import SceneParams, render
+
+    cfg = _load(args)
+    out = Path(cfg.output.dir)
+    _check_out(out, cfg.output.overwrite)
+    scene = load_scene(cfg)
+    if cfg.render.geometry == "synthetic":
+        if cfg.data.format != "synthetic":
+            raise ValueError("render.geometry: synthetic needs data.format: synthetic; "
+                             "use render.geometry: ground_truth to render loaded data")
+        images = scene.images
+    else:
+        if scene.depth is None or scene.albedo is None:
+            raise ValueError(f"render.geometry: ground_truth needs true depth and albedo, which {scene.name} lacks")
+        lights = model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init)
+        mat = _material(scene, cfg, jnp.asarray(scene.albedo))
+        if scene.material is not None and cfg.model.reflectance == "lambert":
+            mat = scene.material if scene.material.lobe == "none" else mat
+        params = SceneParams(jnp.asarray(scene.depth), mat, lights, jnp.ones(scene.num_images))
+        vis = None if scene.visibility is None else jnp.asarray(scene.visibility)
+        images = np.asarray(render(params, scene.camera, jnp.asarray(scene.mask), vis))
+    path = write_images_npy(np.asarray(images, np.float32), out, overwrite=cfg.output.overwrite)
+    print(f"rendered {images.shape} ({cfg.render.geometry}, light model {cfg.model.light}) to {path}/images.npy")
+    return 0
+
+
+def _read_normals(path: Path, frame: str):
+    import numpy as np
+
+    from .scene import DataError
+
+    if not path.is_file():
+        raise DataError(f"normal map {path} not found")
+    if path.suffix == ".npy":
+        n = np.load(path).astype(np.float64)
+    else:
+        from .io.images import read_image
+
+        rgb = read_image(path).astype(np.float64)[..., :3]
+        n = rgb * 2.0 - 1.0
+    if n.ndim != 3 or n.shape[-1] != 3:
+        raise DataError(f"{path}: a normal map must be (H, W, 3), got shape {n.shape}")
+    if frame == "opengl":  # x right, y up, z towards the camera → OpenCV
+        n = n * np.array([1.0, -1.0, -1.0])
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    return n / np.where(norm > 0, norm, 1.0)
+
+
+def cmd_integrate(args) -> int:
+    import jax.numpy as jnp
+    import numpy as np
+
+    from .camera import OrthographicCamera, PinholeCamera
+    from .integration import integrate_normals
+    from .io._common import read_mask
+    from .outputs import write_depth_outputs
+    from .scene import DataError
+
+    out = Path(args.out)
+    _check_out(out, args.overwrite)
+    normals = _read_normals(Path(args.normals), args.frame)
+    h, w = normals.shape[:2]
+    mask = read_mask(Path(args.mask), (h, w)) if args.mask else np.linalg.norm(normals, axis=-1) > 0.5
+    if not mask.any():
+        raise DataError(f"mask {args.mask} has no pixels: check the file")
+    if args.K:
+        Kp = Path(args.K)
+        if not Kp.is_file():
+            raise DataError(f"intrinsics file {Kp} not found: give a 3x3 K matrix as text")
+        K = np.loadtxt(Kp)
+        if K.shape != (3, 3):
+            raise DataError(f"{Kp}: expected a 3x3 intrinsics matrix, got shape {K.shape}")
+        camera = PinholeCamera(K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        scale = args.depth if args.depth else 1.0
+    else:
+        camera = OrthographicCamera(1.0, (w - 1) / 2, (h - 1) / 2)
+        scale = args.depth if args.depth else 0.0
+    t0 = time.perf_counter()
+    depth = np.asarray(integrate_normals(jnp.asarray(normals), jnp.asarray(mask), camera, method=args.method,
+                                         median_depth=scale))
+    dt = time.perf_counter() - t0
+    report = {"normals": str(args.normals), "method": args.method, "seconds": dt,
+              "camera": "pinhole" if args.K else "orthographic", "median_depth": scale}
+    if args.depth_gt:
+        from .integration import depth_error_after_scale, depth_error_after_shift
+
+        gt = np.load(args.depth_gt)
+        gt = gt[list(gt.keys())[0]] if hasattr(gt, "keys") else gt
+        fn = depth_error_after_scale if args.K else depth_error_after_shift
+        report["mean_abs_depth_error"] = float(fn(jnp.asarray(depth), jnp.asarray(gt), jnp.asarray(mask & (gt > 0))))
+    path = write_depth_outputs(depth, mask, camera, out, overwrite=args.overwrite, report=report)
+    line = f"integrated {h}x{w} normals ({args.method}, {report['camera']}) in {dt:.2f} s"
+    if "mean_abs_depth_error" in report:
+        line += f"; mean absolute depth error {report['mean_abs_depth_error']:.4g}"
+    print(line + f"; outputs in {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sfs-jax", description="Shape from shading and photometric stereo in JAX.")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    f = sub.add_parser("fit", help="fit depth, albedo, material and lights to a config's images")
+    f.add_argument("config")
+    f.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (YAML value)")
+    f.add_argument("--out", help="output folder (default: output.dir)")
+    f.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    f.add_argument("--verbose", action="store_true", help="print every LM step")
+    f.set_defaults(fn=cmd_fit)
+
+    r = sub.add_parser("render", help="render a config's scene to DIR/images.npy")
+    r.add_argument("config")
+    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    r.add_argument("--out", required=True)
+    r.add_argument("--overwrite", action="store_true")
+    r.set_defaults(fn=cmd_render)
+
+    g = sub.add_parser("integrate", help="integrate a normal map (PNG or .npy) to depth")
+    g.add_argument("normals")
+    g.add_argument("--mask", help="mask image (default: pixels with a normal)")
+    g.add_argument("--K", help="3x3 intrinsics (text); without it the normals are integrated orthographically")
+    g.add_argument("--out", required=True)
+    g.add_argument("--method", default="masked_poisson", choices=["masked_poisson", "poisson", "fft"])
+    g.add_argument("--frame", default="opengl", choices=["opengl", "opencv"],
+                   help="axes of the normal map: opengl (x right, y up, z to the camera; the usual PNG) or opencv")
+    g.add_argument("--depth", type=float, help="median depth to scale the result to (perspective)")
+    g.add_argument("--depth-gt", help="true depth (.npy/.npz) to report the error against")
+    g.add_argument("--overwrite", action="store_true")
+    g.set_defaults(fn=cmd_integrate)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    _setup_jax_cache()
+    from .config import ConfigError
+    from .scene import DataError
+
+    try:
+        return args.fn(args)
+    except (ConfigError, DataError, FileExistsError, FileNotFoundError, ValueError) as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        print(f"sfs-jax {args.command}: error: {msg}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:  # pragma: no cover
+        print("sfs-jax: interrupted; nothing was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,69 @@
+"""Scene from a config's ``data`` and ``camera`` sections: one entry point for every format."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..camera import OrthographicCamera, PinholeCamera
+from ..scene import DataError, Scene
+
+__all__ = ["load_scene", "camera_from_config"]
+
+
+def camera_from_config(cam_cfg, size: int, default=None):
+    """A camera from the config's ``camera`` section (None when it sets nothing)."""
+    c = cam_cfg
+    if c.model is None and all(getattr(c, k) is None for k in ("fx", "fy", "cx", "cy", "scale")):
+        return default
+    centre = (size - 1) / 2.0
+    cx = centre if c.cx is None else c.cx
+    cy = centre if c.cy is None else c.cy
+    if c.model == "orthographic":
+        return OrthographicCamera(c.scale or 2.0 / size, cx, cy)
+    base_f = float(default.fx) if isinstance(default, PinholeCamera) else 2.0 * size
+    fx = c.fx or base_f
+    return PinholeCamera(fx, c.fy or fx, cx, cy)
+
+
+def load_scene(cfg) -> Scene:
+    """The scene a config describes (synthetic, or loaded from ``data.path``), downsampled by
+    ``data.downsample``."""
+    d = cfg.data
+    if d.format == "synthetic":
+        from ..synthetic import default_camera, make_scene
+
+        camera = camera_from_config(cfg.camera, d.size, default_camera(d.size))
+        scene = make_scene(scene=d.scene, size=d.size, num_lights=d.num_lights, light=d.light,
+                           light_radius=d.light_radius, light_distance=d.light_distance,
+                           light_polar_deg=d.light_polar_deg, reflectance=d.reflectance, specular=d.specular,
+                           shininess=d.shininess, albedo=d.albedo, noise=d.noise, noise_kind=d.noise_kind,
+                           shadows=d.shadows, seed=d.seed, camera=camera, channels=d.channels)
+    else:
+        path = Path(d.path)
+        if not path.exists():
+            raise DataError(f"data.path {str(path)!r} not found: give the folder of the {d.format} data")
+        if d.format == "mitsuba":
+            from .mitsuba import load_mitsuba
+
+            scene = load_mitsuba(path, channels=d.channels_mode)
+        elif d.format == "diligent":
+            from .diligent import load_diligent
+
+            scene = load_diligent(path, skip=tuple(d.skip))
+        elif d.format == "uw_psm":
+            from .uw_psm import load_uw_psm
+
+            if not d.object:
+                raise DataError("data.object is required for format uw_psm (e.g. gray, cat, owl)")
+            scene = load_uw_psm(path, object=d.object)
+        elif d.format == "folder":
+            from .folder import load_folder
+
+            scene = load_folder(path)
+        else:  # pragma: no cover - the config schema forbids it
+            raise DataError(f"unknown data.format {d.format!r}")
+    if d.downsample > 1:
+        from ..preprocess import downsample
+
+        scene = downsample(scene, d.downsample)
+    return scene.validate()
