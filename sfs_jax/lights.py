@@ -115,8 +115,13 @@ def num_lights(lights: "Light") -> int:
     return int(leaves[0].shape[0]) if leaves and leaves[0].ndim > 0 else 1
 
 
+def _clamp(x, lo, hi):
+    """clip(x, lo, hi) whose derivative is 1 (not clip's ½) exactly at the bounds."""
+    return jnp.where(x > hi, hi, jnp.where(x < lo, lo, x))
+
+
 def _clip_cos(x):
-    return jnp.clip(x, -1.0, 1.0)
+    return _clamp(x, -1.0, 1.0)
 
 
 # --------------------------------------------------------------------------- falloff
@@ -289,12 +294,12 @@ class PointLight(Light):
 
 
 def _atan_minus_id(z):
-    """atan(z) - z for z ≥ 0, without cancellation at small z (odd series below z = 1/2)."""
-    small = z < 0.5
+    """atan(z) - z for z ≥ 0, without cancellation at small z (odd series below z = 1/4)."""
+    small = z < 0.25
     zs = jnp.where(small, z, 0.0)
     w = zs * zs
     series = jnp.zeros_like(zs)
-    for k in range(28, 0, -1):  # z³ Σ_k (-w)^(k-1) (-1)/(2k+1); 0.5^57 is below float64 resolution
+    for k in range(14, 0, -1):  # z³ Σ_k (-w)^(k-1) (-1)/(2k+1); 0.25^28 is below float64 resolution
         series = (-1.0) ** k / (2 * k + 1) + w * series
     zl = jnp.where(small, 1.0, z)
     return jnp.where(small, zs * w * series, jnp.arctan(zl) - zl)
@@ -392,7 +397,7 @@ def sphere_cap_irradiance(cos_omega, sin_sigma):
     returned as 0 there.
     """
     c = _clip_cos(cos_omega)
-    ss = jnp.clip(sin_sigma, 0.0, 1.0)
+    ss = _clamp(sin_sigma, 0.0, 1.0)
     above = c >= ss
     band = (c < ss) & (c > -ss)
     value = _band(jnp.where(band, c, 0.0), jnp.where(band, ss, 0.5)) / jnp.pi
@@ -413,7 +418,7 @@ def small_cap_irradiance(cos_omega, sin_sigma):
     band formula is accurate at small σ; kept as the independent check of that claim.
     """
     c = _clip_cos(cos_omega)
-    ss = jnp.clip(sin_sigma, 0.0, 1.0)
+    ss = _clamp(sin_sigma, 0.0, 1.0)
     t = jnp.clip(c / _nonzero(ss), -1.0, 1.0)
     root = safe_sqrt((1.0 - t) * (1.0 + t))
     segment = jnp.pi / 2 + t * root + jnp.arcsin(t)
