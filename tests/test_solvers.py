@@ -1,0 +1,209 @@
+"""Solvers on the fit energy: the coloured sparse Jacobian against a dense ``jacfwd``, the
+structured LM's assembled normal operator and gradient against the generic (``linearize``)
+path, and every ``fit.solver`` on one tiny noise-free scene."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.flatten_util import ravel_pytree
+
+from sfs_jax import fit as F
+from sfs_jax.camera import OrthographicCamera
+from sfs_jax.config import SOLVERS, config_from_dict
+from sfs_jax.energy import LossWeights
+from sfs_jax.geometry import normals_from_depth, shift
+from sfs_jax.solvers import sparse_jacobian as SJ
+from sfs_jax.solvers.multigrid import apply_stencil
+from sfs_jax.solvers.structured import PixelLayout, StructuredDescent
+from sfs_jax.synthetic import make_scene
+
+SIZE = 16
+
+
+def _scene(camera: str, channels=None, reflectance="lambert"):
+    if camera == "orthographic":
+        # directional lights: the depth gauge is a global residual (one row over all depths)
+        cam = OrthographicCamera(2.6 / SIZE, (SIZE - 1) / 2, (SIZE - 1) / 2)
+        return make_scene("sphere", size=SIZE, num_lights=4, light="directional", camera=cam, albedo="blobs",
+                          channels=channels, reflectance=reflectance)
+    return make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", channels=channels, reflectance=reflectance)
+
+
+def _problem(scene, names, lambda_albedo=0.0, reflectance="lambert", dtype=jnp.float64):
+    """The problem ``fit_scene`` builds (truth as the template), with an albedo prior."""
+    cfg = config_from_dict({"fit": {"init": "truth", "dtype": "float64" if dtype == jnp.float64 else "float32"},
+                            "model": {"reflectance": reflectance}})
+    lights = F._as_dtype(F.model_lights(scene.lights, cfg.model.light), dtype)
+    template, _ = F.initial_params(scene, cfg, lights)
+    template = F._as_dtype(template, dtype)
+    problem = F.build_problem(scene, cfg, template, names)
+    return eqx.tree_at(lambda p: p.loss, problem, LossWeights(lambda_albedo=lambda_albedo))
+
+
+def _perturbed(problem, names, seed=0):
+    """Raw variables away from the truth: a smooth depth bump, noisy albedo, shifted globals."""
+    rng = np.random.default_rng(seed)
+    h, w = problem.mask.shape
+    v, u = np.mgrid[0:h, 0:w] / (h - 1)
+    out = {}
+    for n in names:
+        x = problem.init_raw[n]
+        if n == "depth":
+            d = 0.05 * np.sin(np.pi * u) * np.cos(np.pi * v)
+        else:
+            d = 0.1 * rng.standard_normal(x.shape)
+        out[n] = x + jnp.asarray(d, x.dtype)
+    return out
+
+
+def _flat(free, problem):
+    x, unravel, fun = SJ.flat_residuals(free)
+    return x, unravel, lambda xx: fun(xx, problem)
+
+
+# --------------------------------------------------------------------------- sparse Jacobian
+
+
+CASES = {
+    "pinhole-grey-prior": dict(camera="pinhole", names=("depth", "albedo"), lam=0.1),
+    "orthographic-gauge": dict(camera="orthographic", names=("depth", "albedo"), lam=0.1),
+    "pinhole-rgb-specular-globals": dict(camera="pinhole", names=("depth", "albedo", "specular", "shininess"),
+                                         lam=0.1, channels=3, reflectance="blinn_phong"),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_sparse_jacobian_equals_dense_jacfwd(case):
+    c = CASES[case]
+    refl = c.get("reflectance", "lambert")
+    with jax.enable_x64(True):
+        scene = _scene(c["camera"], c.get("channels"), refl)
+        problem = _problem(scene, c["names"], c["lam"], refl)
+        free0 = {n: problem.init_raw[n] for n in c["names"]}
+        J = SJ.SparseJacobian(free0, problem)
+        x, _, fun = _flat(_perturbed(problem, c["names"]), problem)
+        dense = np.asarray(jax.jit(jax.jacfwd(fun))(x))
+        sparse = J.jac(x)
+        assert sparse.shape == dense.shape
+        np.testing.assert_allclose(sparse.toarray(), dense, rtol=0, atol=1e-12 * np.abs(dense).max())
+        # the pattern holds every non-zero, and is much sparser than dense
+        pattern = J.sparsity.toarray() != 0
+        assert not np.any((dense != 0) & ~pattern)
+        assert J.nnz < 0.05 * dense.size
+        r = np.asarray(fun(x))
+        np.testing.assert_allclose(J.fun(x), r, rtol=0, atol=1e-14 * np.abs(r).max())
+
+
+def test_sparse_jacobian_rejects_a_residual_beyond_the_stencil(monkeypatch):
+    """A residual coupling pixels two apart aliases under the 3×3 colouring: the JVP check
+    must catch it rather than return a wrong Jacobian."""
+    real = SJ.residuals
+
+    def far_reaching(free, problem):
+        return real(free, problem) + (free["depth"] * shift(free["depth"], 2, 0),)
+
+    monkeypatch.setattr(SJ, "residuals", far_reaching)
+    with jax.enable_x64(True):
+        scene = _scene("pinhole")
+        problem = _problem(scene, ("depth",))
+        with pytest.raises(ValueError, match="3x3 neighbourhood"):
+            SJ.SparseJacobian({"depth": problem.init_raw["depth"]}, problem)
+
+
+# --------------------------------------------------------------------------- structured normal operator
+
+
+@pytest.mark.parametrize("channels", [None, 3], ids=["grey", "rgb"])
+@pytest.mark.parametrize("lam", [0.0, 0.1], ids=["no-prior", "prior"])
+@pytest.mark.parametrize("camera", ["pinhole", "orthographic"])
+def test_structured_normal_operator_and_gradient(camera, lam, channels):
+    """The stencil StructuredDescent.query assembles (plus its global rows) is JᵀJ, and its
+    gradient is Jᵀr, with J from ``jax.linearize`` of the flattened residuals."""
+    names = ("depth", "albedo")
+    with jax.enable_x64(True):
+        scene = _scene(camera, channels)
+        problem = _problem(scene, names, lam)
+        y = _perturbed(problem, names)
+        layout = PixelLayout(names, channels or 1)
+        descent = StructuredDescent(problem, layout)
+        state = descent.query(y, None, descent.init(y, None))
+
+        x, unravel, fun = _flat(y, problem)
+        r, lin = jax.linearize(fun, x)
+        lin_t = jax.linear_transpose(lin, x)
+        rng = np.random.default_rng(1)
+        v = jnp.asarray(rng.standard_normal((layout.num_fields,) + problem.mask.shape))
+        v_flat, _ = ravel_pytree(layout.unstack(v, y))
+        ref = layout.stack(unravel(lin_t(lin(v_flat))[0]))
+        rows = state.global_rows
+        got = apply_stencil(state.stencil, v)
+        if rows.shape[0]:
+            got = got + jnp.tensordot(jnp.tensordot(rows, v, axes=3), rows, axes=1)
+        assert (rows.shape[0] > 0) == (camera == "orthographic")
+        scale = float(jnp.max(jnp.abs(ref)))
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=1e-10 * scale)
+
+        grad_ref = layout.stack(unravel(lin_t(r)[0]))
+        grad = layout.stack(state.grad)
+        np.testing.assert_allclose(np.asarray(grad), np.asarray(grad_ref), rtol=0,
+                                   atol=1e-10 * float(jnp.max(jnp.abs(grad_ref))))
+
+
+# --------------------------------------------------------------------------- every solver fits
+
+
+@pytest.fixture(scope="module")
+def tiny_fit_scene():
+    """A noise-free 16² sphere, and a copy whose 'truth' (the start under fit.init: truth) is
+    perturbed: a smooth depth bump of 3 % of the radius and albedo 20 % too bright."""
+    scene = make_scene("sphere", size=SIZE, num_lights=6, albedo="blobs")
+    h, w = scene.shape
+    v, u = np.mgrid[0:h, 0:w] / (h - 1)
+    bump = 0.03 * np.sin(np.pi * u) * np.cos(np.pi * v)
+    start = dataclasses.replace(scene, depth=np.where(scene.mask, scene.depth + bump, scene.depth).astype(np.float32),
+                                albedo=(1.2 * scene.albedo).astype(np.float32))
+    return scene, start
+
+
+def _fit(start, solver):
+    cfg = config_from_dict({"fit": {"solver": solver, "init": "truth", "max_steps": 100, "cg_steps": 300},
+                            "loss": {"data": "l2"}})
+    return F.fit_scene(start, cfg, log=None)
+
+
+_FITS = {}
+
+
+def _fitted(scenes, solver):
+    if solver not in _FITS:
+        _FITS[solver] = _fit(scenes[1], solver)
+    return _FITS[solver]
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_every_solver_fits_a_tiny_scene(tiny_fit_scene, solver):
+    scene, start = tiny_fit_scene
+    m = scene.mask
+    n_start = normals_from_depth(scene.camera, jnp.asarray(start.depth), jnp.asarray(m))
+    before = F.metrics(scene, start.depth, n_start, start.albedo)["model_mean_angular_error_deg"]
+    res = _fitted(tiny_fit_scene, solver)
+    after = F.metrics(scene, res.depth, res.normals, res.albedo, res.images)
+    assert before > 1.0
+    assert after["model_mean_angular_error_deg"] < 0.02, after
+    assert after["depth_rmse"] < 1e-4 and after["albedo_rel_error"] < 1e-4, after
+    assert np.all(np.isfinite(res.depth))
+
+
+def test_structured_and_generic_lm_agree(tiny_fit_scene):
+    scene, _ = tiny_fit_scene
+    m = scene.mask
+    a, b = _fitted(tiny_fit_scene, "lm"), _fitted(tiny_fit_scene, "lm_generic")
+    # float32 fits of depth ≈ 4–5: a few ulps × the conditioning of the depth scale
+    assert np.max(np.abs(a.depth - b.depth)[m]) < 5e-5
+    assert np.max(np.abs(a.albedo - b.albedo)[m] / scene.albedo[m]) < 5e-5
