@@ -91,6 +91,7 @@ def apply_stencil(S, v):
     h, w = v.shape[-2:]
     vp = jnp.pad(v, ((0, 0), (2, 2), (2, 2)))
     out = jnp.zeros_like(v)
+    # one fused multiply-add per offset (stacking the 25 shifts first runs ~15x slower on CPU)
     for k, (du, dv) in enumerate(OFFSETS):
         vk = vp[:, 2 + dv : 2 + dv + h, 2 + du : 2 + du + w]
         out = out + jnp.sum(S[k] * vk[None], axis=1)

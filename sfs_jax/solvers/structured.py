@@ -370,6 +370,10 @@ class StructuredDescent(optx.AbstractDescent):
         return layout.unstack(delta, y), optx.RESULTS.successful
 
 
+def _quiet(**kwargs):
+    """No per-step printing (a module-level function, so solvers compare equal and jit caches hit)."""
+
+
 class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
     """optimistix's Gauss–Newton loop with the structured damped step and a trust-region
     search that lowers λ quickly after good steps."""
@@ -386,4 +390,4 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
         self.rtol, self.atol, self.norm = rtol, atol, norm
         self.descent = StructuredDescent(problem, layout, lambda0, cg_steps, cg_rtol, multigrid)
         self.search = optx.ClassicalTrustRegion(high_cutoff=0.5, low_cutoff=0.01, high_constant=4.0, low_constant=0.25)
-        self.verbose = verbose if verbose is not None else (lambda **kw: None)
+        self.verbose = verbose if verbose is not None else _quiet
