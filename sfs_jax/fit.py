@@ -356,7 +356,7 @@ def _solve_jaxopt(free0, problem, cfg: Config, max_steps):
         return res.params, res.state.iter_num
 
     x, it = run(x0, problem)
-    return unravel(x), int(it), "successful"
+    return unravel(x), int(it), "successful" if int(it) < max_steps else "max_steps_reached"
 
 
 def _solve_scipy(free0, problem, cfg: Config, max_steps):
