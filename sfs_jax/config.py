@@ -135,7 +135,7 @@ class FitConfig(_Strict):
     cg_rtol: float = Field(1e-3, gt=0)
     multigrid: int = Field(6, ge=0)
     lambda0: float = Field(1e-3, gt=0)
-    log_depth: bool = False
+    log_depth: bool = True
     dtype: Literal["float32", "float64"] = "float32"
     shadow_threshold: float | None = Field(None, ge=0)
 

@@ -484,3 +484,26 @@ def write_images_npy(images, out_dir, overwrite: bool = False) -> Path:
         _save_npy(d / "images.npy", images)
         _save_png(d / "images.png", contact_sheet(images))
     return out_dir
+
+
+def write_depth_outputs(depth, mask, camera, out_dir, overwrite: bool = False, report: dict | None = None) -> Path:
+    """Outputs of ``sfs-jax integrate``, atomically: ``depth.npy`` (NaN outside the mask),
+    ``depth.png``, ``mesh.ply`` and ``report.json``.  Returns ``out_dir``."""
+    from .geometry import normals_from_depth
+
+    out_dir = Path(out_dir)
+    mask = np.asarray(mask, bool)
+    depth = np.asarray(depth, np.float32)
+    with atomic_output_dir(out_dir, overwrite) as d:
+        _save_npy(d / "depth.npy", _masked(depth, mask))
+        _save_png(d / "depth.png", _colormap_rgba(_masked(depth, mask)))
+        import jax.numpy as jnp
+
+        z = np.where(mask, depth, np.nanmedian(depth[mask]))
+        normals = np.asarray(normals_from_depth(camera, jnp.asarray(z), jnp.asarray(mask)))
+        vertices, faces, _ = mesh_from_depth(camera, z, mask)
+        write_ply(d / "mesh.ply", vertices, faces, normals=normals[mask],
+                  comments=("sfs_jax integrated depth map: one vertex per in-mask pixel",
+                            "camera frame (OpenCV): x right, y down, z forward"))
+        _write_json(d / "report.json", {**(report or {}), "machine": _machine()})
+    return out_dir

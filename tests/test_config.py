@@ -1,0 +1,59 @@
+"""Config validation: unknown keys, wrong types and impossible values are one-line errors."""
+
+import pytest
+
+from sfs_jax.config import ConfigError, apply_overrides, config_from_dict, load_config
+
+
+def test_defaults_validate():
+    cfg = config_from_dict({})
+    assert cfg.data.format == "synthetic" and cfg.fit.solver == "lm"
+
+
+@pytest.mark.parametrize(
+    "raw, needle",
+    [
+        ({"fit": {"solvr": "lm"}}, "unknown key 'fit.solvr'"),
+        ({"dat": {}}, "unknown key 'dat'"),
+        ({"fit": {"solver": "newton"}}, "fit.solver"),
+        ({"data": {"size": "big"}}, "data.size"),
+        ({"data": {"light_radius": -1.0}}, "data.light_radius"),
+        ({"loss": {"eta": 0}}, "loss.eta"),
+        ({"model": {"light": "laser"}}, "model.light"),
+        ({"fit": {"stages": [{"free": ["depth", "albedoo"]}]}}, "albedoo"),
+        ({"data": {"format": "diligent"}}, "data.path is required"),
+    ],
+)
+def test_bad_config_names_key(raw, needle):
+    with pytest.raises(ConfigError) as e:
+        config_from_dict(raw, "run.yaml")
+    msg = str(e.value)
+    assert needle in msg and "\n" not in msg
+
+
+def test_overrides_parse_yaml_values():
+    raw = apply_overrides({"fit": {"max_steps": 3}}, ["fit.max_steps=7", "data.noise=0.01", "model.light=sphere"])
+    cfg = config_from_dict(raw)
+    assert cfg.fit.max_steps == 7 and cfg.data.noise == 0.01 and cfg.model.light == "sphere"
+    with pytest.raises(ConfigError, match="key.sub=value"):
+        apply_overrides({}, ["fit.max_steps"])
+
+
+def test_load_config_errors(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_config(tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("fit: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(bad)
+    lst = tmp_path / "list.yaml"
+    lst.write_text("- a\n- b\n")
+    with pytest.raises(ConfigError, match="mapping"):
+        load_config(lst)
+
+
+def test_demo_config_is_valid():
+    from pathlib import Path
+
+    for path in sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml")):
+        load_config(path)

@@ -1,0 +1,103 @@
+"""The fitter end to end on small synthetic scenes, and the gradients of its energy."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax.test_util import check_grads
+
+from sfs_jax.config import config_from_dict
+from sfs_jax.energy import LossWeights, residuals
+from sfs_jax.fit import build_problem, fit_scene, initial_params
+from sfs_jax.scene import DataError
+from sfs_jax.synthetic import make_scene
+
+
+def _cfg(**sections):
+    raw = {"data": {"size": 32}, "fit": {"max_steps": 30}, "loss": {"data": "l2"}}
+    for k, v in sections.items():
+        raw.setdefault(k, {}).update(v)
+    return config_from_dict(raw)
+
+
+@pytest.fixture(scope="module")
+def sphere32():
+    return make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs")
+
+
+def test_noise_free_point_light_fit_is_exact(sphere32):
+    res = fit_scene(sphere32, _cfg(), log=None)
+    m = res.metrics
+    # a perfect fit reproduces the true depth map's own normals
+    assert m["model_mean_angular_error_deg"] < 0.05
+    assert m["depth_rel_rmse"] < 1e-3
+    assert m["albedo_rel_error"] < 5e-3
+    assert m["image_rmse"] < 1e-4
+    assert res.model == {"light": "point", "reflectance": "lambert", "albedo": "per_pixel", "specular": None}
+    assert np.all(np.isfinite(res.depth[sphere32.mask]))
+
+
+def test_fit_improves_on_baseline_and_is_deterministic(sphere32):
+    base = fit_scene(sphere32, _cfg(fit={"method": "baseline"}), log=None)
+    fit1 = fit_scene(sphere32, _cfg(), log=None)
+    fit2 = fit_scene(sphere32, _cfg(), log=None)
+    assert fit1.metrics["model_mean_angular_error_deg"] < 0.5 * base.metrics["model_mean_angular_error_deg"]
+    np.testing.assert_array_equal(fit1.depth, fit2.depth)
+    np.testing.assert_array_equal(fit1.albedo, fit2.albedo)
+
+
+def test_robust_loss_resists_cast_shadows():
+    sc = make_scene(scene="ramp", size=32, num_lights=8, albedo="uniform", shadows=True, noise=0.002, seed=1)
+    l2 = fit_scene(sc, _cfg(), log=None).metrics["model_mean_angular_error_deg"]
+    gm = fit_scene(sc, _cfg(loss={"data": "geman_mcclure", "eta": 0.05}), log=None).metrics["model_mean_angular_error_deg"]
+    assert gm < l2
+
+
+def test_light_intensity_refinement_with_gauge(sphere32):
+    # intensities off by up to 20%: light 0 is the gauge anchor, the others are refined
+    import equinox as eqx
+
+    rng = np.random.default_rng(0)
+    scale = jnp.asarray(np.r_[1.0, 1 + 0.2 * rng.uniform(-1, 1, 7)], jnp.float32)
+    sc = eqx.tree_at(lambda s: s.lights, sphere32, eqx.tree_at(lambda l: l.intensity, sphere32.lights, sphere32.lights.intensity * scale))
+    stages = [{"name": "shape", "free": ["depth", "albedo"]},
+              {"name": "joint", "free": ["depth", "albedo", "light_intensity"], "rounds": 3}]
+    res = fit_scene(sc, _cfg(fit={"stages": stages}), log=None)
+    fitted = np.asarray(res.params.lights.intensity)
+    np.testing.assert_allclose(fitted, np.asarray(sphere32.lights.intensity), rtol=2e-2)
+
+
+def test_bad_free_variables(sphere32):
+    with pytest.raises(DataError, match="light_radius"):
+        fit_scene(sphere32, _cfg(fit={"stages": [{"free": ["depth", "light_radius"]}]}), log=None)
+    with pytest.raises(ValueError, match="cannot both be free"):
+        fit_scene(sphere32, _cfg(fit={"stages": [{"free": ["albedo", "gain", "light_intensity"]}]}), log=None)
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_energy_gradients(robust):
+    """check_grads of the whole energy (data term, albedo prior, robust residuals)."""
+    with jax.experimental.enable_x64():
+        sc = make_scene(scene="heightfield", size=8, num_lights=4, albedo="blobs", dtype=np.float64)
+        cfg = _cfg(data={"size": 8}, fit={"dtype": "float64", "init": "truth"})
+        tmpl, _ = initial_params(sc, cfg, sc.lights)
+        tmpl = jax.tree.map(lambda x: x.astype(jnp.float64) if eqx_inexact(x) else x, tmpl)
+        names = ("depth", "albedo", "light_position")
+        prob = build_problem(sc, cfg, tmpl, names)
+        lw = LossWeights(eta=0.05 if robust else None, lambda_albedo=0.1, eta_albedo=0.1 if robust else None)
+        import equinox as eqx
+
+        prob = eqx.tree_at(lambda p: p.loss, prob, lw)
+        free = {n: prob.init_raw[n] for n in names}
+        rng = np.random.default_rng(0)
+        free = {k: v + 1e-3 * jnp.asarray(rng.standard_normal(v.shape)) for k, v in free.items()}
+
+        def e(free):
+            return sum(jnp.sum(r * r) for r in residuals(free, prob))
+
+        assert np.isfinite(float(e(free)))
+        check_grads(e, (free,), order=2, modes=["fwd", "rev"], eps=1e-6, atol=1e-4, rtol=1e-4)
+
+
+def eqx_inexact(x):
+    return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)
