@@ -297,26 +297,20 @@ SPHERE_GRAD_CASES = [  # (R/r, angles ω): band points, seams ± 2e-3, contact R
 ]
 
 
-def test_sphere_light_check_grads(x64):
+@pytest.mark.parametrize("rel_radius,omegas", SPHERE_GRAD_CASES)
+def test_sphere_light_check_grads(x64, rel_radius, omegas):
     """All parameters (position, radius, intensity, attenuation, falloff axis and exponent),
-    points and normals; one light per radius ratio, each with its own points."""
+    points and normals."""
     ld = np.array([0.1, -0.2, -1.0])
     P = jnp.asarray(2.0 * ld / np.linalg.norm(ld))
-    normals = [_normals_at(om, ld) for _, om in SPHERE_GRAD_CASES]
-    radii = jnp.asarray([2.0 * q for q, _ in SPHERE_GRAD_CASES])
+    n = _normals_at(omegas, ld)
+    X = jnp.zeros_like(n)
     att = jnp.asarray([0.1, 0.2, 1.0])
 
-    def f(p, rad, x, i0, a, ax, e):
-        out = []
-        for k, nn in enumerate(normals):
-            light = SphereLight(p, rad[k], i0, a, falloff=PowerFalloff(ax, e))
-            out.append(light.irradiance(x[: nn.shape[0]] + 0.0 * k, nn))
-        return jnp.concatenate(out)
+    def f(p, rad, x, nn, i0, a, ax, e):
+        return SphereLight(p, rad, i0, a, falloff=PowerFalloff(ax, e)).irradiance(x, nn)
 
-    X = jnp.zeros((6, 3))
-    grads2(f, P, radii, X, jnp.float64(1.5), att, -P + jnp.asarray([0.1, 0.0, 0.0]), jnp.float64(1.5))
-    # normals as an argument too
-    grads2(lambda nn: SphereLight(P, radii[0], 1.0).irradiance(X, nn), normals[0])
+    grads2(f, P, jnp.float64(2.0 * rel_radius), X, n, jnp.float64(1.5), att, -P + jnp.asarray([0.1, 0.0, 0.0]), jnp.float64(1.5))
 
 
 def test_sphere_light_check_grads_tiny_radius(x64):
