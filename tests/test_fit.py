@@ -47,19 +47,26 @@ def test_fit_improves_on_baseline_and_is_deterministic(sphere32):
 
 
 def test_robust_loss_resists_cast_shadows():
-    sc = make_scene(scene="ramp", size=32, num_lights=8, albedo="uniform", shadows=True, noise=0.002, seed=1)
+    """Grazing lights cast shadows (~8% of observations) the model lacks: L2 is dragged off by
+    them (~7.7° measured), Geman–McClure after an L2 warm start is not (~1.1°)."""
+    sc = make_scene(scene="heightfield", size=32, num_lights=8, albedo="uniform", shadows=True, noise=0.01, seed=1,
+                    light_polar_deg=70.0)
+    assert 1 - sc.visibility[:, sc.mask].mean() > 0.05
     l2 = fit_scene(sc, _cfg(), log=None).metrics["model_mean_angular_error_deg"]
     gm = fit_scene(sc, _cfg(loss={"data": "geman_mcclure", "eta": 0.05}), log=None).metrics["model_mean_angular_error_deg"]
-    assert gm < l2
+    assert gm < 0.5 * l2 and gm < 2.0
 
 
 def test_light_intensity_refinement_with_gauge(sphere32):
     # intensities off by up to 20%: light 0 is the gauge anchor, the others are refined
+    import dataclasses
+
     import equinox as eqx
 
     rng = np.random.default_rng(0)
     scale = jnp.asarray(np.r_[1.0, 1 + 0.2 * rng.uniform(-1, 1, 7)], jnp.float32)
-    sc = eqx.tree_at(lambda s: s.lights, sphere32, eqx.tree_at(lambda l: l.intensity, sphere32.lights, sphere32.lights.intensity * scale))
+    wrong = eqx.tree_at(lambda l: l.intensity, sphere32.lights, sphere32.lights.intensity * scale)
+    sc = dataclasses.replace(sphere32, lights=wrong)
     stages = [{"name": "shape", "free": ["depth", "albedo"]},
               {"name": "joint", "free": ["depth", "albedo", "light_intensity"], "rounds": 3}]
     res = fit_scene(sc, _cfg(fit={"stages": stages}), log=None)
@@ -77,7 +84,7 @@ def test_bad_free_variables(sphere32):
 @pytest.mark.parametrize("robust", [False, True])
 def test_energy_gradients(robust):
     """check_grads of the whole energy (data term, albedo prior, robust residuals)."""
-    with jax.experimental.enable_x64():
+    with jax.enable_x64(True):
         sc = make_scene(scene="heightfield", size=8, num_lights=4, albedo="blobs", dtype=np.float64)
         cfg = _cfg(data={"size": 8}, fit={"dtype": "float64", "init": "truth"})
         tmpl, _ = initial_params(sc, cfg, sc.lights)

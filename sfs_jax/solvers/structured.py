@@ -274,7 +274,7 @@ class StructuredDescent(optx.AbstractDescent):
         F = S.shape[1]
         diag = jnp.moveaxis(jnp.diagonal(S[12], axis1=0, axis2=1), -1, 0)  # (F, H, W)
         scale = jnp.sum(jnp.where(mask, diag, 0.0), axis=(1, 2)) / jnp.maximum(jnp.sum(mask), 1)
-        dfloor = jnp.maximum(diag, 1e-6 * scale[:, None, None] + jnp.finfo(dt).tiny ** 0.5)
+        dfloor = jnp.maximum(diag, 1e-4 * scale[:, None, None] + jnp.finfo(dt).tiny ** 0.5)
         damp = (lam + 1e-7) * dfloor * mask.astype(dt)
         return S.at[12].add(jnp.eye(F, dtype=dt)[:, :, None, None] * damp[None])
 
