@@ -31,7 +31,6 @@ import optimistix as optx
 from . import lights as L
 from .config import Config, StageConfig
 from .energy import (
-    GLOBAL_VARS,
     PIXEL_FIELDS,
     LossWeights,
     Problem,
@@ -102,11 +101,17 @@ def metrics(scene: Scene, depth, normals, albedo, images_pred=None) -> dict:
 
 def _object_centre(scene: Scene):
     cam = scene.camera
+    h, w = scene.shape
     if scene.depth is not None:
         z = float(np.median(np.asarray(scene.depth)[scene.mask]))
+    elif "working_distance" in scene.meta:
+        z = float(scene.meta["working_distance"])
+    elif cam.orthographic:
+        # depth is known only up to a shift: put the object two fields of view away, so that
+        # any relief the image can show stays at z > 0 (log depth needs it)
+        z = 2.0 * float(cam.scale) * max(h, w)
     else:
-        z = float(scene.meta.get("working_distance", 1.0))
-    h, w = scene.shape
+        z = 1.0
     v, u = np.nonzero(scene.mask)
     uc, vc = u.mean(), v.mean()
     if cam.orthographic:
@@ -199,7 +204,12 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
             normals, albedo, depth = near_light_ps(images, lights, scene.camera, mask, z0,
                                                    iterations=cfg.fit.baseline_iterations, valid=valid,
                                                    method=cfg.fit.integrator)
+        if scene.camera.orthographic:
+            # orthographic depth has a free shift: keep every point in front of the camera
+            nearest = jnp.min(jnp.where(mask, depth, jnp.inf))
+            depth = depth + jnp.maximum(0.0, 0.1 * z0 - nearest)
         depth = jnp.where(mask, depth, z0)
+        info["normals"] = normals  # the least-squares normals: fit.method baseline's result
     if albedo is None or mode == "plane":
         # albedo that matches the mean brightness at the starting depth
         albedo = None
@@ -305,10 +315,15 @@ def _result_name(res) -> str:
     return str(res)
 
 
+def _is_pixel_field(name: str, problem) -> bool:
+    """Whether a variable lives on the pixel grid: a global specular strength is one scalar."""
+    return name in PIXEL_FIELDS and (name != "specular" or problem.specular_per_pixel)
+
+
 def _make_optx_solver(kind, names, problem, cfg: Config, verbose):
     f = cfg.fit
     if kind == "lm":
-        pix = tuple(n for n in PIXEL_FIELDS if n in names)
+        pix = tuple(n for n in PIXEL_FIELDS if n in names and _is_pixel_field(n, problem))
         ch = 1
         if "albedo" in pix:
             a = problem.template.material.albedo
@@ -391,17 +406,31 @@ def run_stage(stage: StageConfig, raw: dict, base_problem: Problem, cfg: Config,
     problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
     kind = stage.solver or cfg.fit.solver
     max_steps = stage.max_steps or cfg.fit.max_steps
-    pix = [n for n in names if n in PIXEL_FIELDS]
-    glob = [n for n in names if n in GLOBAL_VARS]
+    pix = [n for n in names if _is_pixel_field(n, problem)]
+    glob = [n for n in names if not _is_pixel_field(n, problem)]
     vb = _verbose_printer(stage.name) if verbose else None
     groups = [names]
     if kind == "lm" and pix and glob:
-        groups = [tuple(pix), tuple(glob)]  # alternation: shape/reflectance | globals
+        # alternation (shape/reflectance | globals), then a joint polish on the generic path:
+        # shape and lights are coupled (the shape bends to absorb light errors), and
+        # alternating alone converges slowly; the structured step has no dense block for the
+        # globals yet
+        groups = [tuple(pix), tuple(glob)]
     steps, total_t, comp_t, res = 0, 0.0, 0.0, "successful"
     rounds = stage.rounds if len(groups) > 1 else 1
-    for _ in range(rounds):
-        for g in groups:
-            gkind = "lm_globals" if (kind == "lm" and not any(n in PIXEL_FIELDS for n in g)) else kind
+    passes = [g for _ in range(rounds) for g in groups]
+    if len(groups) > 1:
+        passes.append(None)  # the joint pass
+    if True:
+        for g in passes:
+            if g is None:
+                problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
+                value, s, res, dt, ct = _run_solver("lm_generic", {n: raw[n] for n in names}, problem, cfg,
+                                                    max_steps, vb, stage.name)
+                raw = {**raw, **value}
+                steps, total_t, comp_t = steps + s, total_t + dt, comp_t + ct
+                continue
+            gkind = "lm_globals" if (kind == "lm" and not any(_is_pixel_field(n, problem) for n in g)) else kind
             problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
             free0 = {n: raw[n] for n in g}
             value, s, res, dt, ct = _run_solver(gkind, free0, problem, cfg, max_steps, vb, stage.name)
@@ -487,6 +516,7 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
     init["seconds"] = time.perf_counter() - t0
     stage_cfgs = cfg.fit.stages or default_stages(cfg)
     reports = []
+    ps_normals = init.pop("normals", None)
     if cfg.fit.method == "baseline":
         params = template
     else:
@@ -505,6 +535,9 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
     pred = np.asarray(render(params, _as_dtype(scene.camera, dtype), mask))
     depth = np.asarray(params.depth, np.float32)
     normals = np.asarray(normals_from_depth(_as_dtype(scene.camera, dtype), params.depth, mask), np.float32)
+    if cfg.fit.method == "baseline" and ps_normals is not None:
+        # plain least squares: its normals as solved, not re-derived from the integrated depth
+        normals = np.where(scene.mask[..., None], np.asarray(ps_normals, np.float32), normals)
     albedo = np.asarray(jnp.broadcast_to(params.material.albedo, scene.shape + params.material.albedo.shape[2:]), np.float32)
     lobe = params.material.lobe
     spec = None

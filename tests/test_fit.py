@@ -68,8 +68,8 @@ def test_light_intensity_refinement_with_gauge(sphere32):
     wrong = eqx.tree_at(lambda l: l.intensity, sphere32.lights, sphere32.lights.intensity * scale)
     sc = dataclasses.replace(sphere32, lights=wrong)
     stages = [{"name": "shape", "free": ["depth", "albedo"]},
-              {"name": "joint", "free": ["depth", "albedo", "light_intensity"], "rounds": 3}]
-    res = fit_scene(sc, _cfg(fit={"stages": stages}), log=None)
+              {"name": "joint", "free": ["depth", "albedo", "light_intensity"], "rounds": 1}]
+    res = fit_scene(sc, _cfg(fit={"stages": stages, "max_steps": 60, "cg_steps": 100}), log=None)
     fitted = np.asarray(res.params.lights.intensity)
     np.testing.assert_allclose(fitted, np.asarray(sphere32.lights.intensity), rtol=2e-2)
 
