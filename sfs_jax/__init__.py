@@ -11,9 +11,19 @@ if "xla_cpu_experimental_ynn_fusion_type" not in _os.environ.get("XLA_FLAGS", ""
 
 from . import camera, geometry, lights, reflectance, render
 from .camera import OrthographicCamera, PinholeCamera, Distortion
-from .lights import DirectionalLight, PointLight
+from .lights import (
+    BeamFalloff,
+    DirectionalLight,
+    DiscLight,
+    HemisphereLight,
+    PointLight,
+    PolygonLight,
+    PowerFalloff,
+    SHLight,
+    SphereLight,
+)
 from .reflectance import Material
-from .render import SceneParams, render as render_images
+from .render import SceneParams, checked_render, render as render_images
 from .scene import DataError, Scene
 
 __version__ = "0.1.0"
