@@ -503,8 +503,58 @@ def build_problem(scene: Scene, cfg: Config, template: SceneParams, names) -> Pr
     )
 
 
+def _mask_box(mask, margin: int = 2) -> tuple[slice, slice]:
+    """Rows and columns of the mask's bounding box grown by ``margin`` pixels (clipped)."""
+    v, u = np.nonzero(mask)
+    h, w = mask.shape
+    return (slice(max(int(v.min()) - margin, 0), min(int(v.max()) + margin + 1, h)),
+            slice(max(int(u.min()) - margin, 0), min(int(u.max()) + margin + 1, w)))
+
+
+def crop_to_mask(scene: Scene, margin: int = 2) -> tuple[Scene, tuple[slice, slice]]:
+    """The scene cut to the mask's bounding box (+ ``margin``), the principal point moved by the
+    cut so every pixel keeps its ray: X(u', v') of the cut is X(u' + u0, v' + v0) of the whole.
+    The fit's arrays span the whole grid, so background around a small object costs time only
+    (DiLiGenT's ball fills 5% of its images)."""
+    rows, cols = _mask_box(scene.mask, margin)
+    cut = lambda a, lead=0: None if a is None else np.asarray(a)[(slice(None),) * lead + (rows, cols)]
+    cam = scene.camera
+    cam = eqx.tree_at(lambda c: (c.cx, c.cy), cam, (cam.cx - cols.start, cam.cy - rows.start))
+    return dataclasses.replace(
+        scene, images=cut(scene.images, 1), mask=cut(scene.mask), camera=cam, valid=cut(scene.valid, 1),
+        depth=cut(scene.depth), normals=cut(scene.normals), albedo=cut(scene.albedo),
+        specular=cut(scene.specular), visibility=cut(scene.visibility, 1), material=None), (rows, cols)
+
+
+def _uncrop(a, box, shape, lead: int = 0, fill=0.0):
+    """A cut array (lead axes, h, w, ...) pasted into a ``fill``-valued one of the whole ``shape``."""
+    if a is None:
+        return None
+    a = np.asarray(a)
+    out = np.full(a.shape[:lead] + tuple(shape) + a.shape[lead + 2:], fill, a.dtype)
+    out[(slice(None),) * lead + box] = a
+    return out
+
+
+def _uncrop_params(params: SceneParams, box, shape) -> SceneParams:
+    """Fitted parameters on the whole grid: depth (the median outside the box), per-pixel
+    albedo and specular maps (0 outside)."""
+    z = np.asarray(params.depth)
+    depth = jnp.asarray(_uncrop(z, box, shape, fill=float(np.median(z))))
+    mat = params.material
+    cut_shape = z.shape
+    for name in ("albedo", "specular"):
+        a = getattr(mat, name)
+        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == cut_shape:
+            mat = eqx.tree_at(lambda m: getattr(m, name), mat, jnp.asarray(_uncrop(a, box, shape)))
+    return eqx.tree_at(lambda p: (p.depth, p.material), params, (depth, mat))
+
+
 def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: bool = False) -> FitResult:
-    """Fit ``scene`` as ``cfg`` says; ``log`` receives one line per stage."""
+    """Fit ``scene`` as ``cfg`` says; ``log`` receives one line per stage.  The fit runs on the
+    mask's bounding box (:func:`crop_to_mask`); the results are on the whole image grid."""
+    full_shape = scene.shape
+    scene, box = crop_to_mask(scene)
     t_start = time.perf_counter()
     dtype = jnp.float64 if cfg.fit.dtype == "float64" else jnp.float32
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
@@ -550,5 +600,9 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
     model = {"light": type(params.lights).__name__.replace("Light", "").lower(),
              "reflectance": "lambert" if lobe == "none" else lobe,
              "albedo": cfg.model.albedo, "specular": cfg.model.specular if lobe != "none" else None}
-    return FitResult(params, depth, normals, albedo, spec, pred, reports, timing, model,
-                     metrics(scene, depth, normals, albedo, pred), init)
+    scores = metrics(scene, depth, normals, albedo, pred)
+    params = _uncrop_params(params, box, full_shape)
+    depth = _uncrop(depth, box, full_shape, fill=float(np.median(depth)))
+    normals, albedo, spec = (_uncrop(a, box, full_shape) for a in (normals, albedo, spec))
+    pred = _uncrop(pred, box, full_shape, lead=1)
+    return FitResult(params, depth, normals, albedo, spec, pred, reports, timing, model, scores, init)
