@@ -89,6 +89,8 @@ def main():
                 row = one(size, solver, kind)
                 row["machine"] = mach
                 rows.append(row)
+                RESULTS.mkdir(parents=True, exist_ok=True)  # rows so far survive an interrupted run
+                (RESULTS / "fit_speed.json").write_text(json.dumps(rows, indent=1))
                 print(f"{size:5d}² {kind:13s} {solver:10s} steps {row['steps']:4d}  fit {row['fit_s']:8.2f} s  "
                       f"compile {row['compile_s']:6.2f} s  error {row['model_mean_angular_error_deg']:.4f}°  "
                       f"depth rel rmse {row['depth_rel_rmse']:.2e}  ({row['result']})", flush=True)
