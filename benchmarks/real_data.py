@@ -1,0 +1,144 @@
+"""Real-data benchmark: every config for the shared data sets (DiLiGenT ball, UW gray / cat /
+owl, the Mitsuba renders), each fitted as its config says and as plain least squares
+(``fit.method: baseline``), with the mean and median angular error against the ground-truth
+normals, the fit and compile times and the LM steps.
+
+    python benchmarks/real_data.py [NAME ...] [--out runs/real_data] [--no-outputs]
+
+NAME picks runs by name (default: all; ``diligent_ball@2`` is the ball at ``downsample: 2``).
+Prints a table and writes ``benchmarks/results/real_data.json``; each fit's output folder
+(PNGs, mesh, report.json) goes to ``--out``/NAME.  Needs ``../shared/data`` beside the clone.
+A benchmark prints and saves; it asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = ROOT / "configs"
+RESULTS = Path(__file__).parent / "results" / "real_data.json"
+
+#: (name, config, overrides): cheapest first, the full-resolution ball last
+RUNS = [
+    ("mitsuba_sphere_point", "mitsuba_sphere_point.yaml", []),
+    ("mitsuba_heightfield_point", "mitsuba_heightfield_point.yaml", []),
+    ("mitsuba_heightfield_spot", "mitsuba_heightfield_spot.yaml", []),
+    ("mitsuba_sphere_area_sphere", "mitsuba_sphere_area_sphere.yaml", []),
+    ("mitsuba_sphere_area_point", "mitsuba_sphere_area_point.yaml", []),
+    ("uw_gray", "uw_gray.yaml", []),
+    ("uw_cat", "uw_cat.yaml", []),
+    ("uw_owl", "uw_owl.yaml", []),
+    ("diligent_ball_baseline", "diligent_ball_baseline.yaml", []),
+    ("diligent_ball@2", "diligent_ball.yaml", ["data.downsample=2"]),
+    ("diligent_ball", "diligent_ball.yaml", []),
+]
+
+
+def _errors(metrics: dict) -> tuple:
+    return metrics.get("mean_angular_error_deg"), metrics.get("median_angular_error_deg")
+
+
+def run_one(name: str, config: str, overrides: list, out_root: Path | None) -> dict:
+    """Load, fit as configured and as least squares; the row of the table."""
+    from sfs_jax.config import load_config
+    from sfs_jax.fit import fit_scene
+    from sfs_jax.io.load import load_scene
+    from sfs_jax.outputs import write_outputs
+
+    cfg = load_config(CONFIGS / config, overrides)
+    t0 = time.perf_counter()
+    scene = load_scene(cfg)
+    load_s = time.perf_counter() - t0
+    base_cfg = load_config(CONFIGS / config, overrides + ["fit.method=baseline"])
+    base = fit_scene(scene, base_cfg, log=None)
+    res = base if cfg.fit.method == "baseline" else fit_scene(scene, cfg, log=lambda s: print(f"  {name}: {s.strip()}"))
+    if out_root is not None:
+        write_outputs(res, scene, cfg, out_root / name.replace("@", "_ds"), overwrite=True, extra_report={"load_s": load_s})
+    bm, bmed = _errors(base.metrics)
+    fm, fmed = _errors(res.metrics)
+    return {
+        "name": name, "date": datetime.datetime.now().isoformat(timespec="seconds"), "config": f"configs/{config}", "overrides": overrides,
+        "images": scene.num_images, "height": scene.shape[0], "width": scene.shape[1],
+        "mask_pixels": int(scene.mask.sum()), "light": res.model["light"], "reflectance": res.model["reflectance"],
+        "method": cfg.fit.method,
+        "baseline_mean_deg": bm, "baseline_median_deg": bmed, "mean_deg": fm, "median_deg": fmed,
+        "model_mean_deg": res.metrics.get("model_mean_angular_error_deg"),
+        "depth_rmse_after_shift": res.metrics.get("depth_rmse_after_shift"),
+        "load_s": load_s, "fit_s": res.timing["fit_s"], "compile_s": res.timing["compile_s"],
+        "total_s": res.timing["total_s"], "steps": sum(s.steps for s in res.stages),
+        "stages": [f"{s.name}:{s.steps}:{s.result}" for s in res.stages],
+    }
+
+
+def _fmt(x, spec=".3f"):
+    return "-" if x is None else format(x, spec)
+
+
+def print_table(rows):
+    head = f"{'run':<28} {'K':>3} {'size':>9} {'LS mean':>8} {'LS med':>7} {'mean':>7} {'median':>7} {'fit s':>7} {'compile s':>9} {'steps':>5}"
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        print(f"{r['name']:<28} {r['images']:>3} {r['width']:>4}x{r['height']:<4} {_fmt(r['baseline_mean_deg']):>8} "
+              f"{_fmt(r['baseline_median_deg']):>7} {_fmt(r['mean_deg']):>7} {_fmt(r['median_deg']):>7} "
+              f"{r['fit_s']:>7.1f} {r['compile_s']:>9.1f} {r['steps']:>5}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("names", nargs="*", help="runs to do (default: all)")
+    ap.add_argument("--out", default=str(ROOT / "runs" / "real_data"), help="folder for each fit's outputs")
+    ap.add_argument("--no-outputs", action="store_true", help="write no output folders")
+    args = ap.parse_args(argv)
+    if not (ROOT.parent / "shared" / "data").is_dir():
+        print("../shared/data not found beside the clone: nothing to benchmark", file=sys.stderr)
+        return 2
+    known = {r[0] for r in RUNS}
+    bad = [n for n in args.names if n not in known]
+    if bad:
+        print(f"unknown run(s) {bad}; choose from {sorted(known)}", file=sys.stderr)
+        return 2
+    from sfs_jax.cli import _setup_jax_cache
+
+    _setup_jax_cache()  # reruns reuse the compiled fits
+    runs = [r for r in RUNS if not args.names or r[0] in args.names]
+    out_root = None if args.no_outputs else Path(args.out)
+    rows = []
+    for name, config, overrides in runs:
+        print(f"{name}: {config} {' '.join(overrides)}", flush=True)
+        rows.append(run_one(name, config, overrides, out_root))
+        print(f"  {name}: LS {_fmt(rows[-1]['baseline_mean_deg'])} deg, fit {_fmt(rows[-1]['mean_deg'])} deg "
+              f"(median {_fmt(rows[-1]['median_deg'])}), fit {rows[-1]['fit_s']:.1f} s", flush=True)
+    print()
+    print_table(rows)
+    import jax
+
+    record = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": platform.machine(),
+              "processor": platform.processor(), "cpus": os.cpu_count(), "jax": jax.__version__,
+              "backend": jax.default_backend(), "rows": rows}
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    old = {}
+    if RESULTS.is_file():
+        try:
+            old = {r["name"]: r for r in json.loads(RESULTS.read_text()).get("rows", [])}
+        except (json.JSONDecodeError, AttributeError):
+            old = {}
+    # rows of runs not done this time are kept from the last record
+    record["rows"] = [*(r for n, r in old.items() if n not in {x["name"] for x in rows}), *rows]
+    tmp = RESULTS.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    tmp.replace(RESULTS)
+    print(f"\nwrote {RESULTS}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

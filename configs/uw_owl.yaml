@@ -1,0 +1,22 @@
+# UW photometric-stereo images (S. Seitz's course), object "owl": an owl figurine (no ground truth).
+# 12 images 512x340 (8-bit TGA), orthographic camera, 12 directional lights calibrated from
+# the chrome sphere (lights.txt).  Start: Woodham least squares + integration; then an L2
+# warm start and the Geman-McClure robust loss against shadows and highlights.
+#   sfs-jax fit configs/uw_owl.yaml --out runs/uw_owl
+data:
+  format: uw_psm
+  path: ../../shared/data/uw_psm
+  object: owl
+model:
+  light: data          # directional
+  reflectance: lambert
+fit:
+  method: lm
+  solver: lm
+  init: baseline
+  max_steps: 40
+loss:
+  data: geman_mcclure
+  eta: 0.05            # relative to the median image intensity
+output:
+  dir: runs/uw_owl
