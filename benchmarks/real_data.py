@@ -5,7 +5,7 @@ normals, the fit and compile times and the LM steps.
 
     python benchmarks/real_data.py [NAME ...] [--out runs/real_data] [--no-outputs]
 
-NAME picks runs by name (default: all; ``diligent_ball@2`` is the ball at ``downsample: 2``).
+NAME picks runs by name (default: all; ``NAME@2`` is NAME at ``data.downsample: 2``).
 Prints a table and writes ``benchmarks/results/real_data.json``; each fit's output folder
 (PNGs, mesh, report.json) goes to ``--out``/NAME.  Needs ``../shared/data`` beside the clone.
 A benchmark prints and saves; it asserts nothing.
@@ -33,6 +33,9 @@ RUNS = [
     ("mitsuba_heightfield_spot", "mitsuba_heightfield_spot.yaml", []),
     ("mitsuba_sphere_area_sphere", "mitsuba_sphere_area_sphere.yaml", []),
     ("mitsuba_sphere_area_point", "mitsuba_sphere_area_point.yaml", []),
+    ("uw_gray@2", "uw_gray.yaml", ["data.downsample=2"]),
+    ("uw_cat@2", "uw_cat.yaml", ["data.downsample=2"]),
+    ("uw_owl@2", "uw_owl.yaml", ["data.downsample=2"]),
     ("uw_gray", "uw_gray.yaml", []),
     ("uw_cat", "uw_cat.yaml", []),
     ("uw_owl", "uw_owl.yaml", []),
@@ -92,6 +95,27 @@ def print_table(rows):
               f"{r['fit_s']:>7.1f} {r['compile_s']:>9.1f} {r['steps']:>5}")
 
 
+def save(rows):
+    """Merge ``rows`` into benchmarks/results/real_data.json (rows of other runs are kept)."""
+    import jax
+
+    old = {}
+    if RESULTS.is_file():
+        try:
+            old = {r["name"]: r for r in json.loads(RESULTS.read_text()).get("rows", [])}
+        except (json.JSONDecodeError, AttributeError):
+            old = {}
+    names = {r["name"] for r in rows}
+    record = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": platform.machine(),
+              "processor": platform.processor(), "cpus": os.cpu_count(), "jax": jax.__version__,
+              "backend": jax.default_backend(),
+              "rows": [*(r for n, r in old.items() if n not in names), *rows]}
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    tmp = RESULTS.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    tmp.replace(RESULTS)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("names", nargs="*", help="runs to do (default: all)")
@@ -117,25 +141,9 @@ def main(argv=None) -> int:
         rows.append(run_one(name, config, overrides, out_root))
         print(f"  {name}: LS {_fmt(rows[-1]['baseline_mean_deg'])} deg, fit {_fmt(rows[-1]['mean_deg'])} deg "
               f"(median {_fmt(rows[-1]['median_deg'])}), fit {rows[-1]['fit_s']:.1f} s", flush=True)
+        save(rows)  # after every run: a long benchmark stopped part-way keeps what it measured
     print()
     print_table(rows)
-    import jax
-
-    record = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": platform.machine(),
-              "processor": platform.processor(), "cpus": os.cpu_count(), "jax": jax.__version__,
-              "backend": jax.default_backend(), "rows": rows}
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    old = {}
-    if RESULTS.is_file():
-        try:
-            old = {r["name"]: r for r in json.loads(RESULTS.read_text()).get("rows", [])}
-        except (json.JSONDecodeError, AttributeError):
-            old = {}
-    # rows of runs not done this time are kept from the last record
-    record["rows"] = [*(r for n, r in old.items() if n not in {x["name"] for x in rows}), *rows]
-    tmp = RESULTS.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(record, indent=1))
-    tmp.replace(RESULTS)
     print(f"\nwrote {RESULTS}")
     return 0
 

@@ -1,0 +1,53 @@
+"""The fitter on real data (``../shared/data``, skipped where absent): the least-squares
+baseline through the fitter's own path reproduces the DiLiGenT integrity figure, and the LM fit
+on downsampled captures and renders reaches bounds measured with ``benchmarks/real_data.py``
+(the full-resolution figures are in benchmarks/results/real_data.json)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import shared_data_dir
+
+from sfs_jax.config import config_from_dict
+from sfs_jax.fit import fit_scene
+from sfs_jax.io.load import load_scene
+
+pytestmark = pytest.mark.shared_data
+
+
+def _cfg(data: dict, **sections):
+    return config_from_dict({"data": data, **sections})
+
+
+def test_diligent_ball_least_squares_baseline():
+    """fit.method: baseline is Woodham least squares on the 16-bit images: 4.29° mean error on
+    the ball (the loader's integrity figure; the published one is 4.10°)."""
+    cfg = _cfg({"format": "diligent", "path": str(shared_data_dir("diligent", "ballPNG"))},
+               fit={"method": "baseline"})
+    scene = load_scene(cfg)
+    res = fit_scene(scene, cfg, log=None)
+    err = res.metrics["mean_angular_error_deg"]
+    assert abs(err - 4.29) < 0.05, err
+    # the result is on the whole image grid (the fit runs on the mask's bounding box)
+    assert res.normals.shape == scene.shape + (3,) and res.depth.shape == scene.shape
+    assert np.all(np.isfinite(res.depth[scene.mask])) and np.all(res.depth[scene.mask] > 0)
+
+
+@pytest.fixture(scope="module")
+def mitsuba_sphere_point():
+    """The Mitsuba sphere under 8 point lights at 64x64 (downsample 2)."""
+    data = {"format": "mitsuba", "path": str(shared_data_dir("mitsuba_dev", "sphere_point_diffuse")), "downsample": 2}
+    return data, load_scene(_cfg(data))
+
+
+def test_mitsuba_sphere_point_fit_beats_least_squares(mitsuba_sphere_point):
+    """An independent renderer's images: the L2 fit from the near-light least-squares start
+    gets the normals to within 1° and below the start (measured at 64x64: 0.79° vs 1.33°)."""
+    data, scene = mitsuba_sphere_point
+    base = fit_scene(scene, _cfg(data, fit={"method": "baseline"}), log=None)
+    cfg = _cfg(data, loss={"data": "l2"}, fit={"max_steps": 40})
+    res = fit_scene(scene, cfg, log=None)
+    ls, fit = base.metrics["mean_angular_error_deg"], res.metrics["mean_angular_error_deg"]
+    assert fit <= 1.0 and fit < ls, (fit, ls)
+    assert np.all(np.isfinite(res.depth[scene.mask])) and np.all(np.isfinite(res.albedo[scene.mask]))
