@@ -14,21 +14,11 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from .energy import ALL_VARS
+
 __all__ = ["Config", "ConfigError", "load_config", "apply_overrides", "FREE_VARIABLES", "SOLVERS"]
 
-FREE_VARIABLES = (
-    "depth",
-    "albedo",
-    "specular",
-    "shininess",
-    "ambient",
-    "gain",
-    "light_intensity",
-    "light_position",
-    "light_axis",
-    "light_exponent",
-    "light_radius",
-)
+FREE_VARIABLES = ALL_VARS  # the fit variables of sfs_jax.energy
 SOLVERS = ("lm", "lm_generic", "gauss_newton", "dogleg", "jaxopt_lm", "scipy_trf")
 
 

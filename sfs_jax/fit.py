@@ -210,11 +210,9 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
             depth = depth + jnp.maximum(0.0, 0.1 * z0 - nearest)
         depth = jnp.where(mask, depth, z0)
         info["normals"] = normals  # the least-squares normals: fit.method baseline's result
-    if albedo is None or mode == "plane":
-        # albedo that matches the mean brightness at the starting depth
-        albedo = None
     depth = jnp.where(mask & jnp.isfinite(depth) & (depth > 0), depth, z0)
     if albedo is None:
+        # a plane start: the uniform albedo that best matches the images at the starting depth
         ones = Material(jnp.ones(scene.shape), lobe="none")
         from .render import render
 
