@@ -117,7 +117,6 @@ class FitConfig(_Strict):
     baseline_iterations: int = Field(5, ge=1)
     integrator: Literal["masked_poisson", "poisson", "fft"] = "masked_poisson"
     stages: list[StageConfig] | None = None
-    coarse_to_fine: int = Field(0, ge=0, le=6)
     max_steps: int = Field(40, ge=1)
     rtol: float = Field(1e-5, gt=0)
     atol: float = Field(1e-6, gt=0)
@@ -139,7 +138,6 @@ class LossConfig(_Strict):
     eta_specular: float | None = Field(None, gt=0)
     lambda_depth: float = Field(0.0, ge=0)
     anneal_eta: list[float] | None = None
-    anneal_lambda: list[float] | None = None
     relative_eta: bool = True
 
 
