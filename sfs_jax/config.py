@@ -78,8 +78,8 @@ class CameraConfig(_Strict):
 
 
 class ModelConfig(_Strict):
-    light: Literal["directional", "point", "spot", "sphere", "disc", "polygon", "auto", "data"] = "data"
-    reflectance: Literal["lambert", "blinn_phong", "phong", "auto"] = "lambert"
+    light: Literal["directional", "point", "spot", "sphere", "disc", "polygon", "data"] = "data"
+    reflectance: Literal["lambert", "blinn_phong", "phong"] = "lambert"
     albedo: Literal["per_pixel", "uniform"] = "per_pixel"
     specular: Literal["global", "per_pixel"] = "global"
     light_radius_init: float = Field(0.1, gt=0.0)

@@ -125,7 +125,9 @@ def model_lights(lights, kind: str, radius_init: float = 0.1):
     ``data`` keeps them; ``point`` turns sphere lights into point lights at their centres (the
     R = 0 member of the family); ``sphere`` turns point lights into sphere lights of radius
     ``radius_init`` (a starting value, fitted when ``light_radius`` is free)."""
-    if kind in ("data", "auto"):
+    same = {"directional": L.DirectionalLight, "sphere": L.SphereLight, "disc": L.DiscLight,
+            "polygon": L.PolygonLight}
+    if kind == "data" or (kind in same and isinstance(lights, same[kind])):
         return lights
     if kind == "point":
         if isinstance(lights, L.SphereLight):
@@ -150,7 +152,7 @@ def model_lights(lights, kind: str, radius_init: float = 0.1):
 
 def _material(scene: Scene, cfg: Config, albedo):
     refl = cfg.model.reflectance
-    lobe = "none" if refl in ("lambert", "auto") else refl
+    lobe = "none" if refl == "lambert" else refl
     spec = cfg.model.specular_init if lobe != "none" else 0.0
     if cfg.model.specular == "per_pixel" and lobe != "none":
         spec = jnp.full(scene.shape, spec)
