@@ -13,9 +13,9 @@ few stencils whatever the number of images.  The damped system
 
     (JᵀJ + λ·diag(JᵀJ)) δ = -Jᵀr          (Marquardt's scaling, λ = λ0 / step size)
 
-is solved by conjugate gradients preconditioned with the exact per-pixel diagonal blocks of
-JᵀJ (found by probing with a 3×3 colouring of the grid: same-coloured pixels' stencils do not
-overlap) and, for depth, optionally a geometric multigrid V-cycle (:mod:`.multigrid`).
+is solved by conjugate gradients on JᵀJ assembled as a 5×5 stencil (by probing with a 5×5
+colouring of the grid: same-coloured pixels' stencils do not overlap), preconditioned by its
+per-pixel diagonal blocks or a geometric multigrid V-cycle (:mod:`.multigrid`).
 
 :class:`StructuredDescent` is an optimistix descent, so :class:`StructuredLevenbergMarquardt`
 is optimistix's Gauss–Newton loop (its trust-region search and termination) with this step.
@@ -33,8 +33,8 @@ import optimistix as optx
 from equinox.internal import ω
 from jaxtyping import Array
 
-from ..energy import PIXEL_FIELDS, Problem, data_residuals_local, local_quantities, prior_terms, to_physical
-from ..geometry import depth_gradients, shift
+from ..energy import Problem, data_residuals_local, local_quantities, prior_terms, to_physical
+from ..geometry import depth_gradients
 from .multigrid import Hierarchy, apply_blocks, apply_stencil, block_inverse, build_hierarchy, extract_stencil, v_cycle
 
 
@@ -257,7 +257,6 @@ class StructuredDescent(optx.AbstractDescent):
         hw = self.problem.mask.shape
         F = self.layout.num_fields
         dt = jax.tree.leaves(y)[0].dtype
-        kinds, _ = _split_prior(self.layout, y, self.problem)
         m = self._num_global(y)
         return _StructuredState(
             y=y,
