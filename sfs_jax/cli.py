@@ -181,6 +181,20 @@ def cmd_integrate(args) -> int:
     return 0
 
 
+def cmd_rig(args) -> int:
+    from .rig import analyse_rig, format_table, load_rig, write_rig_outputs
+
+    rig = load_rig(args.config)
+    out = Path(args.out)
+    _check_out(out, args.overwrite)
+    report = analyse_rig(rig, log=print)
+    path = write_rig_outputs(report, out, overwrite=args.overwrite)
+    print(format_table(report))
+    print(report["verdict"])
+    print(f"outputs in {path} (rig_report.json, deviation.png, effective_lights.json; {report['timing']['total_s']:.1f} s)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sfs-jax", description="Shape from shading and photometric stereo in JAX.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -212,6 +226,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--depth-gt", help="true depth (.npy/.npz) to report the error against")
     g.add_argument("--overwrite", action="store_true")
     g.set_defaults(fn=cmd_integrate)
+
+    q = sub.add_parser("rig", help="is a point light good enough for a rig? deviation maps, fit error, effective lights")
+    q.add_argument("config", help="rig YAML (see configs/rig_ring.yaml)")
+    q.add_argument("--out", default="runs/rig", help="output folder (default: runs/rig)")
+    q.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    q.set_defaults(fn=cmd_rig)
     return p
 
 
