@@ -72,6 +72,17 @@ __all__ = [
 # --------------------------------------------------------------------------- the rig description
 
 
+def _check_light(kind: str, radius: float, falloff):
+    """Impossible light parameters → ValueError naming the fix."""
+    if kind in ("sphere", "disc") and not radius > 0:
+        raise ValueError(f"a {kind} light needs radius > 0 (got {radius}); use type: point for R = 0")
+    if kind == "point" and radius != 0:
+        raise ValueError(f"a point light has no radius (got {radius}); use type: sphere or disc")
+    if kind == "disc" and falloff is not None:
+        raise ValueError("a disc light emits as a Lambertian panel (its falloff is the emitter cosine); "
+                         "remove 'falloff' or use type: sphere")
+
+
 class RigLight(_Strict):
     """One light of a rig, camera frame (OpenCV: x right, y down, z forward), scene units."""
 
@@ -84,13 +95,7 @@ class RigLight(_Strict):
 
     @model_validator(mode="after")
     def _check(self):
-        if self.type in ("sphere", "disc") and not self.radius > 0:
-            raise ValueError(f"a {self.type} light needs radius > 0 (got {self.radius}); use type: point for R = 0")
-        if self.type == "point" and self.radius != 0:
-            raise ValueError(f"a point light has no radius (got {self.radius}); use type: sphere or disc")
-        if self.type == "disc" and self.falloff is not None:
-            raise ValueError("a disc light emits as a Lambertian panel (its falloff is the emitter cosine); "
-                             "remove 'falloff' or use type: sphere")
+        _check_light(self.type, self.radius, self.falloff)
         if self.axis is not None and not any(self.axis):
             raise ValueError("axis must be a non-zero vector")
         return self
@@ -111,7 +116,7 @@ class RigRing(_Strict):
 
     @model_validator(mode="after")
     def _check(self):
-        RigLight(type=self.type, position=(0.0, 0.0, 0.0), radius=self.radius, falloff=self.falloff)
+        _check_light(self.type, self.radius, self.falloff)
         return self
 
 
