@@ -86,6 +86,16 @@ def git_commit() -> str | None:
         return None
 
 
+def git_dirty() -> list | None:
+    """Tracked files of the package with uncommitted changes (the figures were measured on them)."""
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "sfs_jax"], cwd=ROOT,
+                             capture_output=True, text=True, timeout=10)
+        return [ln[3:] for ln in out.stdout.splitlines() if ln.strip()]
+    except Exception:
+        return None
+
+
 def machine() -> dict:
     """Where and with what the figures were measured (every result file carries it)."""
     info = {
@@ -106,6 +116,7 @@ def machine() -> dict:
     except Exception:
         pass
     info["git_commit"] = git_commit()
+    info["git_dirty"] = git_dirty()
     return info
 
 

@@ -159,7 +159,8 @@ def machine_line(doc) -> str:
              doc.get("preset") and f"preset `{doc['preset']}`",
              doc.get("started") or doc.get("date"),
              doc.get("wall_s") and f"script wall time {doc['wall_s']:.0f} s",
-             m.get("git_commit") and f"commit {m['git_commit']}"]
+             m.get("git_commit") and f"commit {m['git_commit']}"
+             + (f" with uncommitted changes in {', '.join(m['git_dirty'])}" if m.get("git_dirty") else "")]
     return "Measured on " + "; ".join(p for p in parts if p) + "."
 
 
