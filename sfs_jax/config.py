@@ -78,8 +78,17 @@ class CameraConfig(_Strict):
 
 
 class ModelConfig(_Strict):
-    light: Literal["directional", "point", "spot", "sphere", "disc", "polygon", "data"] = "data"
-    reflectance: Literal["lambert", "blinn_phong", "phong"] = "lambert"
+    """``auto`` (light, reflectance) picks the simplest member of the family that predicts
+    held-out images as well as a richer one (:mod:`sfs_jax.selection`)."""
+
+    light: Literal["directional", "point", "spot", "sphere", "disc", "polygon", "data", "auto"] = "data"
+    reflectance: Literal["lambert", "blinn_phong", "phong", "auto"] = "lambert"
+    #: auto: a richer model is kept when it lowers the held-out error by more than this fraction
+    min_improvement: float = Field(0.05, gt=0.0, lt=1.0)
+    #: auto: every n-th image (from image 1) is held out while choosing (fewer than 4 images: none)
+    held_out_every: int = Field(4, ge=2)
+    #: auto: the light's direction may vary this much over the object before a point model is needed
+    directional_tolerance_deg: float = Field(1.0, gt=0.0)
     albedo: Literal["per_pixel", "uniform"] = "per_pixel"
     specular: Literal["global", "per_pixel"] = "global"
     light_radius_init: float = Field(0.1, gt=0.0)
@@ -127,6 +136,8 @@ class FitConfig(_Strict):
     log_depth: bool = True
     dtype: Literal["float32", "float64"] = "float32"
     shadow_threshold: float | None = Field(None, ge=0)
+    #: coarser pyramid levels fitted first (each half the resolution of the next; 0: off)
+    coarse_to_fine: int = Field(0, ge=0, le=6)
 
 
 class LossConfig(_Strict):
@@ -160,6 +171,14 @@ class Config(_Strict):
     loss: LossConfig = LossConfig()
     render: RenderConfig = RenderConfig()
     output: OutputConfig = OutputConfig()
+
+    @model_validator(mode="after")
+    def _auto_builds_its_stages(self):
+        auto = self.model.light == "auto" or self.model.reflectance == "auto"
+        if auto and self.fit.stages:
+            raise ValueError("model.light/reflectance 'auto' builds its own stages for each candidate model: "
+                             "remove fit.stages, or name the model (e.g. model.light: point)")
+        return self
 
 
 def _format_error(err: ValidationError, source: str) -> str:

@@ -127,7 +127,7 @@ def model_lights(lights, kind: str, radius_init: float = 0.1):
     ``radius_init`` (a starting value, fitted when ``light_radius`` is free)."""
     same = {"directional": L.DirectionalLight, "sphere": L.SphereLight, "disc": L.DiscLight,
             "polygon": L.PolygonLight}
-    if kind == "data" or (kind in same and isinstance(lights, same[kind])):
+    if kind in ("data", "auto") or (kind in same and isinstance(lights, same[kind])):
         return lights
     if kind == "point":
         if isinstance(lights, L.SphereLight):
@@ -148,6 +148,15 @@ def model_lights(lights, kind: str, radius_init: float = 0.1):
         return lights
     raise DataError(f"model.light = {kind!r} cannot be made from the data's {type(lights).__name__}s; "
                     f"use model.light: data, or a light file with {kind} lights")
+
+
+def light_model_name(lights) -> str:
+    """The light model's name as the config spells it: a point light with a power falloff is
+    ``spot``."""
+    name = type(lights).__name__.replace("Light", "").lower()
+    if name == "point" and isinstance(lights.falloff, L.PowerFalloff):
+        return "spot"
+    return name
 
 
 def _material(scene: Scene, cfg: Config, albedo):
@@ -381,6 +390,20 @@ def _solve_scipy(free0, problem, cfg: Config, max_steps):
     return scipy_least_squares(free0, problem, cfg, max_steps)
 
 
+#: compiled solves of this process, by program (a model ladder and a final refit reuse them)
+_COMPILED: dict = {}
+
+
+def _program_key(args) -> tuple:
+    """What a compiled solve depends on: the pytree structure (static fields included), each
+    array's shape and dtype, and the value of every non-array leaf."""
+    leaves, treedef = jax.tree_util.tree_flatten(args)
+    sig = tuple((tuple(x.shape), str(x.dtype)) if hasattr(x, "shape") and hasattr(x, "dtype") else
+                ("py", type(x).__name__, x if isinstance(x, (int, float, str, bool, type(None))) else id(x))
+                for x in leaves)
+    return treedef, sig
+
+
 def _run_solver(kind, free0, problem, cfg, max_steps, verbose, name):
     t0 = time.perf_counter()
     if kind in ("jaxopt_lm", "scipy_trf"):
@@ -389,7 +412,15 @@ def _run_solver(kind, free0, problem, cfg, max_steps, verbose, name):
         dt = time.perf_counter() - t0
         return value, steps, res, dt, 0.0
     solver = _make_optx_solver(kind, free0.keys(), problem, cfg, verbose)
-    compiled = solve_least_squares.lower(solver, free0, problem, max_steps).compile()
+    key = _program_key((solver, free0, problem, max_steps))
+    try:
+        compiled = _COMPILED.get(key)
+    except TypeError:  # an unhashable static field: compile without caching
+        key, compiled = None, None
+    if compiled is None:
+        compiled = solve_least_squares.lower(solver, free0, problem, max_steps).compile()
+        if key is not None:
+            _COMPILED[key] = compiled
     compile_s = time.perf_counter() - t0
     t2 = time.perf_counter()
     value, steps, res = jax.block_until_ready(compiled(solver, free0, problem, max_steps))
@@ -550,35 +581,147 @@ def _uncrop_params(params: SceneParams, box, shape) -> SceneParams:
     return eqx.tree_at(lambda p: (p.depth, p.material), params, (depth, mat))
 
 
-def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: bool = False) -> FitResult:
+def _crop_params(params: SceneParams, box) -> SceneParams:
+    """Whole-grid parameters cut to ``box`` (the inverse of :func:`_uncrop_params`)."""
+    z = params.depth
+    shape = tuple(jnp.shape(z))
+    mat = params.material
+    for name in ("albedo", "specular"):
+        a = getattr(mat, name)
+        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == shape:
+            mat = eqx.tree_at(lambda m: getattr(m, name), mat, jnp.asarray(a)[box])
+    return eqx.tree_at(lambda p: (p.depth, p.material), params, (jnp.asarray(z)[box], mat))
+
+
+def _fill_outside(a, mask):
+    """``a`` (H, W[, C]) with every pixel outside ``mask`` set to its nearest inside pixel's
+    value, so interpolation near the silhouette reads object values only."""
+    from scipy import ndimage
+
+    a = np.asarray(a)
+    idx = ndimage.distance_transform_edt(~np.asarray(mask, bool), return_distances=False, return_indices=True)
+    return a[idx[0], idx[1]]
+
+
+def upsample_field(a, coarse_mask, fine_shape, factor: int = 2):
+    """A coarse pixel field (h, w[, C]) bilinearly interpolated onto the fine grid of
+    ``fine_shape``: fine pixel u sits at coarse coordinate (u − (f − 1)/2)/f, the inverse of
+    :func:`sfs_jax.preprocess.downsample`'s block averaging; values outside the coarse mask are
+    replaced by the nearest inside ones first."""
+    from scipy import ndimage
+
+    a = _fill_outside(np.asarray(a, np.float64), coarse_mask)
+    v = (np.arange(fine_shape[0]) - (factor - 1) / 2.0) / factor
+    u = (np.arange(fine_shape[1]) - (factor - 1) / 2.0) / factor
+    vv, uu = np.meshgrid(v, u, indexing="ij")
+    one = lambda x: ndimage.map_coordinates(x, [vv, uu], order=1, mode="nearest")
+    if a.ndim == 2:
+        return one(a)
+    return np.stack([one(a[..., c]) for c in range(a.shape[-1])], -1)
+
+
+def pyramid(scene: Scene, levels: int) -> list[Scene]:
+    """The scene at 1/2^levels, …, 1/2, 1 resolution (coarsest first); a level whose mask would
+    vanish or fall under 16 pixels is left out."""
+    from .preprocess import downsample
+
+    out = [scene]
+    for lvl in range(1, levels + 1):
+        f = 2**lvl
+        if min(scene.shape) // f < 4:
+            break
+        try:
+            s = downsample(scene, f)
+        except DataError:
+            break
+        if s.mask.sum() < 16:
+            break
+        out.insert(0, s)
+    return out
+
+
+def _prolong_params(params: SceneParams, coarse: Scene, fine: Scene) -> SceneParams:
+    """A coarse level's fitted parameters as the start of the next finer level: depth and
+    per-pixel material maps upsampled, lights, gains and global material kept."""
+    depth = upsample_field(params.depth, coarse.mask, fine.shape)
+    depth = np.where(fine.mask, depth, float(np.median(depth[fine.mask])))
+    mat = params.material
+    for name in ("albedo", "specular"):
+        a = getattr(mat, name)
+        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == coarse.shape:
+            up = upsample_field(a, coarse.mask, fine.shape).astype(np.asarray(a).dtype)
+            mat = eqx.tree_at(lambda m: getattr(m, name), mat, jnp.asarray(up))
+    dtype = params.depth.dtype
+    return eqx.tree_at(lambda p: (p.depth, p.material), params, (jnp.asarray(depth, dtype), mat))
+
+
+def _fit_level(scene: Scene, cfg: Config, template: SceneParams, stage_cfgs, log, verbose, tag: str = ""):
+    """Every stage on one scene from ``template``: the fitted parameters and stage reports."""
+    names = _all_names(stage_cfgs)
+    _check_free(names, template)
+    problem = build_problem(scene, cfg, template, names)
+    raw = dict(problem.init_raw)
+    scale = _image_scale(scene)
+    reports = []
+    for st in stage_cfgs:
+        if tag:
+            st = st.model_copy(update={"name": f"{st.name}{tag}"})
+        raw, rep = run_stage(st, raw, problem, cfg, scale, log=log, verbose=verbose)
+        reports.append(rep)
+    return to_physical(raw, problem), reports
+
+
+def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: bool = False,
+              init_params: SceneParams | None = None) -> FitResult:
     """Fit ``scene`` as ``cfg`` says; ``log`` receives one line per stage.  The fit runs on the
-    mask's bounding box (:func:`crop_to_mask`); the results are on the whole image grid."""
+    mask's bounding box (:func:`crop_to_mask`); the results are on the whole image grid.
+
+    ``fit.coarse_to_fine: L`` fits the scene at 1/2^L, …, 1/2 resolution first, each level
+    started from the one below (:func:`pyramid`, :func:`upsample_field`).  ``init_params``
+    (whole-grid parameters, e.g. an earlier fit's) replaces the configured start."""
+    if init_params is None and "auto" in (cfg.model.light, cfg.model.reflectance):
+        from .selection import select_model
+
+        return select_model(scene, cfg, log=log)
     full_shape = scene.shape
     scene, box = crop_to_mask(scene)
     t_start = time.perf_counter()
     dtype = jnp.float64 if cfg.fit.dtype == "float64" else jnp.float32
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
-    lights = _as_dtype(model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
-    t0 = time.perf_counter()
-    template, init = initial_params(scene, cfg, lights)
-    template = _as_dtype(template, dtype)
-    init["seconds"] = time.perf_counter() - t0
     stage_cfgs = cfg.fit.stages or default_stages(cfg)
     reports = []
+    t0 = time.perf_counter()
+    levels = [scene] if (cfg.fit.method == "baseline" or init_params is not None) else \
+        pyramid(scene, cfg.fit.coarse_to_fine)
+    if init_params is not None:
+        template = _as_dtype(_crop_params(init_params, box), dtype)
+        init = {"init": "given"}
+    else:
+        lights = _as_dtype(model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
+        template, init = initial_params(levels[0], cfg, lights)
+        template = _as_dtype(template, dtype)
+    init["seconds"] = time.perf_counter() - t0
+    init["levels"] = [list(s.shape) for s in levels]
     ps_normals = init.pop("normals", None)
     if cfg.fit.method == "baseline":
         params = template
     else:
-        names = _all_names(stage_cfgs)
-        _check_free(names, template)
-        problem = build_problem(scene, cfg, template, names)
-        raw = dict(problem.init_raw)
-        scale = _image_scale(scene)
-        for st in stage_cfgs:
-            raw, rep = run_stage(st, raw, problem, cfg, scale, log=log, verbose=verbose)
-            reports.append(rep)
-        params = to_physical(raw, problem)
+        for i, lv in enumerate(levels):
+            if i > 0:
+                template = _prolong_params(params, levels[i - 1], lv)
+                # the coarse level's shape, at the starting depth scale: the overall scale is
+                # the least observed direction (near lights see it only through 1/r² and the
+                # light directions), and a coarse level's block-averaged images bias it
+                m = np.asarray(lv.mask, bool)
+                z = np.asarray(template.depth)
+                template = eqx.tree_at(lambda p: p.depth, template,
+                                       jnp.asarray(z * (start_median / np.median(z[m])), template.depth.dtype))
+            else:
+                start_median = float(np.median(np.asarray(template.depth)[np.asarray(lv.mask, bool)]))
+            tag = "" if i == len(levels) - 1 else f"@1/{2 ** (len(levels) - 1 - i)}"
+            params, reps = _fit_level(lv, cfg, template, stage_cfgs, log, verbose, tag)
+            reports += reps
     mask = jnp.asarray(scene.mask)
     from .render import render
 
@@ -597,7 +740,7 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
     comp_s = sum(r.compile_seconds for r in reports)
     timing = {"init_s": init["seconds"], "fit_s": fit_s, "compile_s": comp_s,
               "total_s": time.perf_counter() - t_start}
-    model = {"light": type(params.lights).__name__.replace("Light", "").lower(),
+    model = {"light": light_model_name(params.lights),
              "reflectance": "lambert" if lobe == "none" else lobe,
              "albedo": cfg.model.albedo, "specular": cfg.model.specular if lobe != "none" else None}
     scores = metrics(scene, depth, normals, albedo, pred)

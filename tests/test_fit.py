@@ -108,3 +108,43 @@ def test_energy_gradients(robust):
 
 def eqx_inexact(x):
     return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)
+
+
+# --------------------------------------------------------------------------- coarse to fine
+
+
+def test_upsample_field_inverts_block_averaging_of_linear_fields():
+    from sfs_jax.fit import upsample_field
+    from sfs_jax.preprocess import block_mean
+
+    v, u = np.mgrid[0:16, 0:20].astype(np.float64)
+    fine = 3.0 + 0.25 * u - 0.5 * v
+    coarse = block_mean(fine, 2)
+    mask = np.ones(coarse.shape, bool)
+    up = upsample_field(coarse, mask, fine.shape)
+    # exact inside (bilinear interpolation of a linear field); the outer pixel ring extrapolates
+    np.testing.assert_allclose(up[1:-1, 1:-1], fine[1:-1, 1:-1], atol=1e-12)
+    # outside-mask values are never read: poisoning them changes nothing inside
+    mask[:, :3] = False
+    poisoned = np.where(mask, coarse, 1e6)
+    up2 = upsample_field(poisoned, mask, fine.shape)
+    assert np.abs(up2).max() < 100
+
+
+def test_pyramid_halves_and_stops_before_the_mask_vanishes(sphere32):
+    from sfs_jax.fit import pyramid
+
+    levels = pyramid(sphere32, 6)
+    shapes = [s.shape for s in levels]
+    assert shapes[-1] == sphere32.shape
+    assert all(a[0] * 2 == b[0] for a, b in zip(shapes, shapes[1:]))
+    assert 1 < len(levels) < 7 and all(s.mask.sum() >= 16 for s in levels)
+
+
+def test_coarse_to_fine_fit_reaches_the_plain_fits_accuracy(sphere32):
+    plain = fit_scene(sphere32, _cfg(), log=None)
+    c2f = fit_scene(sphere32, _cfg(fit={"coarse_to_fine": 1}), log=None)
+    assert [r.name for r in c2f.stages] == ["l2@1/2", "l2"]
+    assert c2f.init["levels"] == [[s // 2 for s in c2f.init["levels"][1]], c2f.init["levels"][1]]
+    assert c2f.metrics["model_mean_angular_error_deg"] < max(2.0 * plain.metrics["model_mean_angular_error_deg"], 0.05)
+    assert c2f.metrics["depth_rel_rmse"] < 1e-3
