@@ -60,6 +60,7 @@ __all__ = [
     "disc_axis_deviation",
     "object_camera",
     "render_rig_sphere",
+    "rig_fit_scene",
     "point_fit_error",
     "effective_point_light",
     "analyse_rig",
@@ -452,18 +453,14 @@ def render_rig_sphere(rig: RigConfig, lights: list):
     return surf, cam, images, s
 
 
-def point_fit_error(rig: RigConfig, data_lights: list, model_lights: list | None = None, rendered=None) -> dict:
-    """Mean normal error (degrees) of a fit of the synthetic sphere rendered under
-    ``data_lights`` (:func:`render_rig_sphere`), fitted with ``model_lights`` (default: the
-    naive point lights, :func:`naive_point_light`) held fixed: depth and albedo free, Lambert,
-    L2 loss, from the near-light least-squares start (:func:`sfs_jax.fit.fit_scene`).
-
-    The error is measured against the normals of the true depth map as the model discretises
-    them (``model_mean_angular_error_deg``), so a perfect light model gives ~0 (the fit's own
-    convergence floor) and the rest is the cost of the light model.  ``model_lights`` must be
-    of one class.  Returns the error, its median, LM steps and the fit's times."""
+def rig_fit_scene(rig: RigConfig, data_lights: list, model_lights: list | None = None, rendered=None):
+    """The synthetic fit of a rig: the sphere rendered under ``data_lights``
+    (:func:`render_rig_sphere`, or ``rendered`` from an earlier call) as a
+    :class:`~sfs_jax.scene.Scene` whose lights are ``model_lights`` (default: the naive point
+    lights, :func:`naive_point_light`; one class), and the fit's config: the lights held fixed,
+    depth and albedo free, Lambert, L2, ``analysis.solver`` / ``max_steps``, from the near-light
+    least-squares start.  Returns (scene, config)."""
     from .config import config_from_dict
-    from .fit import fit_scene
     from .scene import Scene
 
     surf, cam, images, s = rendered if rendered is not None else render_rig_sphere(rig, data_lights)
@@ -478,6 +475,20 @@ def point_fit_error(rig: RigConfig, data_lights: list, model_lights: list | None
     scene = Scene(images=images, mask=surf.mask, camera=cam, lights=stacked, depth=surf.depth.astype(np.float32),
                   normals=surf.normals.astype(np.float32),
                   albedo=np.full(surf.mask.shape, a.albedo, np.float32), name="rig_sphere").validate()
+    return scene, cfg
+
+
+def point_fit_error(rig: RigConfig, data_lights: list, model_lights: list | None = None, rendered=None) -> dict:
+    """Mean normal error (degrees) of the fit of :func:`rig_fit_scene` (by default: the sphere
+    rendered under the rig's area lights, fitted with their naive point lights).
+
+    The error is measured against the normals of the true depth map as the model discretises
+    them (``model_mean_angular_error_deg``), so a perfect light model gives ~0 (the fit's own
+    convergence floor) and the rest is the cost of the light model.  Returns the error, its
+    median, the error against the analytic normals, LM steps and the fit's times."""
+    from .fit import fit_scene
+
+    scene, cfg = rig_fit_scene(rig, data_lights, model_lights, rendered)
     res = fit_scene(scene, cfg, log=None)
     m = res.metrics
     return {"mean_deg": m["model_mean_angular_error_deg"], "median_deg": m["model_median_angular_error_deg"],
