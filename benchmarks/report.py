@@ -158,7 +158,8 @@ def machine_line(doc) -> str:
              ", ".join(f"{k} {m[k]}" for k in ("jax", "optimistix", "scipy") if m.get(k)) or None,
              doc.get("preset") and f"preset `{doc['preset']}`",
              doc.get("started") or doc.get("date"),
-             doc.get("wall_s") and f"script wall time {doc['wall_s']:.0f} s",
+             (("runs: " + ", ".join(f"{r.get('started')} {r.get('preset')} {r.get('wall_s') or 0:.0f} s" for r in doc["runs"]))
+              if len(doc.get("runs") or []) > 1 else (doc.get("wall_s") and f"script wall time {doc['wall_s']:.0f} s")),
              m.get("git_commit") and f"commit {m['git_commit']}"
              + (f" with uncommitted changes in {', '.join(m['git_dirty'])}" if m.get("git_dirty") else "")]
     return "Measured on " + "; ".join(p for p in parts if p) + "."
@@ -172,7 +173,7 @@ def summary(name, doc) -> list:
         for s in sorted({r["size"] for r in rows if r.get("size")}):
             by = {r["label"]: r for r in rows if r.get("size") == s and r.get("fit_s")}
             a, b = by.get("lm point Lambert"), by.get("scipy_trf point Lambert")
-            if a and b:
+            if a and b and a.get("run_started") == b.get("run_started"):
                 out.append(f"{s}²: scipy_trf / lm fit-time ratio {b['fit_s'] / a['fit_s']:.2f} "
                            f"({b['fit_s']:.3g} s against {a['fit_s']:.3g} s).")
         gaps = sorted({r["label"] for r in rows if r.get("skipped")})

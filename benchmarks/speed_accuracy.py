@@ -145,6 +145,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="post-compile fits per row (median; at least 3)")
     ap.add_argument("--only", nargs="*", help="labels to run (default: the preset's)")
     ap.add_argument("--out", type=Path, default=common.RESULTS / "speed_accuracy.json")
+    ap.add_argument("--append", action="store_true",
+                    help="keep the rows already in --out (another run's; each row says its run_started)")
     ap.add_argument("--plot-only", action="store_true", help="redraw the chart from the JSON")
     args = ap.parse_args(argv)
     if args.plot_only:
@@ -156,8 +158,19 @@ def main(argv=None):
     vs, key = variants(args.quick)
     if args.only:
         vs = [v for v in vs if v[0] in args.only]
-    res = common.Results("speed_accuracy", "quick" if args.quick else "full", args.out, sizes=sizes,
-                         base_data=BASE_DATA, coarse_to_fine_key=key)
+    preset = "quick" if args.quick else ("custom" if (args.only or args.sizes) else "full")
+    res = common.Results("speed_accuracy", preset, args.out, sizes=sizes, base_data=BASE_DATA, coarse_to_fine_key=key)
+    runs = [{"started": res.doc["started"], "preset": preset, "sizes": sizes, "labels": [v[0] for v in vs]}]
+    if args.append and args.out.is_file():
+        # add this run's rows to an earlier run's file; rows of the same (label, size) are replaced
+        old = common.read_json(args.out)
+        redo = {(v[0], s) for v in vs for s in sizes}
+        res.rows.extend({"run_started": old.get("started"), **r} for r in old["rows"]
+                        if (r.get("label"), r.get("size")) not in redo)
+        runs = old.get("runs", [{"started": old.get("started"), "preset": old.get("preset"),
+                                 "wall_s": old.get("wall_s")}]) + runs
+        res.doc["preset"] = "+".join(dict.fromkeys(str(r.get("preset")) for r in runs))
+    res.doc["runs"] = runs
     for size in sizes:
         for label, fam, d, m, f in vs:
             if f is None:
@@ -169,7 +182,9 @@ def main(argv=None):
                 f = {**f, key: c2f_levels(size)}
             row = common.synthetic_fit({**BASE_DATA, **d, "size": size}, m, f, {"data": "l2"}, repeats=args.repeats,
                                        label=label, family=fam)
+            row["run_started"] = res.doc["started"]
             res.add(row)
+            runs[-1]["wall_s"] = res.doc["wall_s"]
             common.print_row(row)
     # ratios measured in this run, on the same residuals
     ratios = []
@@ -177,7 +192,8 @@ def main(argv=None):
         by = {r["label"]: r for r in res.rows if r["size"] == size and r.get("fit_s")}
         ref = by.get("lm point Lambert")
         for lab, r in by.items():
-            if ref and lab != "lm point Lambert" and r["method"] != "baseline":
+            if ref and lab != "lm point Lambert" and r["method"] != "baseline" and \
+                    r.get("run_started") == ref.get("run_started"):  # one run, same residuals
                 ratios.append({"size": size, "label": lab, "fit_time_ratio_to_lm": r["fit_s"] / ref["fit_s"]})
                 print(f"{size}²: {lab} / lm point Lambert fit-time ratio {r['fit_s'] / ref['fit_s']:.2f}")
     res.doc["ratios_to_lm"] = ratios
