@@ -667,7 +667,8 @@ def verdict(report: dict) -> str:
     if area is not None:
         alt.append(f"model.light: {'/'.join(kinds)} (area-model fit error {area:.2f}°)")
     elif not alt:
-        alt.append(f"model.light: {'/'.join(kinds)}")
+        alt.append(f"model.light: {'/'.join(kinds)}" if len(kinds) == 1 else
+                   f"area-light models ({'/'.join(kinds)}; the fitter takes one light class, so fit them apart)")
     return (f"A point light is not accurate enough here: point-model fit error {err:.2f}° (≥ {tol:g}°), worst "
             f"irradiance deviation {dev:.2g}% of the facing irradiance; use " + " or ".join(alt) + " instead.")
 
