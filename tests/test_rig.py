@@ -61,6 +61,29 @@ def test_sphere_light_is_exactly_its_point_light_above_the_horizon(r_over_d):
     np.testing.assert_allclose(e_a[h] / e_f[0], R.sphere_horizon_irradiance(sigma), rtol=1e-4)
 
 
+@pytest.mark.parametrize("r_over_d", [0.1, 0.5, 1.0])
+def test_disc_seen_on_its_axis_is_a_uniform_cap(r_over_d):
+    """A Lambertian disc (radiance I/(πR²)) seen from its axis fills a cone of half-angle
+    α = atan(R/d) with uniform radiance, so E(ω) = I/(R² + d²) · I_sub(ω, α)/sin²α (Snyder's
+    cap): the disc's quadrature and the sphere light's closed form must agree for every normal.
+    Its deviation from the point light is then -(R/d)²/(1 + (R/d)²) while the cap is above the
+    horizon (E_disc = I cos ω/(R² + d²))."""
+    d, inten = 1.3, 2.0
+    light = L.DiscLight(jnp.zeros(3), jnp.array([0.0, 0.0, 1.0]), r_over_d * d, inten, rings=16, segments=64)
+    point = R.naive_point_light(light)
+    om = np.linspace(0.0, np.pi, 361)
+    e_a, e_p, e_f = R.deviation_samples(light, point, jnp.array([[0.0, 0.0, d]]), jnp.asarray(om), jnp.zeros(1))
+    e_a, e_p, e_f = np.asarray(e_a)[0, 0], np.asarray(e_p)[0, 0], float(e_f[0])
+    sin_a = r_over_d / np.sqrt(1 + r_over_d**2)
+    facing = inten / (d * d * (1 + r_over_d**2))
+    cap = facing * np.asarray(L.sphere_cap_irradiance(jnp.cos(jnp.asarray(om)), sin_a))
+    np.testing.assert_allclose(e_a, cap, rtol=0, atol=3e-4 * facing)
+    above = om <= np.pi / 2 - np.arcsin(sin_a) - 1e-3
+    np.testing.assert_allclose(e_a[above], facing * np.cos(om[above]), rtol=1e-5, atol=1e-6 * facing)
+    dev = np.asarray(R.relative_deviation(e_a, e_p, e_f))
+    np.testing.assert_allclose(dev[above], R.disc_axis_deviation(r_over_d), rtol=1e-4, atol=1e-6)
+
+
 def test_deviation_vanishes_as_the_light_shrinks_and_a_disc_matches_its_axis_formula():
     """Worst deviation over the horizon band → 0 as R/d → 0 (linearly for a sphere: 2σ/3π at
     ω = 90°); a disc on its axis deviates by -(R/d)²/(1 + (R/d)²) (E = I/(R² + d²))."""
