@@ -105,6 +105,8 @@ def machine() -> dict:
         "cores_usable": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
         "python": platform.python_version(),
         "os": platform.system(),
+        # other work on the machine when the run started (the figures' noise)
+        "load_avg_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
     }
     for mod in ("jax", "jaxlib", "optimistix", "lineax", "equinox", "jaxopt", "scipy", "numpy"):
         info[mod] = _version(mod)

@@ -14,8 +14,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -23,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import sfs_jax  # noqa: E402,F401  (XLA:CPU workaround first)
 import jax  # noqa: E402
@@ -38,11 +37,10 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 
 def machine():
-    import optimistix
-    import scipy
+    """The shared metadata of every benchmark row (benchmarks/common.py)."""
+    import common
 
-    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(), "jax": jax.__version__,
-            "optimistix": optimistix.__version__, "scipy": scipy.__version__, "backend": jax.default_backend()}
+    return common.machine()
 
 
 def one(size, solver, problem_kind, max_steps=40, seed=0):

@@ -64,6 +64,14 @@ COLUMNS = {
               ("fwd+VJP ns/(px·light)", "forward_vjp_ns_per_pixel_light", ".3g"), ("fit s", "fit_s", ".3g"),
               ("fwd+VJP equivalents", "equivalents", ".0f"), ("per step", "equivalents_per_step", ".1f"),
               ("source", "source", "s")],
+    "real_data": [("run", "name", "s"), ("images", "images", "d"), ("width", "width", "d"), ("height", "height", "d"),
+                  ("light", "light", "s"), ("LS mean °", "baseline_mean_deg", ".3f"), ("fit mean °", "mean_deg", ".3f"),
+                  ("fit median °", "median_deg", ".3f"), ("fit s", "fit_s", ".3g"), ("compile s", "compile_s", ".3g"),
+                  ("steps", "steps", "d")],
+    "forward": [("size", "size", "d"), ("lights", "lights", "d"), ("lobe", "lobe", "s"), ("dtype", "dtype", "s"),
+                ("forward ms", "_fwd_ms", ".3g"), ("fwd+VJP ms", "_vjp_ms", ".3g"),
+                ("fwd s/(Mpx·light)", "forward_s_per_mpx_light", ".3g"),
+                ("fwd+VJP s/(Mpx·light)", "forward_vjp_s_per_mpx_light", ".3g"), ("timestamp", "timestamp", "s")],
 }
 
 
@@ -155,6 +163,7 @@ def machine_line(doc) -> str:
     cores = m.get("cores_usable") or m.get("cores") or m.get("cpus")
     parts = [f"{cpu}, {cores} cores" if cpu else None,
              m.get("backend") and f"backend {m.get('backend')}",
+             m.get("load_avg_1min") is not None and f"load average {m['load_avg_1min']:.1f} at the start",
              ", ".join(f"{k} {m[k]}" for k in ("jax", "optimistix", "scipy") if m.get(k)) or None,
              doc.get("preset") and f"preset `{doc['preset']}`",
              doc.get("started") or doc.get("date"),
