@@ -17,6 +17,8 @@ approximation cost a fit?  (issue 5, the research notes' open question; the anal
    model stays within 0.5° is interpolated (log–log) between the measured points.
    Chart ``results/point_vs_area.png`` (deviation summary and fit error against R/d).
 
+The full preset writes ``point_vs_area_full.json`` / ``point_vs_area_full.png`` (the quick
+preset's files are the ones the README shows).
 Rows (``results/point_vs_area.json``, the format of ``benchmarks/common.py``) carry the machine,
 versions, config and seed; fit times are medians over repeats after compilation (compile apart).
 """
@@ -146,19 +148,20 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="6 R/d values at 32² (~3 min on 2 cores)")
     ap.add_argument("--repeats", type=int, default=3, help="fits per cell (times: median)")
-    ap.add_argument("--plot-only", action="store_true", help="redraw the charts from results/point_vs_area.json")
+    ap.add_argument("--plot-only", action="store_true", help="redraw the summary chart from the preset's JSON")
     args = ap.parse_args()
+    name = "point_vs_area" if args.quick else "point_vs_area_full"
     if args.plot_only:
-        doc = common.read_json(common.RESULTS / "point_vs_area.json")
+        doc = common.read_json(common.RESULTS / f"{name}.json")
         rows = doc["rows"]
-        plot_summary(common.RESULTS / "point_vs_area.png", [r for r in rows if r["kind"] == "deviation"],
+        plot_summary(common.RESULTS / f"{name}.png", [r for r in rows if r["kind"] == "deviation"],
                      [r for r in rows if r["kind"] == "fit"], doc.get("threshold_r_over_d") or {}, doc.get("preset"))
         return
     preset = "quick" if args.quick else "full"
     qs = [0.02, 0.05, 0.1, 0.2, 0.35, 0.5] if args.quick else list(np.geomspace(0.01, 0.5, 12))
     size = 32 if args.quick else 48
     max_steps = 30
-    res = common.Results("point_vs_area", preset, tolerance_deg=TOL_DEG, seed=SEED,
+    res = common.Results(name, preset, tolerance_deg=TOL_DEG, seed=SEED,
                          setup={"deviation": "one light, surface point on its axis at distance d",
                                 "fit": "sphere r=1 at depth 5, ring of 8 lights 5 from its centre at 40 deg, Lambert "
                                        "albedo 0.7, noise-free, rendered from the depth map; depth+albedo free, L2, "
@@ -219,8 +222,8 @@ def main():
     res.doc["threshold_r_over_d"] = thresholds
     res.doc["largest_measured_r_over_d_within_tolerance"] = below
     res.save()
-    plot_summary(common.RESULTS / "point_vs_area.png", dev_rows, fit_rows, thresholds, preset)
-    print(f"wrote {res.path}, point_vs_area.png, point_vs_area_deviation.png in {time.perf_counter() - t0:.0f} s")
+    plot_summary(common.RESULTS / f"{name}.png", dev_rows, fit_rows, thresholds, preset)
+    print(f"wrote {res.path}, {name}.png, point_vs_area_deviation.png in {time.perf_counter() - t0:.0f} s")
 
 
 if __name__ == "__main__":

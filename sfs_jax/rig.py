@@ -33,14 +33,13 @@ from pathlib import Path
 from typing import Literal
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 import yaml
 from pydantic import Field, ValidationError, model_validator
 
 from . import lights as L
-from ._math import dot, safe_normalize
+from ._math import safe_normalize
 from .config import ConfigError, _format_error, _Strict
 
 __all__ = [
@@ -65,6 +64,8 @@ __all__ = [
     "effective_point_light",
     "analyse_rig",
     "verdict",
+    "format_table",
+    "effective_light_entry",
     "plot_deviation",
     "write_rig_outputs",
 ]
@@ -598,8 +599,9 @@ def _machine() -> dict:
 def analyse_rig(rig: RigConfig, log=print) -> dict:
     """Deviation summary per light, effective point lights, and the point-model (and, for
     contrast, area-model and effective-point-model) fit errors of the rig; see the module
-    docstring.  Returns the report (JSON-ready apart from the ``_lights``, ``_effective`` and
-    ``_maps`` entries that :func:`write_rig_outputs` consumes)."""
+    docstring.  Returns the report (JSON-ready apart from the ``_lights`` and ``_effective``
+    entries that :func:`write_rig_outputs` consumes); ``point_ok`` is the point-model fit error
+    below ``analysis.tolerance_deg``, the criterion of :func:`verdict`."""
     t0 = time.perf_counter()
     lights = rig_lights(rig)
     centre = np.array([0.0, 0.0, rig.object.distance])
