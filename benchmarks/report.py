@@ -31,6 +31,9 @@ KNOWN = {
     "scaling": ("Cost growth",
                 "Fit time, compile time and peak memory of the lm fit against pixel count and number of images "
                 "(log–log, fitted exponent in the legend; one fresh process per point)."),
+    "scaling_64-256": ("Cost growth to 256²",
+                       "The same scaling measurement at 64², 128², 256² (the first quick preset, before 256² — 8 min on "
+                       "its own here — moved to the full preset)."),
     "stability": ("Where each method fails",
                   "Mean angular error over pairs of scene/fit settings; hatched cells failed (NaN, exception, "
                   "divergence or error > 5°)."),
@@ -185,6 +188,11 @@ def summary(name, doc) -> list:
             if a and b and a.get("run_started") == b.get("run_started"):
                 out.append(f"{s}²: scipy_trf / lm fit-time ratio {b['fit_s'] / a['fit_s']:.2f} "
                            f"({b['fit_s']:.3g} s against {a['fit_s']:.3g} s).")
+            c, p = by.get("lm point Lambert c2f"), a
+            if c and p and c.get("run_started") == p.get("run_started"):
+                out.append(f"{s}²: lm with coarse-to-fine {c['fit_s']:.3g} s, "
+                           f"{c.get('mean_angular_error_deg') or float('nan'):.3g}° ({_status(c)}); "
+                           f"without {p['fit_s']:.3g} s, {p.get('mean_angular_error_deg') or float('nan'):.3g}°.")
         gaps = sorted({r["label"] for r in rows if r.get("skipped")})
         if gaps:
             out.append("Gaps (not measured): " + ", ".join(gaps) + f" — {rows[[r.get('label') for r in rows].index(gaps[0])]['skipped']}.")
@@ -223,16 +231,19 @@ def section(results: Path, readme_dir: Path) -> str:
         name = doc.get("benchmark") or path.stem
         title, what = KNOWN.get(path.stem, (path.stem.replace("_", " ").capitalize(), f"`{path.name}`."))
         lines += [f"### {title} (`{path.stem}`)", "", what, ""]
-        png = path.with_suffix(".png")
-        if png.is_file():
+        # its chart, and any further charts NAME_*.png that have no result file of their own
+        pngs = [path.with_suffix(".png")] + sorted(p for p in results.glob(f"{path.stem}_*.png")
+                                                   if not p.with_suffix(".json").is_file())
+        for png in (p for p in pngs if p.is_file()):
             rel = Path(*png.resolve().relative_to(readme_dir.resolve()).parts) if png.resolve().is_relative_to(readme_dir.resolve()) else png
-            lines += [f"![{path.stem}]({rel.as_posix()})", ""]
+            lines += [f"![{png.stem}]({rel.as_posix()})", ""]
         lines += [machine_line(doc), ""]
-        for s in summary(path.stem, doc):
+        kind = doc.get("benchmark") if doc.get("benchmark") in COLUMNS else path.stem
+        for s in summary(kind, doc):
             lines += [s, ""]
         rows = [r for r in doc["rows"] if isinstance(r, dict)]
         if rows:
-            cols = COLUMNS.get(path.stem) or generic_columns(rows)
+            cols = COLUMNS.get(kind) or generic_columns(rows)
             big = len(rows) > 40
             if big:
                 lines += ["<details><summary>" + f"all {len(rows)} rows" + "</summary>", ""]

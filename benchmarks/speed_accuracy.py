@@ -156,8 +156,8 @@ def main(argv=None):
     common.setup_jax()
     sizes = args.sizes or (QUICK["sizes"] if args.quick else [64, 128, 256, 512])
     vs, key = variants(args.quick)
-    if args.only:
-        vs = [v for v in vs if v[0] in args.only]
+    if args.only:  # in the order given
+        vs = [v for lab in args.only for v in vs if v[0] == lab]
     preset = "quick" if args.quick else ("custom" if (args.only or args.sizes) else "full")
     res = common.Results("speed_accuracy", preset, args.out, sizes=sizes, base_data=BASE_DATA, coarse_to_fine_key=key)
     runs = [{"started": res.doc["started"], "preset": preset, "sizes": sizes, "labels": [v[0] for v in vs]}]
