@@ -1,7 +1,7 @@
 """Stability maps: where each method fails.  Heatmaps of the mean angular error over pairs of
 scene and fit settings, failures (NaN, exception, divergence, error > 5°) marked.
 
-    python benchmarks/stability.py --quick     # 2–3 values per axis, the cheap panels (~6 min)
+    python benchmarks/stability.py --quick     # 1–3 values per axis, the cheap panels (~7 min here)
     python benchmarks/stability.py             # finer grids, every panel (an hour or more)
     python benchmarks/stability.py --sweeps noise_lights init
 
@@ -91,7 +91,7 @@ def noise_lights(quick):
 
 def specular(quick):
     specs = grid(quick, [0.2, 1.0], [0.1, 0.3, 0.6, 1.0, 2.0])
-    shins = grid(quick, [10.0, 60.0], [5.0, 15.0, 30.0, 60.0, 120.0])
+    shins = grid(quick, [30.0], [5.0, 15.0, 30.0, 60.0, 120.0])
     panels = [("Lambert model, L2", "lambert", L2), ("Blinn-Phong model, L2", "blinn_phong", L2)]
     if not quick:
         panels += [("Lambert model, Geman-McClure", "lambert", GM), ("Blinn-Phong model, Geman-McClure", "blinn_phong", GM)]
@@ -126,13 +126,13 @@ def _scale_offset(scale, offset):
 
 
 def init(quick):
-    offsets = grid(quick, [-0.2, 0.0, 0.3], [-0.4, -0.2, -0.1, 0.0, 0.1, 0.2, 0.4])
+    offsets = grid(quick, [-0.2, 0.3], [-0.4, -0.2, -0.1, 0.0, 0.1, 0.2, 0.4])
     scales = grid(quick, [0.9, 1.5], [0.8, 0.9, 1.0, 1.2, 1.5, 2.0])
     for s in scales:
         for o in offsets:
             yield Cell("init", "LS start, depth × scale + offset × mean depth", "depth offset (× mean depth)", o,
                        "depth scale", s, dict(BASE), {}, {}, L2, transform=_scale_offset(s, o))
-    for z0 in grid(quick, [4.0, 6.0], [3.0, 4.0, 4.5, 5.0, 5.5, 6.0, 8.0]):
+    for z0 in grid(quick, [4.0], [3.0, 4.0, 4.5, 5.0, 5.5, 6.0, 8.0]):
         yield Cell("init", "plane start", "plane depth", z0, "start", "plane", dict(BASE), {},
                    {"init": "plane", "init_depth": z0}, L2)
 
