@@ -30,7 +30,9 @@ KNOWN = {
                        "time per fit for every method on the same residuals; compile time apart on the right."),
     "scaling": ("Cost growth",
                 "Fit time, compile time and peak memory of the lm fit against pixel count and number of images "
-                "(log–log, fitted exponent in the legend; one fresh process per point)."),
+                "(log–log, fitted exponent in the legend; one fresh process per point). Peak RSS includes XLA "
+                "compilation: a point whose program came from the persistent cache (compile s small) peaks lower than "
+                "one compiled afresh, so at these sizes memory tracks compilation more than the image."),
     "scaling_64-256": ("Cost growth to 256²",
                        "The same scaling measurement at 64², 128², 256² (the first quick preset, before 256² — 8 min on "
                        "its own here — moved to the full preset)."),
