@@ -244,6 +244,15 @@ def section(results: Path, readme_dir: Path) -> str:
         for s in summary(kind, doc):
             lines += [s, ""]
         rows = [r for r in doc["rows"] if isinstance(r, dict)]
+        if kind == "speed_accuracy":  # by size, the baseline first, then in the order the methods were run
+            order = ["LS + integration", "lm point Lambert", "lm sphere Lambert", "lm point Blinn-Phong",
+                     "lm sphere Blinn-Phong", "lm_generic", "gauss_newton", "dogleg", "jaxopt_lm", "scipy_trf"]
+
+            def rank(label):
+                base = str(label).replace(" c2f", "")
+                return next((i for i, o in enumerate(order) if base == o or base.startswith(o + " ")), len(order))
+
+            rows = sorted(rows, key=lambda r: (r.get("size") or 0, rank(r.get("label")), "c2f" in str(r.get("label"))))
         if rows:
             cols = COLUMNS.get(kind) or generic_columns(rows)
             big = len(rows) > 40
