@@ -1,7 +1,8 @@
 """Speed against accuracy: every fitting method on the same synthetic residuals, in one run.
 
     python benchmarks/speed_accuracy.py --quick    # 64²: baseline, sfs_jax LM (point, sphere,
-                                                   # Blinn–Phong, coarse-to-fine), scipy_trf
+                                                   # Blinn–Phong, coarse-to-fine), the optimistix
+                                                   # solvers, scipy_trf (jaxopt_lm: full preset)
     python benchmarks/speed_accuracy.py            # 64², 128², 256², 512², all variants (hours)
 
 Scene: the synthetic sphere (``data.scene: sphere``, blob albedo, 8 lights on a ring 5 units
@@ -53,9 +54,10 @@ def c2f_levels(size: int) -> int:
     return max(1, (size // 16).bit_length() - 1)
 
 
-#: the quick preset leaves out the matrix-free solvers (lm_generic, gauss_newton, dogleg, jaxopt_lm):
-#: each takes minutes per fit at 64² here (jaxopt_lm: over 5 min for its warm-up and first fits)
+#: the quick preset leaves out jaxopt_lm (over 5 min for its warm-up and first fit at 64² here) and
+#: the Blinn–Phong fit with sphere lights
 QUICK = {"sizes": [64], "labels": {"LS + integration", "lm point Lambert", "lm sphere Lambert", "lm point Blinn-Phong",
+                                  "lm_generic point Lambert", "gauss_newton point Lambert", "dogleg point Lambert",
                                   "scipy_trf point Lambert"}}
 
 
@@ -90,7 +92,7 @@ def plot(rows, path: Path):
     labels = sorted({r["label"] for r in ok}, key=lambda s: [v[0] for v in VARIANTS].index(s.replace(" c2f", "")) + (0.5 if "c2f" in s else 0))
     markers = "osD^v<>pP*hX"
     cmap = plt.get_cmap("viridis")
-    fig, axes = plt.subplots(1, 3, figsize=(17, 5.2), gridspec_kw={"width_ratios": [1, 1, 0.8]})
+    fig, axes = plt.subplots(1, 3, figsize=(17, 6.4), gridspec_kw={"width_ratios": [1, 1, 0.8]})
     for ax, key, ylab in ((axes[0], "model_mean_angular_error_deg", "mean angular error vs true depth map's normals (°)"),
                           (axes[1], "depth_rel_rmse", "depth relative RMSE")):
         for i, lab in enumerate(labels):
@@ -121,7 +123,8 @@ def plot(rows, path: Path):
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_title("accuracy against time (lower left is better; red edge = failed)")
     axes[1].set_title("depth error against time")
-    axes[0].legend(fontsize=7, loc="best")
+    h, l = axes[0].get_legend_handles_labels()
+    fig.legend(h, l, fontsize=8, loc="lower center", ncol=4, frameon=False)
     ax = axes[2]
     comp = [(r["label"], r["size"], r.get("compile_s") or 0.0) for r in ok if r["method"] != "baseline"]
     names = [f"{lab} {s}²" for lab, s, _ in comp]
@@ -133,7 +136,7 @@ def plot(rows, path: Path):
     ax.set_title("compile time")
     ax.grid(True, axis="x", alpha=0.3)
     fig.suptitle("speed_accuracy: synthetic sphere, 8 lights, noise-free, L2; colour = image size", fontsize=10)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.14, 1, 1))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
