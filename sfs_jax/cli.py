@@ -71,7 +71,13 @@ def cmd_fit(args) -> int:
     if "mean_angular_error_deg" in m:
         line += f"; mean angular error {m['mean_angular_error_deg']:.3f} deg (median {m['median_angular_error_deg']:.3f})"
     print(line)
-    print(f"model fitted: light={result.model['light']} reflectance={result.model['reflectance']}")
+    if result.model.get("ladder"):
+        from .selection import ladder_table
+
+        print("model ladder (held-out error: mean data cost per residual on the held-out images):")
+        print(ladder_table(result.model["ladder"]))
+    print(f"model fitted: light={result.model['light']} reflectance={result.model['reflectance']}"
+          + (" (chosen by model: auto)" if result.model.get("selected") else ""))
     print(f"outputs in {path}")
     return 0
 

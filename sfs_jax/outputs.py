@@ -395,7 +395,8 @@ def build_report(result, scene, extra_report: dict | None = None) -> dict:
         "total_steps": int(sum(s["steps"] for s in steps)),
         "final_cost": steps[-1]["cost"] if steps else None,
         "termination": steps[-1]["result"] if steps else "baseline (no solver stages)",
-        "model": dict(result.model),
+        "model": {k: v for k, v in result.model.items() if k != "ladder"},
+        "model_ladder": list(result.model.get("ladder", [])),
         "init": dict(result.init),
         "machine": _machine(),
     }

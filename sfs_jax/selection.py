@@ -1,0 +1,535 @@
+"""No more model than the scene needs: ``model.light: auto`` and ``model.reflectance: auto``.
+
+Families, simplest first (each member contains the one before it):
+    lights       directional ⊂ point ⊂ spot (power falloff, axis and exponent free)
+                 ⊂ sphere (radius free; with the spot falloff when that was kept)
+    reflectance  lambert ⊂ blinn_phong with one global specular strength and shininess
+                 ⊂ blinn_phong with a specular map
+
+The choice climbs the ladder with images held out (every ``model.held_out_every``-th image from
+image 1 carries no residual while choosing):
+
+1. directional against point needs no fit when the lights' positions are known: a directional
+   model is kept when, over the object at its starting depth, every light's direction varies
+   by less than ``model.directional_tolerance_deg`` and its irradiance factor f(l)/att(r) by
+   less than 2 % (:func:`directional_deviation`);
+2. the simplest model is fitted (the configured stages: L2, then the robust loss);
+3. each richer rung is first *probed*: from the last kept fit, its new parameters alone are
+   fitted with the shape held and the albedo eliminated in closed form (variable projection,
+   :func:`projected_residuals`; a small dense LM).  It is kept when that lowers the held-out
+   error by more than ``model.min_improvement`` (relative, against the kept model measured the
+   same way) without raising the BIC; then the rung is fitted in full (shape, albedo and its
+   parameters together) from the start's shape.  Otherwise the climb of that family stops;
+4. the kept model is refitted on all images from its held-out fit (the robust stage).
+
+Held-out error: the mean of the data term's per-residual cost over the held-out images
+(Geman–McClure ρ(x) = x²/(η² + x²) with the fit's η, or x² for L2) — the energy the fit
+minimises, evaluated on images it did not see; the held-out lights' own radii and falloff
+exponents (which no training residual sees) take the median of the fitted lights'.
+BIC = n ln(E/n) + p ln n on the training residuals (n residuals, p free parameters).
+
+Known weakness: an area-light model with the radius free has a shallow valley along (depth
+scale, radius); a fit that starts at a wrong radius can settle at a wrong scale (the choice is
+still right; the shape then carries the error).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import lights as L
+from .camera import backproject
+from .config import Config, StageConfig
+from .energy import residuals, to_physical, to_raw
+from .reflectance import Material
+from .losses import robust_residual
+from .render import SceneParams, render
+from .scene import Scene
+
+__all__ = ["Rung", "select_model", "held_out_images", "directional_deviation", "richer_lights",
+           "held_out_error", "count_parameters"]
+
+#: the extra free variables each rung brings
+RUNG_VARIABLES = {
+    "spot": ("light_axis", "light_exponent"),
+    "sphere": ("light_radius",),
+    "blinn_phong": ("specular", "shininess"),
+    "specular_map": ("specular",),
+}
+#: the falloff exponent a spot rung starts from (f = cos^e ≈ 1: the isotropic point light)
+SPOT_EXPONENT_INIT = 0.05
+
+
+@dataclasses.dataclass
+class Rung:
+    """One candidate model of the ladder and what it scored."""
+
+    name: str
+    model: dict
+    parameters: int
+    train_cost: float | None
+    held_out_error: float | None
+    bic: float | None
+    seconds: float
+    kept: bool
+    note: str = ""
+
+
+# --------------------------------------------------------------------------- pieces
+
+
+def held_out_images(num_images: int, every: int = 4) -> np.ndarray:
+    """(K,) bool: the images held out while choosing — every ``every``-th from image 1 (image 0
+    carries the gauge), none when there are fewer than 4 images."""
+    held = np.zeros(num_images, bool)
+    if num_images >= 4:
+        held[1::every] = True
+    return held
+
+
+def _without(scene: Scene, held) -> Scene:
+    """The scene with the ``held`` images carrying no residual (same shapes, so the compiled
+    solves are shared with the final fit on all images)."""
+    valid = np.ones(scene.images.shape[:3], bool) if scene.valid is None else np.array(scene.valid, bool)
+    valid[np.asarray(held, bool)] = False
+    return dataclasses.replace(scene, valid=valid)
+
+
+def directional_deviation(lights, camera, depth, mask, max_points: int = 4096) -> dict:
+    """How far each point-like light is from a directional one over the object:
+    the largest angle (degrees) between the light direction at a surface point and at the
+    object's centre, and the largest relative spread max/min − 1 of the irradiance factor
+    f(l)/att(r) over the surface."""
+    X = np.asarray(backproject(camera, jnp.asarray(depth)))[np.asarray(mask, bool)]
+    if X.shape[0] > max_points:
+        X = X[np.linspace(0, X.shape[0] - 1, max_points).astype(int)]
+    X = jnp.asarray(X)
+    centre = jnp.mean(X, 0, keepdims=True)
+
+    def one(light):
+        l, e = light.specular_source(X)
+        lc, _ = light.specular_source(centre)
+        # atan2(|l × lc|, l · lc): accurate for small angles, where arccos loses them in float32
+        ang = jnp.degrees(jnp.arctan2(jnp.linalg.norm(jnp.cross(l, lc), axis=-1), jnp.sum(l * lc, -1)))
+        return jnp.max(ang), jnp.max(e) / jnp.maximum(jnp.min(e), 1e-30) - 1.0
+
+    ang, spread = jax.vmap(one)(lights)
+    return {"max_angle_deg": float(jnp.max(ang)), "max_irradiance_spread": float(jnp.max(spread))}
+
+
+def _centre(camera, depth, mask):
+    X = np.asarray(backproject(camera, jnp.asarray(depth)))[np.asarray(mask, bool)]
+    return jnp.asarray(X.mean(0))
+
+
+def richer_lights(lights, rung: str, centre, radius_init: float = 0.1):
+    """The lights of the next rung, equal (or, for the spot rung, nearly so) to ``lights``:
+    ``directional`` (from point-like lights: the direction and irradiance at ``centre``),
+    ``point`` (the data's positions), ``spot`` (a power falloff aimed at ``centre`` with
+    exponent :data:`SPOT_EXPONENT_INIT`), ``sphere`` (radius ``radius_init``, falloff kept)."""
+    dtype = lights.intensity.dtype
+    if rung == "directional":
+        l, e = jax.vmap(lambda li: li.specular_source(centre[None]))(lights)
+        return L.DirectionalLight(l[:, 0], e[:, 0])
+    if rung == "point":
+        if isinstance(lights, L.SphereLight):
+            return L.PointLight(lights.position, lights.intensity, lights.attenuation, lights.falloff)
+        return lights
+    if rung == "spot":
+        axis = centre[None, :] - lights.position
+        k = lights.intensity.shape[0]
+        fall = L.PowerFalloff(axis, jnp.full((k,), SPOT_EXPONENT_INIT, dtype), jnp.full((k,), -1.0, dtype),
+                              jnp.full((k,), 0.02, dtype))
+        return eqx.tree_at(lambda li: li.falloff, lights, fall)
+    if rung == "sphere":
+        k = lights.intensity.shape[0]
+        return L.SphereLight(lights.position, jnp.full((k,), radius_init, dtype), lights.intensity,
+                             lights.attenuation, lights.falloff)
+    raise ValueError(rung)
+
+
+def _specular_material(mat: Material, cfg: Config, per_pixel: bool, shape) -> Material:
+    spec = mat.specular if mat.lobe != "none" else jnp.asarray(cfg.model.specular_init, mat.albedo.dtype)
+    shin = mat.shininess if mat.lobe != "none" else jnp.asarray(cfg.model.shininess_init, mat.albedo.dtype)
+    spec = jnp.broadcast_to(jnp.mean(spec), shape) if per_pixel else jnp.mean(spec)
+    return Material(mat.albedo, spec, shin, mat.ambient, mat.emission, lobe="blinn_phong")
+
+
+def _fill_held_out_lights(params: SceneParams, held) -> SceneParams:
+    """Held-out images carry no residual, so their lights' own parameters (radius, falloff
+    exponent) are not fitted while choosing: give them the median of the fitted lights'."""
+    held = np.asarray(held, bool)
+    if not held.any():
+        return params
+    lights = params.lights
+
+    def fill(x):
+        med = jnp.median(x[~held], axis=0)
+        return jnp.where(jnp.asarray(held).reshape((-1,) + (1,) * (x.ndim - 1)), med, x)
+
+    if isinstance(lights, L.SphereLight):
+        lights = eqx.tree_at(lambda li: li.radius, lights, fill(lights.radius))
+    if isinstance(getattr(lights, "falloff", None), L.PowerFalloff):
+        lights = eqx.tree_at(lambda li: li.falloff.exponent, lights, fill(lights.falloff.exponent))
+    return eqx.tree_at(lambda p: p.lights, params, lights)
+
+
+def _build_problem(scene, cfg, template, names):
+    from .fit import build_problem
+
+    return build_problem(scene, cfg, template, tuple(dict.fromkeys(names)))
+
+
+def count_parameters(model: dict, params: SceneParams, mask) -> int:
+    """Free parameters of a candidate model: depth and albedo (× channels) over the mask, the
+    specular map or the global specular strength and shininess, and the light parameters its
+    rung frees (spot: axis and exponent, sphere: radius, per light)."""
+    m = int(np.sum(np.asarray(mask)))
+    a = jnp.asarray(params.material.albedo)
+    n = m + m * (a.shape[-1] if a.ndim == 3 else 1)
+    k = int(params.lights.intensity.shape[0])
+    if model["reflectance"] != "lambert":
+        n += (m if model.get("specular") == "per_pixel" else 1) + 1
+    if model["light"] in ("spot",) or isinstance(getattr(params.lights, "falloff", None), L.PowerFalloff):
+        n += 4 * k
+    if model["light"] == "sphere":
+        n += k
+    return n
+
+
+def held_out_error(params: SceneParams, scene: Scene, weights, held, eta) -> float:
+    """Mean data-term cost per residual over the ``held`` images (ρ_GM with ``eta``, or the
+    squared residual when ``eta`` is None)."""
+    pred = np.asarray(render(params, scene.camera, jnp.asarray(scene.mask)), np.float64)
+    r = pred - np.asarray(scene.images, np.float64)
+    w = np.asarray(weights, np.float64)
+    if r.ndim == 4:
+        w = w[..., None] * np.ones(r.shape[-1])
+    r, w = r[held], w[held]
+    rho = r * r if eta is None else r * r / (eta * eta + r * r)
+    return float(np.sum(w * rho) / max(np.sum(w), 1.0))
+
+
+def project_albedo(params: SceneParams, problem) -> tuple:
+    """The images are affine in the albedo, I ≈ a·A + B (A, B rendered with albedo 1 and 0);
+    with everything else held, the least-squares albedo of each pixel (and channel) is
+
+        a* = Σ_k w_k A_k (I_k − B_k) / Σ_k w_k A_k²
+
+    over the images that carry a residual (weights w).  Returns (a*, A, B)."""
+    mat = params.material
+    at = lambda v: eqx.tree_at(lambda p: p.material.albedo, params, jnp.broadcast_to(v, jnp.shape(mat.albedo)).astype(mat.albedo.dtype))
+    B = render(at(0.0), problem.camera, problem.mask, problem.visibility)
+    A = render(at(1.0), problem.camera, problem.mask, problem.visibility) - B
+    w = problem.weights if A.ndim == 3 else problem.weights[..., None]
+    I = problem.images
+    a = jnp.sum(w * A * (I - B), 0) / jnp.maximum(jnp.sum(w * A * A, 0), 1e-20)
+    a = jnp.where(jnp.sum(w * A * A, 0) > 0, jnp.clip(a, 1e-4, None), jnp.asarray(mat.albedo) * jnp.ones_like(a))
+    a = a if jnp.ndim(mat.albedo) == a.ndim else a.reshape(jnp.shape(mat.albedo)) if jnp.size(mat.albedo) == a.size else a
+    return a, A, B
+
+
+def projected_residuals(free, problem):
+    """Data residuals (robust when the problem's loss is) with the albedo eliminated by
+    :func:`project_albedo`: a function of the global parameters alone (variable projection)."""
+    params = to_physical(free, problem)
+    a, A, B = project_albedo(params, problem)
+    w = problem.weights if A.ndim == 3 else problem.weights[..., None]
+    r = jnp.sqrt(w) * (problem.images - (a[None] * A + B))
+    return robust_residual(r, problem.loss.eta)
+
+
+@eqx.filter_jit
+def _solve_projected(free0, problem, max_steps: int):
+    import optimistix as optx
+
+    solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8, norm=optx.rms_norm)
+    sol = optx.least_squares(projected_residuals, solver, free0, args=problem, max_steps=max_steps, throw=False)
+    return sol.value, sol.stats["num_steps"]
+
+
+def _with_albedo(params: SceneParams, a) -> SceneParams:
+    return eqx.tree_at(lambda p: p.material.albedo, params, a.astype(params.material.albedo.dtype))
+
+
+# --------------------------------------------------------------------------- the climb
+
+
+class _Ladder:
+    """The state of one climb: the training scene, the kept fit and every rung's score."""
+
+    def __init__(self, scene: Scene, cfg: Config, log):
+        from .fit import _image_scale, _valid_weights
+
+        self.cfg, self.log = cfg, log
+        self.held = held_out_images(scene.num_images, cfg.model.held_out_every)
+        self.scene = scene
+        self.train = _without(scene, self.held) if self.held.any() else scene
+        self.weights = _valid_weights(scene, cfg)
+        self.scale = _image_scale(scene)
+        rel = self.scale if cfg.loss.relative_eta else 1.0
+        self.eta = cfg.loss.eta * rel if cfg.loss.data == "geman_mcclure" else None
+        self.rungs: list[Rung] = []
+        self.model: dict | None = None
+        self.params: SceneParams | None = None
+        self.score: float | None = None
+
+    def _score(self, model, params, problem, free):
+        from .fit import _loss_weights
+
+        last = StageConfig(name="score", free=["depth"], loss=self.cfg.loss.data)  # its loss weights
+        problem = eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale))
+        r = residuals(free, problem)
+        cost = float(sum(jnp.sum(x * x) for x in r))
+        n = int(np.sum(np.asarray(problem.weights) > 0))
+        p = count_parameters(model, params, problem.mask)
+        bic = n * np.log(max(cost, 1e-300) / max(n, 1)) + p * np.log(max(n, 2))
+        held = held_out_error(params, self.scene, self.weights, self.held, self.eta) if self.held.any() else None
+        return cost, held, float(bic), p
+
+    def fit(self, model: dict, template: SceneParams, stages, note: str = "") -> tuple[SceneParams, float]:
+        """Fit the pixel fields under ``model`` from ``template``; record the rung."""
+        from .fit import _fit_level
+
+        cfg = _config_for(self.cfg, model)
+        t0 = time.perf_counter()
+        params, _ = _fit_level(self.train, cfg, template, stages, self.log, False, tag=f"[{_name(model)}]")
+        names = tuple(n for s in stages for n in s.free)
+        problem = _build_problem(self.train, cfg, params, names)
+        free = to_raw(params, tuple(dict.fromkeys(names)), cfg.fit.log_depth)
+        cost, held, bic, p = self._score(model, params, problem, free)
+        return params, Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
+
+    def _problem(self, model, template, names):
+        from .fit import _loss_weights
+
+        cfg = _config_for(self.cfg, model)
+        problem = _build_problem(self.train, cfg, template, tuple(names))
+        last = StageConfig(name="probe", free=list(names), loss=self.cfg.loss.data)
+        return eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale))
+
+    def reference(self, model: dict, params: SceneParams) -> tuple:
+        """The kept model's held-out error measured as a probe measures it (shape held, albedo
+        projected): the (held-out error, BIC) a probe's are compared with."""
+        problem = self._problem(model, params, ("depth",))
+        a, _, _ = project_albedo(params, problem)
+        params = _with_albedo(params, a)
+        problem = self._problem(model, params, ("depth",))
+        _, held, bic, _ = self._score(model, params, problem, {})
+        return held, bic
+
+    def probe(self, model: dict, template: SceneParams, free_names, note: str = "") -> tuple[SceneParams, Rung]:
+        """Fit only ``free_names`` (the rung's new globals) with the shape held at ``template``
+        and the albedo eliminated (:func:`projected_residuals`)."""
+        t0 = time.perf_counter()
+        problem = self._problem(model, template, free_names)
+        free0 = {n: problem.init_raw[n] for n in free_names}
+        value, steps = _solve_projected(free0, problem, self.cfg.fit.max_steps)
+        params = _fill_held_out_lights(to_physical(value, problem), self.held)
+        a, _, _ = project_albedo(params, problem)
+        params = _with_albedo(params, a)
+        if self.log:
+            self.log(f"  probe {_name(model):<22} {', '.join(free_names)} free, shape held, albedo projected: "
+                     f"{int(steps)} steps")
+        # scored with the projected albedo in place (the template's albedo is the last fit's)
+        problem = self._problem(model, params, free_names)
+        cost, held, bic, p = self._score(model, params, problem, {n: problem.init_raw[n] for n in free_names})
+        return params, Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
+
+    def keep(self, model, params, rung: Rung):
+        rung.kept = True
+        self.model, self.params, self.score = dict(model), params, rung.held_out_error
+        self.rungs.append(rung)
+
+    def pays(self, rung: Rung, reference: tuple | None = None) -> bool:
+        """A richer rung pays when it lowers the held-out error (against ``reference``, else
+        the last kept rung's) by more than ``model.min_improvement`` without raising the BIC;
+        with nothing held out, when it lowers the BIC by that fraction."""
+        last = next(r for r in reversed(self.rungs) if r.kept)
+        ref_held, ref_bic = (last.held_out_error, last.bic) if reference is None else reference
+        if rung.held_out_error is not None and ref_held is not None:
+            # and the BIC must not get worse: a held-out gain bought with many more parameters
+            # (a specular map for a few highlights) is overfitting
+            return rung.held_out_error < (1.0 - self.cfg.model.min_improvement) * ref_held and rung.bic <= ref_bic
+        return rung.bic < ref_bic - abs(ref_bic) * self.cfg.model.min_improvement
+
+
+def _name(model: dict) -> str:
+    refl = model["reflectance"]
+    if refl != "lambert" and model.get("specular") == "per_pixel":
+        refl += "+specular_map"
+    return f"{model['light']}/{refl}"
+
+
+def _config_for(cfg: Config, model: dict) -> Config:
+    m = cfg.model.model_copy(update={"light": "data", "reflectance": model["reflectance"],
+                                     "specular": model.get("specular", "global")})
+    return cfg.model_copy(update={"model": m})
+
+
+def _stages(cfg: Config, per_pixel_specular: bool, globals_: tuple = ()) -> list[StageConfig]:
+    """The configured L2 → robust schedule over the pixel fields and the kept rungs' global
+    parameters (``fit_scene`` alternates them with the shape and polishes them jointly)."""
+    from .fit import default_stages
+
+    free = ["depth", "albedo"] + (["specular"] if per_pixel_specular else [])
+    free += [g for g in dict.fromkeys(globals_) if g not in free]
+    base = _config_for(cfg, {"light": "data", "reflectance": "lambert"})
+    return [s.model_copy(update={"free": list(free)}) for s in default_stages(base)]
+
+
+def _rung_globals(model: dict) -> tuple:
+    """The global parameters a model frees beyond the shape and albedo."""
+    out = []
+    if model["light"] == "spot" or model.get("spot"):
+        out += RUNG_VARIABLES["spot"]
+    if model["light"] == "sphere":
+        out += RUNG_VARIABLES["sphere"]
+    if model["reflectance"] != "lambert":
+        out += ["shininess"] if model.get("specular") == "per_pixel" else ["specular", "shininess"]
+    return tuple(out)
+
+
+def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
+    """Climb the model ladder on ``scene`` (see the module docstring) and fit the chosen model
+    on all images; returns the :class:`~sfs_jax.fit.FitResult` with ``model['ladder']``."""
+    from .fit import _as_dtype, _uncrop_params, crop_to_mask, fit_scene, initial_params, light_model_name, model_lights
+
+    t_start = time.perf_counter()
+    full_shape = scene.shape
+    sc, box = crop_to_mask(scene)
+    dtype = jnp.float64 if cfg.fit.dtype == "float64" else jnp.float32
+    lad = _Ladder(sc, cfg, log)
+    say = log or (lambda *_: None)
+    light_auto, refl_auto = cfg.model.light == "auto", cfg.model.reflectance == "auto"
+    data_lights = _as_dtype(sc.lights, dtype)
+    point_like = isinstance(data_lights, (L.PointLight, L.SphereLight))
+
+    # the start: lights from the data (or the configured model), Lambert when reflectance is auto
+    if light_auto:
+        start_light = "point" if point_like else "data"
+        lights = richer_lights(data_lights, "point", None) if point_like else data_lights
+    else:
+        start_light = cfg.model.light
+        lights = _as_dtype(model_lights(sc.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
+    refl0 = "lambert" if refl_auto else cfg.model.reflectance
+    model = {"light": light_model_name(lights), "reflectance": refl0,
+             "specular": cfg.model.specular if refl0 != "lambert" else None}
+    cfg0 = _config_for(cfg, model)
+    template, _ = initial_params(lad.train, cfg0, lights)
+    template = _as_dtype(template, dtype)
+
+    if light_auto and point_like:
+        dev = directional_deviation(lights, sc.camera, template.depth, sc.mask)
+        directional = (dev["max_angle_deg"] < cfg.model.directional_tolerance_deg
+                       and dev["max_irradiance_spread"] < 0.02)
+        note = (f"over the object each light's direction varies by up to {dev['max_angle_deg']:.2f} deg and its "
+                f"irradiance factor by {100 * dev['max_irradiance_spread']:.1f} %: "
+                + ("a directional model suffices" if directional else "a point model is needed"))
+        say(f"model auto: {note}")
+        lad.rungs.append(Rung("directional (analysis)", {"light": "directional"}, 0, None, None, None, 0.0,
+                              directional, note))
+        if directional:
+            centre = _centre(sc.camera, template.depth, sc.mask)
+            lights = richer_lights(lights, "directional", centre)
+            template = eqx.tree_at(lambda p: p.lights, template, lights)
+            model["light"] = "directional"
+
+    def stages_for(m):
+        return _stages(cfg, m.get("specular") == "per_pixel", _rung_globals(m))
+
+    start = template
+    params, rung = lad.fit(model, template, stages_for(model), note="the simplest model: fitted in full")
+    lad.keep(model, params, rung)
+    say(_rung_line(rung))
+
+    def consider(cand, probed, rung, ref):
+        """Keep ``cand`` when its probe pays: refit shape and its globals together under it."""
+        ok = rung.held_out_error is None or np.isfinite(rung.held_out_error)
+        if ok and lad.pays(rung, ref):
+            lad.rungs.append(rung)
+            # the refit starts from the start's shape and albedo with the probed lights and
+            # material: the depth scale is the least observed direction of a near-light fit,
+            # and a model that misfits drifts along it (a point model of area-lit data moves
+            # the object towards the lights), so the last fit's shape is a poor start
+            restart = eqx.tree_at(lambda p: (p.lights, p.material), start,
+                                  (probed.lights, _with_albedo(probed, start.material.albedo).material))
+            params, full = lad.fit(cand, restart, stages_for(cand), note="kept: refitted from the start")
+            if full.held_out_error is not None and not np.isfinite(full.held_out_error):
+                full.note = "refit diverged: dropped"
+                lad.rungs.append(full)
+                say(_rung_line(rung) + "\n" + _rung_line(full))
+                return False
+            lad.keep(cand, params, full)
+            say(_rung_line(rung) + "\n" + _rung_line(full))
+            return True
+        rung.note += (f"; does not pay (kept model measured so: held-out {_fmt(ref[0])}, BIC {_fmt(ref[1])})"
+                      if ref is not None else "; does not pay") if ok else "; diverged"
+        lad.rungs.append(rung)
+        say(_rung_line(rung))
+        return False
+
+    if light_auto and model["light"] == "point":
+        centre = _centre(sc.camera, lad.params.depth, sc.mask)
+        for step in ("spot", "sphere"):
+            cand = dict(lad.model, light=step, spot=lad.model["light"] == "spot" or lad.model.get("spot", False))
+            lts = richer_lights(lad.params.lights, step, centre, cfg.model.light_radius_init)
+            tmpl = eqx.tree_at(lambda p: p.lights, lad.params, lts)
+            ref = lad.reference(lad.model, lad.params)
+            probed, rung = lad.probe(cand, tmpl, RUNG_VARIABLES[step], note="probe: shape held, albedo projected")
+            consider(cand, probed, rung, ref)
+
+    if refl_auto:
+        cand = dict(lad.model, reflectance="blinn_phong", specular="global")
+        tmpl = eqx.tree_at(lambda p: p.material, lad.params,
+                           _specular_material(lad.params.material, cfg, False, sc.shape))
+        ref = lad.reference(lad.model, lad.params)
+        probed, rung = lad.probe(cand, tmpl, RUNG_VARIABLES["blinn_phong"], note="probe: shape held, albedo projected")
+        if consider(cand, probed, rung, ref):
+            cand = dict(lad.model, specular="per_pixel")
+            tmpl = eqx.tree_at(lambda p: p.material, lad.params,
+                               _specular_material(lad.params.material, cfg, True, sc.shape))
+            params, rung = lad.fit(cand, tmpl, stages_for(cand), note="specular map fitted with the shape")
+            if lad.pays(rung) and np.isfinite(rung.held_out_error or 0.0):
+                lad.keep(cand, params, rung)
+            else:
+                rung.note += "; does not pay"
+                lad.rungs.append(rung)
+            say(_rung_line(rung))
+
+    # the chosen model on all images, from its held-out fit
+    chosen = lad.model
+    final_cfg = _config_for(cfg, chosen)
+    final_cfg = final_cfg.model_copy(update={"fit": final_cfg.fit.model_copy(update={
+        "stages": stages_for(chosen)[-1:]})})
+    say(f"model auto: chose {_name(chosen)}; refitting it on all {sc.num_images} images")
+    t_sel = time.perf_counter() - t_start
+    result = fit_scene(scene, final_cfg, log=log, init_params=_uncrop_params(lad.params, box, full_shape))
+    result.model.update({"selected": True, "ladder": [dataclasses.asdict(r) for r in lad.rungs],
+                         "held_out_images": [int(i) for i in np.nonzero(lad.held)[0]],
+                         "selection_s": t_sel})
+    result.timing["selection_s"] = t_sel
+    result.timing["total_s"] = time.perf_counter() - t_start
+    return result
+
+
+def _fmt(x) -> str:
+    return "-" if x is None else f"{x:.4e}"
+
+
+def _rung_line(r: Rung) -> str:
+    return (f"  ladder {r.name:<32} params {r.parameters:7d}  train cost {_fmt(r.train_cost)}  "
+            f"held-out {_fmt(r.held_out_error)}  BIC {_fmt(r.bic)}  {r.seconds:6.1f} s  "
+            f"{'KEPT' if r.kept else '    '}  {r.note}")
+
+
+def ladder_table(ladder: list[dict]) -> str:
+    """The ladder as printed by the CLI: one line per candidate."""
+    return "\n".join(_rung_line(Rung(**r)) for r in ladder)
