@@ -140,6 +140,9 @@ class Results:
         return self.doc["rows"]
 
     def add(self, row: dict) -> dict:
+        """Append a row (it carries the machine and the run it came from) and save the file."""
+        row.setdefault("machine", self.doc["machine"])
+        row.setdefault("run_started", self.doc["started"])
         self.rows.append(row)
         self.save()
         return row

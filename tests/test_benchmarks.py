@@ -29,7 +29,9 @@ def test_results_file_is_written_after_every_row(tmp_path):
     res.add({"a": 1.0, "nan": float("nan")})
     doc = json.loads((tmp_path / "fake.json").read_text())
     assert doc["benchmark"] == "fake" and doc["preset"] == "quick" and "machine" in doc
-    assert doc["rows"] == [{"a": 1.0, "nan": None}]  # NaN stored as null: valid JSON
+    row = doc["rows"][0]
+    assert row["a"] == 1.0 and row["nan"] is None  # NaN stored as null: valid JSON
+    assert row["machine"]["cores"] >= 1 and row["machine"]["jax"] and row["run_started"] == doc["started"]
 
 
 def test_failure_reasons():
