@@ -1,7 +1,7 @@
 """Stability maps: where each method fails.  Heatmaps of the mean angular error over pairs of
 scene and fit settings, failures (NaN, exception, divergence, error > 5°) marked.
 
-    python benchmarks/stability.py --quick     # 1–3 values per axis, the cheap panels (~7 min here)
+    python benchmarks/stability.py --quick     # 1–3 values per axis, the cheap panels (~4 min warm cache)
     python benchmarks/stability.py             # finer grids, every panel (an hour or more)
     python benchmarks/stability.py --sweeps noise_lights init
 
