@@ -148,3 +148,27 @@ def test_auto_picks_blinn_phong_where_highlights_exist():
     assert res.model["specular"] == "global", table
     assert "point/blinn_phong+specular_map" in table
     assert res.model["light"] == "point"
+
+
+@pytest.mark.slow
+def test_cli_auto_prints_the_ladder_and_reports_what_it_fitted(tmp_path, capsys):
+    import json
+
+    from sfs_jax.cli import main
+
+    cfg = tmp_path / "auto.yaml"
+    cfg.write_text("data: {format: synthetic, scene: sphere, size: 32, num_lights: 8, albedo: blobs, noise: 0.002}\n"
+                   "model: {light: auto, reflectance: auto}\nfit: {max_steps: 30}\n")
+    out = tmp_path / "run"
+    assert main(["fit", str(cfg), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "model ladder" in printed and "(chosen by model: auto)" in printed
+    rep = json.loads((out / "report.json").read_text())
+    ladder = rep["model_ladder"]
+    kept = [r for r in ladder if r["kept"]]
+    # the report's model is the last kept rung, and that is what the final stages fitted
+    assert kept[-1]["model"]["light"] == rep["model"]["light"] == "point"
+    assert kept[-1]["model"]["reflectance"] == rep["model"]["reflectance"] == "lambert"
+    assert all({"name", "parameters", "train_cost", "held_out_error", "bic", "seconds", "kept"} <= set(r) for r in ladder)
+    assert [s["name"] for s in rep["steps"]] == ["robust"]
+    assert rep["timing"]["selection_s"] > 0
