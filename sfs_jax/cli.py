@@ -1,8 +1,9 @@
-"""Command line: ``sfs-jax fit | render | integrate``.
+"""Command line: ``sfs-jax fit | render | integrate | rig``.
 
     sfs-jax fit CONFIG.yaml [--set key.sub=value ...] [--out DIR] [--overwrite] [--verbose]
     sfs-jax render CONFIG.yaml --out DIR [--set ...] [--overwrite]
     sfs-jax integrate NORMALS --mask MASK [--K K.txt] --out DIR [--method ...] [--overwrite]
+    sfs-jax rig RIG.yaml [--out DIR] [--overwrite]
 
 Errors in the input (config keys and values, files, shapes) print one line naming the problem
 and the fix, and exit with status 2; nothing is written.
