@@ -224,17 +224,25 @@ def config_from_dict(raw: dict, source: str = "config") -> Config:
         raise ConfigError(_format_error(err, source)) from None
 
 
-def load_config(path, overrides: list[str] | None = None) -> Config:
-    """Read and validate a YAML config; ``overrides`` are ``key.sub=value`` strings."""
+def read_yaml_mapping(path, what: str = "config file", example: str = "configs/",
+                      sections: str = "sections (data, model, fit, ...)") -> dict:
+    """A YAML file's top-level mapping, or a one-line ConfigError naming the file and the fix."""
     path = Path(path)
     if not path.is_file():
-        raise ConfigError(f"config file {str(path)!r} not found: give the path of a YAML file (see configs/)")
+        raise ConfigError(f"{what} {str(path)!r} not found: give the path of a YAML file (see {example})")
     try:
         raw = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: the top level must be a mapping of sections (data, model, fit, ...)")
+        raise ConfigError(f"{path}: the top level must be a mapping of {sections}")
+    return raw
+
+
+def load_config(path, overrides: list[str] | None = None) -> Config:
+    """Read and validate a YAML config; ``overrides`` are ``key.sub=value`` strings."""
+    path = Path(path)
+    raw = read_yaml_mapping(path)
     raw = apply_overrides(raw, overrides or [])
     cfg = config_from_dict(raw, str(path))
     if cfg.data.path and not Path(cfg.data.path).is_absolute():

@@ -35,7 +35,6 @@ from typing import Literal
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
-import yaml
 from pydantic import Field, ValidationError, model_validator
 
 from . import lights as L
@@ -196,15 +195,9 @@ def rig_from_dict(raw: dict, source: str = "rig") -> RigConfig:
 
 def load_rig(path) -> RigConfig:
     """Read and validate a rig YAML file (see ``configs/rig_ring.yaml``)."""
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"rig file {str(path)!r} not found: give the path of a YAML rig (see configs/rig_ring.yaml)")
-    try:
-        raw = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as e:
-        raise ConfigError(f"{path}: not valid YAML ({str(e).splitlines()[0]})") from None
-    if not isinstance(raw, dict):
-        raise ConfigError(f"{path}: the top level must be a mapping (lights or ring, object, camera, analysis)")
+    from .config import read_yaml_mapping
+
+    raw = read_yaml_mapping(path, "rig file", "configs/rig_ring.yaml", "keys (lights or ring, object, camera, analysis)")
     return rig_from_dict(raw, str(path))
 
 

@@ -52,8 +52,12 @@ def test_load_config_errors(tmp_path):
         load_config(lst)
 
 
-def test_demo_config_is_valid():
+def test_every_shipped_config_is_valid():
     from pathlib import Path
 
-    for path in sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml")):
-        load_config(path)
+    from sfs_jax.rig import load_rig
+
+    paths = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
+    assert any(p.name == "demo.yaml" for p in paths)
+    for path in paths:
+        (load_rig if path.name.startswith("rig_") else load_config)(path)
