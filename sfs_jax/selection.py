@@ -20,7 +20,9 @@ image 1 carries no residual while choosing):
    error by more than ``model.min_improvement`` (relative, against the kept model measured the
    same way) without raising the BIC; then the rung is fitted in full (shape, albedo and its
    parameters together) from the start's shape.  Otherwise the climb of that family stops;
-4. the kept model is refitted on all images from its held-out fit (the robust stage).
+4. the chosen model is fitted on all images: the simplest model by polishing its held-out fit
+   (the robust stage), a richer one in full from the start's shape with its fitted lights and
+   material.
 
 Held-out error: the mean of the data term's per-residual cost over the held-out images
 (Geman–McClure ρ(x) = x²/(η² + x²) with the fit's η, or x² for L2) — the energy the fit
@@ -448,6 +450,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     start = template
     params, rung = lad.fit(model, template, stages_for(model), note="the simplest model: fitted in full")
     lad.keep(model, params, rung)
+    base_model = dict(model)
     say(_rung_line(rung))
 
     def consider(cand, probed, rung, ref):
@@ -504,14 +507,22 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
                 lad.rungs.append(rung)
             say(_rung_line(rung))
 
-    # the chosen model on all images, from its held-out fit
+    # the chosen model on all images: the simplest model polishes its held-out fit; a richer one
+    # is fitted in full from the start's shape with its fitted lights and material (on fewer
+    # images the (depth scale, light radius) valley is flatter, and its held-out fit may have
+    # settled at a wrong scale)
     chosen = lad.model
     final_cfg = _config_for(cfg, chosen)
-    final_cfg = final_cfg.model_copy(update={"fit": final_cfg.fit.model_copy(update={
-        "stages": stages_for(chosen)[-1:]})})
-    say(f"model auto: chose {_name(chosen)}; refitting it on all {sc.num_images} images")
+    if chosen == base_model:
+        init, stages, how = lad.params, stages_for(chosen)[-1:], "polishing its held-out fit"
+    else:
+        init = eqx.tree_at(lambda p: (p.lights, p.material), start,
+                           (lad.params.lights, _with_albedo(lad.params, start.material.albedo).material))
+        stages, how = stages_for(chosen), "fitting it in full from the start"
+    final_cfg = final_cfg.model_copy(update={"fit": final_cfg.fit.model_copy(update={"stages": stages})})
+    say(f"model auto: chose {_name(chosen)}; {how} on all {sc.num_images} images")
     t_sel = time.perf_counter() - t_start
-    result = fit_scene(scene, final_cfg, log=log, init_params=_uncrop_params(lad.params, box, full_shape))
+    result = fit_scene(scene, final_cfg, log=log, init_params=_uncrop_params(init, box, full_shape))
     result.model.update({"selected": True, "ladder": [dataclasses.asdict(r) for r in lad.rungs],
                          "held_out_images": [int(i) for i in np.nonzero(lad.held)[0]],
                          "selection_s": t_sel})
