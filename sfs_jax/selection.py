@@ -6,8 +6,8 @@ Families, simplest first (each member contains the one before it):
     reflectance  lambert ⊂ blinn_phong with one global specular strength and shininess
                  ⊂ blinn_phong with a specular map
 
-The choice climbs the ladder with images held out (every ``model.held_out_every``-th image from
-image 1 carries no residual while choosing):
+The choice climbs the ladder.  Every full fit uses all images; every ``model.held_out_every``-th
+image (from image 1) is held out of the *probes* and scored on:
 
 1. directional against point needs no fit when the lights' positions are known: a directional
    model is kept when, over the object at its starting depth, every light's direction varies
@@ -15,14 +15,14 @@ image 1 carries no residual while choosing):
    less than 2 % (:func:`directional_deviation`);
 2. the simplest model is fitted (the configured stages: L2, then the robust loss);
 3. each richer rung is first *probed*: from the last kept fit, its new parameters alone are
-   fitted with the shape held and the albedo eliminated in closed form (variable projection,
-   :func:`projected_residuals`; a small dense LM).  It is kept when that lowers the held-out
-   error by more than ``model.min_improvement`` (relative, against the kept model measured the
-   same way) without raising the BIC; then the rung is fitted in full (shape, albedo and its
-   parameters together) from the start's shape.  Otherwise the climb of that family stops;
-4. the chosen model is fitted on all images: the simplest model by polishing its held-out fit
-   (the robust stage), a richer one in full from the start's shape with its fitted lights and
-   material.
+   fitted on the training images with the shape held and the albedo eliminated in closed form
+   (variable projection, :func:`projected_residuals`; a small dense LM).  It is kept when that
+   lowers the held-out error by more than ``model.min_improvement`` (relative, against the kept
+   model measured the same way) without raising the BIC; then the rung is fitted in full
+   (shape, albedo and its parameters together) from the start's shape with the probed values.
+   Otherwise the climb of that family stops;
+4. the last kept fit is the result (when nothing richer pays, auto costs the plain fit plus
+   the probes).
 
 Held-out error: the mean of the data term's per-residual cost over the held-out images
 (Geman–McClure ρ(x) = x²/(η² + x²) with the fit's η, or x² for L2) — the energy the fit
@@ -267,9 +267,11 @@ def _with_albedo(params: SceneParams, a) -> SceneParams:
 class _Ladder:
     """The state of one climb: the training scene, the kept fit and every rung's score."""
 
-    def __init__(self, scene: Scene, cfg: Config, log):
+    def __init__(self, whole: Scene, scene: Scene, box, cfg: Config, log):
         from .fit import _image_scale, _valid_weights
 
+        self.whole, self.box = whole, box  # the uncropped scene (fit_scene crops it again)
+        self.last_result = None
         self.cfg, self.log = cfg, log
         self.held = held_out_images(scene.num_images, cfg.model.held_out_every)
         self.scene = scene
@@ -296,17 +298,20 @@ class _Ladder:
         held = held_out_error(params, self.scene, self.weights, self.held, self.eta) if self.held.any() else None
         return cost, held, float(bic), p
 
-    def fit(self, model: dict, template: SceneParams, stages, note: str = "") -> tuple[SceneParams, float]:
-        """Fit the pixel fields under ``model`` from ``template``; record the rung."""
-        from .fit import _fit_level
+    def fit(self, model: dict, template: SceneParams, stages, note: str = "") -> tuple[SceneParams, Rung]:
+        """Fit ``model`` from ``template`` on all images (``fit_scene`` with these stages); keep
+        the FitResult, and score the fit on the training images like a probe."""
+        from .fit import _crop_params, _uncrop_params, fit_scene
 
         cfg = _config_for(self.cfg, model)
+        cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"stages": list(stages)})})
         t0 = time.perf_counter()
-        params, _ = _fit_level(self.train, cfg, template, stages, self.log, False, tag=f"[{_name(model)}]")
-        names = tuple(n for s in stages for n in s.free)
-        problem = _build_problem(self.train, cfg, params, names)
-        free = to_raw(params, tuple(dict.fromkeys(names)), cfg.fit.log_depth)
-        cost, held, bic, p = self._score(model, params, problem, free)
+        self.last_result = fit_scene(self.whole, cfg, log=self.log,
+                                     init_params=_uncrop_params(template, self.box, self.whole.shape))
+        params = _crop_params(self.last_result.params, self.box)
+        names = tuple(dict.fromkeys(n for s in stages for n in s.free))
+        problem = self._problem(model, params, names)
+        cost, held, bic, p = self._score(model, params, problem, {n: problem.init_raw[n] for n in names})
         return params, Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
 
     def _problem(self, model, template, names):
@@ -346,6 +351,7 @@ class _Ladder:
         return params, Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
 
     def keep(self, model, params, rung: Rung):
+        self.kept_result = self.last_result
         rung.kept = True
         self.model, self.params, self.score = dict(model), params, rung.held_out_error
         self.rungs.append(rung)
@@ -402,13 +408,12 @@ def _rung_globals(model: dict) -> tuple:
 def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     """Climb the model ladder on ``scene`` (see the module docstring) and fit the chosen model
     on all images; returns the :class:`~sfs_jax.fit.FitResult` with ``model['ladder']``."""
-    from .fit import _as_dtype, _uncrop_params, crop_to_mask, fit_scene, initial_params, light_model_name, model_lights
+    from .fit import _as_dtype, crop_to_mask, initial_params, light_model_name, model_lights
 
     t_start = time.perf_counter()
-    full_shape = scene.shape
     sc, box = crop_to_mask(scene)
     dtype = jnp.float64 if cfg.fit.dtype == "float64" else jnp.float32
-    lad = _Ladder(sc, cfg, log)
+    lad = _Ladder(scene, sc, box, cfg, log)
     say = log or (lambda *_: None)
     light_auto, refl_auto = cfg.model.light == "auto", cfg.model.reflectance == "auto"
     data_lights = _as_dtype(sc.lights, dtype)
@@ -416,16 +421,14 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
 
     # the start: lights from the data (or the configured model), Lambert when reflectance is auto
     if light_auto:
-        start_light = "point" if point_like else "data"
         lights = richer_lights(data_lights, "point", None) if point_like else data_lights
     else:
-        start_light = cfg.model.light
         lights = _as_dtype(model_lights(sc.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
     refl0 = "lambert" if refl_auto else cfg.model.reflectance
     model = {"light": light_model_name(lights), "reflectance": refl0,
              "specular": cfg.model.specular if refl0 != "lambert" else None}
     cfg0 = _config_for(cfg, model)
-    template, _ = initial_params(lad.train, cfg0, lights)
+    template, _ = initial_params(sc, cfg0, lights)
     template = _as_dtype(template, dtype)
 
     if light_auto and point_like:
@@ -450,7 +453,6 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     start = template
     params, rung = lad.fit(model, template, stages_for(model), note="the simplest model: fitted in full")
     lad.keep(model, params, rung)
-    base_model = dict(model)
     say(_rung_line(rung))
 
     def consider(cand, probed, rung, ref):
@@ -507,22 +509,11 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
                 lad.rungs.append(rung)
             say(_rung_line(rung))
 
-    # the chosen model on all images: the simplest model polishes its held-out fit; a richer one
-    # is fitted in full from the start's shape with its fitted lights and material (on fewer
-    # images the (depth scale, light radius) valley is flatter, and its held-out fit may have
-    # settled at a wrong scale)
+    # every full fit was on all images: the last kept one is the result
     chosen = lad.model
-    final_cfg = _config_for(cfg, chosen)
-    if chosen == base_model:
-        init, stages, how = lad.params, stages_for(chosen)[-1:], "polishing its held-out fit"
-    else:
-        init = eqx.tree_at(lambda p: (p.lights, p.material), start,
-                           (lad.params.lights, _with_albedo(lad.params, start.material.albedo).material))
-        stages, how = stages_for(chosen), "fitting it in full from the start"
-    final_cfg = final_cfg.model_copy(update={"fit": final_cfg.fit.model_copy(update={"stages": stages})})
-    say(f"model auto: chose {_name(chosen)}; {how} on all {sc.num_images} images")
+    say(f"model auto: chose {_name(chosen)}")
     t_sel = time.perf_counter() - t_start
-    result = fit_scene(scene, final_cfg, log=log, init_params=_uncrop_params(init, box, full_shape))
+    result = lad.kept_result
     result.model.update({"selected": True, "ladder": [dataclasses.asdict(r) for r in lad.rungs],
                          "held_out_images": [int(i) for i in np.nonzero(lad.held)[0]],
                          "selection_s": t_sel})

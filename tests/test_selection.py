@@ -170,5 +170,5 @@ def test_cli_auto_prints_the_ladder_and_reports_what_it_fitted(tmp_path, capsys)
     assert kept[-1]["model"]["light"] == rep["model"]["light"] == "point"
     assert kept[-1]["model"]["reflectance"] == rep["model"]["reflectance"] == "lambert"
     assert all({"name", "parameters", "train_cost", "held_out_error", "bic", "seconds", "kept"} <= set(r) for r in ladder)
-    assert [s["name"] for s in rep["steps"]] == ["robust"]
+    assert [s["name"] for s in rep["steps"]] == ["l2", "robust"]  # the simplest model's own fit
     assert rep["timing"]["selection_s"] > 0
