@@ -207,14 +207,28 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
         depth = jnp.full(scene.shape, z0)
         albedo = None
     else:
-        if isinstance(lights, L.DirectionalLight):
-            dirs = lights.direction * lights.intensity[:, None]
-            normals, albedo = woodham(images, dirs, mask, valid)
-            depth = integrate_normals(normals, mask, scene.camera, method=cfg.fit.integrator, median_depth=z0)
-        else:
-            normals, albedo, depth = near_light_ps(images, lights, scene.camera, mask, z0,
-                                                   iterations=cfg.fit.baseline_iterations, valid=valid,
-                                                   method=cfg.fit.integrator)
+        def least_squares(ims):
+            if isinstance(lights, L.DirectionalLight):
+                dirs = lights.direction * lights.intensity[:, None]
+                n, a = woodham(ims, dirs, mask, _without_highlights(ims, valid, cfg))
+                z = integrate_normals(n, mask, scene.camera, method=cfg.fit.integrator, median_depth=z0)
+                return n, a, z
+            return near_light_ps(ims, lights, scene.camera, mask, z0, iterations=cfg.fit.baseline_iterations,
+                                 valid=_without_highlights(ims, valid, cfg), method=cfg.fit.integrator)
+
+        normals, albedo, depth = least_squares(images)
+        if cfg.model.reflectance in ("blinn_phong", "phong"):
+            # specular-compensated least squares: the lobe estimated at the current shape is
+            # taken off the images and the Lambert solve repeated on what is left
+            for _ in range(SPECULAR_REFINE):
+                zc = jnp.where(mask & jnp.isfinite(depth) & (depth > 0), depth, z0)
+                est = _estimate_lobe(scene, cfg, zc, albedo, lights, valid, return_image=True)
+                if est is None:
+                    break
+                sp, _, f = est
+                f = jnp.asarray(f, images.dtype)
+                comp = images - sp * (f if images.ndim == 3 else f[..., None])
+                normals, albedo, depth = least_squares(comp)
         if scene.camera.orthographic:
             # orthographic depth has a free shift: keep every point in front of the camera
             nearest = jnp.min(jnp.where(mask, depth, jnp.inf))
@@ -238,8 +252,110 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
     if cfg.model.albedo == "uniform":
         am = jnp.where(mask if albedo.ndim == 2 else mask[..., None], albedo, jnp.nan)
         albedo = jnp.broadcast_to(jnp.nanmedian(am, axis=(0, 1)), albedo.shape)
-    params = SceneParams(depth, _material(scene, cfg, albedo), lights, jnp.ones(k))
+    material = _material(scene, cfg, albedo)
+    if material.lobe != "none" and mode != "truth":
+        est = _estimate_lobe(scene, cfg, depth, albedo, lights, valid)
+        if est is not None:
+            spec, shin = est
+            info["specular_init"], info["shininess_init"] = spec, shin
+            spec = jnp.full(jnp.shape(material.specular), spec, material.albedo.dtype)
+            material = eqx.tree_at(lambda m: (m.specular, m.shininess), material,
+                                   (spec, jnp.asarray(shin, material.albedo.dtype)))
+    params = SceneParams(depth, material, lights, jnp.ones(k))
     return params, info
+
+
+#: rounds of specular-compensated least squares in the start of a specular model
+SPECULAR_REFINE = 3
+
+#: observations per pixel the least-squares start of a specular model leaves out (the brightest)
+HIGHLIGHT_DROP = 2
+
+
+def _without_highlights(images, valid, cfg: Config):
+    """``valid`` less each pixel's :data:`HIGHLIGHT_DROP` brightest observations when the model
+    has a specular lobe (classic photometric stereo's highlight rejection): least squares
+    otherwise bends the normals and albedo towards the highlights, and the fit starts in the
+    wrong basin.  At least 3 valid observations per pixel are kept; Lambert models are
+    unchanged."""
+    if cfg.model.reflectance not in ("blinn_phong", "phong"):
+        return valid
+    grey = images if images.ndim == 3 else images.mean(-1)
+    k = grey.shape[0]
+    drop = min(HIGHLIGHT_DROP, max(k - 5, 0))
+    if drop == 0:
+        return valid
+    g = jnp.where(valid, grey, -jnp.inf)
+    # rank of each observation from the brightest (0) down, among the valid ones
+    rank = jnp.argsort(jnp.argsort(-g, axis=0), axis=0)
+    count = jnp.sum(valid, axis=0)
+    d = jnp.clip(count - 3, 0, drop)
+    return valid & (rank >= d[None])
+
+
+#: shininess values the start of a specular model chooses from
+_SHININESS_GRID = np.geomspace(1.0, 500.0, 48)
+
+
+def _estimate_lobe(scene: Scene, cfg: Config, depth, albedo, lights, valid, return_image: bool = False):
+    """A start for the global specular strength s and shininess α at the least-squares shape,
+    by variable projection: for each α of a grid, the per-pixel albedo and the global s that
+    best explain the images (I_k = a·E_k + s·f_k(α), linear in both) are solved in closed
+    form; the α of least residual wins.  The config's values are kept when it sets them
+    (``model.specular_init``/``shininess_init``) or when the images show no lobe (s ≤ 0).
+
+    Without this the fit starts at s = 0.1, α = 20 against highlights of s = 0.5, α = 30: the
+    pixel step bends shape and albedo to the wrong lobe, the depth scale drifts (relative
+    depth error 0.15 at 32²) and the alternation stalls at 2.5–5.6° (issue 3)."""
+    from .render import render
+
+    fixed = cfg.model.model_fields_set & {"specular_init", "shininess_init"}
+    if fixed == {"specular_init", "shininess_init"}:
+        return None
+    mask = np.asarray(scene.mask, bool)
+    images = np.asarray(scene.images, np.float64)
+    grey = images if images.ndim == 3 else images.mean(-1)
+    w = np.asarray(valid, bool) & mask[None]
+    k = scene.num_images
+    cam = scene.camera
+    ones = jnp.ones(scene.shape, jnp.asarray(depth).dtype)
+    lam = np.asarray(render(SceneParams(depth, Material(ones, lobe="none"), lights, jnp.ones(k)), cam, scene.mask))
+    lam = lam if lam.ndim == 3 else lam[..., 0]
+    lam = np.where(w, lam, 0.0)
+    y = np.where(w, grey, 0.0)
+    den = np.maximum(np.sum(lam * lam, 0), 1e-30)
+
+    def perp(x):  # x less its projection on each pixel's Lambert column E
+        return x - lam * (np.sum(lam * x, 0) / den)[None]
+
+    yp = perp(y)
+    lobe = cfg.model.reflectance
+
+    def trial(alpha):  # (cost, s, α, lobe image f) of the best s at this α, or None
+        mat = Material(ones, 1.0, float(alpha), lobe=lobe)
+        f = np.asarray(render(SceneParams(depth, mat, lights, jnp.ones(k)), cam, scene.mask))
+        f = np.where(w, (f if f.ndim == 3 else f[..., 0]) - lam, 0.0)
+        fp = perp(f)
+        ff = float(np.sum(fp * fp))
+        if ff <= 0:
+            return None
+        s = cfg.model.specular_init if "specular_init" in fixed else float(np.sum(fp * yp)) / ff
+        return (float(np.sum((yp - s * fp) ** 2)), s, float(alpha), f) if s > 0 else None
+
+    if "shininess_init" in fixed:
+        grid = [cfg.model.shininess_init]
+    else:
+        grid = list(_SHININESS_GRID)
+    tried = [t for t in map(trial, grid) if t is not None]
+    best = min(tried, key=lambda t: t[0]) if tried else None
+    if best is not None and "shininess_init" not in fixed:
+        # a finer grid about the coarse grid's best
+        step = float(_SHININESS_GRID[1] / _SHININESS_GRID[0])
+        fine = [t for t in map(trial, best[2] * step ** np.linspace(-1.0, 1.0, 10)[1:-1]) if t is not None]
+        best = min(fine + [best], key=lambda t: t[0])
+    if best is None:
+        return None
+    return (best[1], best[2], best[3]) if return_image else (best[1], best[2])
 
 
 # --------------------------------------------------------------------------- stages

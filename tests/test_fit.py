@@ -148,3 +148,42 @@ def test_coarse_to_fine_fit_reaches_the_plain_fits_accuracy(sphere32):
     assert c2f.init["levels"] == [[s // 2 for s in c2f.init["levels"][1]], c2f.init["levels"][1]]
     assert c2f.metrics["model_mean_angular_error_deg"] < max(2.0 * plain.metrics["model_mean_angular_error_deg"], 0.05)
     assert c2f.metrics["depth_rel_rmse"] < 1e-3
+
+
+# --------------------------------------------------------------------------- Blinn–Phong (issue 3)
+
+
+@pytest.fixture(scope="module")
+def highlights32():
+    return make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", reflectance="blinn_phong",
+                      specular=0.5, shininess=30.0)
+
+
+def test_specular_start_estimates_the_lobe(highlights32):
+    """The least-squares start of a Blinn–Phong model leaves out each pixel's brightest
+    observations, estimates (s, α) by variable projection and takes the lobe off the images
+    before solving again: it starts near s = 0.5, α = 30 instead of the config's 0.1, 20."""
+    cfg = _cfg(model={"reflectance": "blinn_phong"})
+    from sfs_jax.fit import model_lights
+
+    params, info = initial_params(highlights32, cfg, model_lights(highlights32.lights, "point"))
+    assert abs(float(np.mean(params.material.specular)) - 0.5) < 0.025
+    assert abs(float(params.material.shininess) - 30.0) < 1.5
+    # a value the config sets is kept
+    cfg = _cfg(model={"reflectance": "blinn_phong", "specular_init": 0.1, "shininess_init": 20.0})
+    params, _ = initial_params(highlights32, cfg, model_lights(highlights32.lights, "point"))
+    assert float(np.mean(params.material.specular)) == pytest.approx(0.1)
+    assert float(params.material.shininess) == pytest.approx(20.0)
+
+
+@pytest.mark.slow
+def test_blinn_phong_highlights_are_fitted(highlights32):
+    """Issue 3: noise-free Blinn–Phong highlights (s = 0.5, α = 30) under point lights are fitted
+    to ≤ 0.2° of the true depth map's normals (from the config's s = 0.1, α = 20 start the
+    fit ended at 4.9°, the depth scale drifting by 15%)."""
+    res = fit_scene(highlights32, _cfg(model={"reflectance": "blinn_phong"}, fit={"max_steps": 40}), log=None)
+    m = res.metrics
+    assert m["model_mean_angular_error_deg"] < 0.2
+    assert m["depth_rel_rmse"] < 0.01
+    assert float(res.params.material.specular) == pytest.approx(0.5, rel=0.02)
+    assert float(res.params.material.shininess) == pytest.approx(30.0, rel=0.02)
