@@ -293,6 +293,19 @@ def _without_highlights(images, valid, cfg: Config):
     return valid & (rank >= d[None])
 
 
+@eqx.filter_jit
+def _lobe_images(depth, shininess, lights, camera, mask, lobe: str):
+    """The images of the lobe alone, s = 1, albedo 0 (grey: (K, H, W)); one compile for every α."""
+    from .render import render
+
+    ones = jnp.ones(depth.shape, depth.dtype)
+    k = jnp.shape(jax.tree.leaves(lights)[0])[0]
+    on = render(SceneParams(depth, Material(ones, 1.0, shininess, lobe=lobe), lights, jnp.ones(k, depth.dtype)), camera, mask)
+    off = render(SceneParams(depth, Material(ones, 0.0, shininess, lobe=lobe), lights, jnp.ones(k, depth.dtype)), camera, mask)
+    d = on - off
+    return d if d.ndim == 3 else d[..., 0]
+
+
 #: shininess values the start of a specular model chooses from
 _SHININESS_GRID = np.geomspace(1.0, 500.0, 48)
 
@@ -332,9 +345,8 @@ def _estimate_lobe(scene: Scene, cfg: Config, depth, albedo, lights, valid, retu
     lobe = cfg.model.reflectance
 
     def trial(alpha):  # (cost, s, α, lobe image f) of the best s at this α, or None
-        mat = Material(ones, 1.0, float(alpha), lobe=lobe)
-        f = np.asarray(render(SceneParams(depth, mat, lights, jnp.ones(k)), cam, scene.mask))
-        f = np.where(w, (f if f.ndim == 3 else f[..., 0]) - lam, 0.0)
+        f = np.asarray(_lobe_images(depth, jnp.asarray(alpha, ones.dtype), lights, cam, jnp.asarray(scene.mask), lobe))
+        f = np.where(w, f, 0.0)
         fp = perp(f)
         ff = float(np.sum(fp * fp))
         if ff <= 0:
