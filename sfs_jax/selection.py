@@ -26,8 +26,8 @@ image (from image 1) is held out of the *probes* and scored on:
 
 Held-out error: the mean of the data term's per-residual cost over the held-out images
 (Geman–McClure ρ(x) = x²/(η² + x²) with the fit's η, or x² for L2) — the energy the fit
-minimises, evaluated on images it did not see; the held-out lights' own radii and falloff
-exponents (which no training residual sees) take the median of the fitted lights'.
+minimises, evaluated on images it did not see (a probe fits one radius or falloff exponent
+shared by all lights, so the held-out images' lights have it too).
 BIC = n ln(E/n) + p ln n on the training residuals (n residuals, p free parameters).
 
 Known weakness: an area-light model with the radius free has a shallow valley along (depth
@@ -64,6 +64,13 @@ RUNG_VARIABLES = {
     "sphere": ("light_radius",),
     "blinn_phong": ("specular", "shininess"),
     "specular_map": ("specular",),
+}
+#: what a probe of each rung fits: one value shared by all lights (an LED ring's lights are
+#: alike; the held-out images' lights get it too), spot lights aimed at the object
+PROBE_VARIABLES = {
+    "spot": ("light_exponent",),
+    "sphere": ("light_radius",),
+    "blinn_phong": ("specular", "shininess"),
 }
 #: the falloff exponent a spot rung starts from (f = cos^e ≈ 1: the isotropic point light)
 SPOT_EXPONENT_INIT = 0.05
@@ -164,25 +171,6 @@ def _specular_material(mat: Material, cfg: Config, per_pixel: bool, shape) -> Ma
     return Material(mat.albedo, spec, shin, mat.ambient, mat.emission, lobe="blinn_phong")
 
 
-def _fill_held_out_lights(params: SceneParams, held) -> SceneParams:
-    """Held-out images carry no residual, so their lights' own parameters (radius, falloff
-    exponent) are not fitted while choosing: give them the median of the fitted lights'."""
-    held = np.asarray(held, bool)
-    if not held.any():
-        return params
-    lights = params.lights
-
-    def fill(x):
-        med = jnp.median(x[~held], axis=0)
-        return jnp.where(jnp.asarray(held).reshape((-1,) + (1,) * (x.ndim - 1)), med, x)
-
-    if isinstance(lights, L.SphereLight):
-        lights = eqx.tree_at(lambda li: li.radius, lights, fill(lights.radius))
-    if isinstance(getattr(lights, "falloff", None), L.PowerFalloff):
-        lights = eqx.tree_at(lambda li: li.falloff.exponent, lights, fill(lights.falloff.exponent))
-    return eqx.tree_at(lambda p: p.lights, params, lights)
-
-
 def _build_problem(scene, cfg, template, names):
     from .fit import build_problem
 
@@ -238,10 +226,17 @@ def project_albedo(params: SceneParams, problem) -> tuple:
     return a, A, B
 
 
+def _expand_shared(free, problem) -> dict:
+    """Variables given as one shared value (a scalar for a per-light (K,) variable) broadcast to
+    their full shape."""
+    return {n: jnp.broadcast_to(v, jnp.shape(problem.init_raw[n])) for n, v in free.items()}
+
+
 def projected_residuals(free, problem):
     """Data residuals (robust when the problem's loss is) with the albedo eliminated by
-    :func:`project_albedo`: a function of the global parameters alone (variable projection)."""
-    params = to_physical(free, problem)
+    :func:`project_albedo`: a function of the global parameters alone (variable projection).
+    A scalar given for a per-light variable is shared by all lights."""
+    params = to_physical(_expand_shared(free, problem), problem)
     a, A, B = project_albedo(params, problem)
     w = problem.weights if A.ndim == 3 else problem.weights[..., None]
     r = jnp.sqrt(w) * (problem.images - (a[None] * A + B))
@@ -285,7 +280,7 @@ class _Ladder:
         self.params: SceneParams | None = None
         self.score: float | None = None
 
-    def _score(self, model, params, problem, free):
+    def _score(self, model, params, problem, free, extra_parameters: int | None = None):
         from .fit import _loss_weights
 
         last = StageConfig(name="score", free=["depth"], loss=self.cfg.loss.data)  # its loss weights
@@ -294,7 +289,9 @@ class _Ladder:
         cost = float(sum(jnp.sum(x * x) for x in r))
         n = int(np.sum(np.asarray(problem.weights) > 0))
         p = count_parameters(model, params, problem.mask)
-        bic = n * np.log(max(cost, 1e-300) / max(n, 1)) + p * np.log(max(n, 2))
+        # a probe's BIC counts what it fitted: the kept model's parameters plus its shared values
+        p_fit = p if extra_parameters is None else count_parameters(self.model, params, problem.mask) + extra_parameters
+        bic = n * np.log(max(cost, 1e-300) / max(n, 1)) + p_fit * np.log(max(n, 2))
         held = held_out_error(params, self.scene, self.weights, self.held, self.eta) if self.held.any() else None
         return cost, held, float(bic), p
 
@@ -337,9 +334,11 @@ class _Ladder:
         and the albedo eliminated (:func:`projected_residuals`)."""
         t0 = time.perf_counter()
         problem = self._problem(model, template, free_names)
-        free0 = {n: problem.init_raw[n] for n in free_names}
+        free0 = {n: jnp.mean(problem.init_raw[n]) if n.startswith("light_") else problem.init_raw[n]
+                 for n in free_names}
         value, steps = _solve_projected(free0, problem, self.cfg.fit.max_steps)
-        params = _fill_held_out_lights(to_physical(value, problem), self.held)
+        value = _expand_shared(value, problem)
+        params = to_physical(value, problem)
         a, _, _ = project_albedo(params, problem)
         params = _with_albedo(params, a)
         if self.log:
@@ -347,7 +346,8 @@ class _Ladder:
                      f"{int(steps)} steps")
         # scored with the projected albedo in place (the template's albedo is the last fit's)
         problem = self._problem(model, params, free_names)
-        cost, held, bic, p = self._score(model, params, problem, {n: problem.init_raw[n] for n in free_names})
+        cost, held, bic, p = self._score(model, params, problem, {n: problem.init_raw[n] for n in free_names},
+                                         extra_parameters=len(free_names))
         return params, Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
 
     def keep(self, model, params, rung: Rung):
@@ -488,7 +488,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
             lts = richer_lights(lad.params.lights, step, centre, cfg.model.light_radius_init)
             tmpl = eqx.tree_at(lambda p: p.lights, lad.params, lts)
             ref = lad.reference(lad.model, lad.params)
-            probed, rung = lad.probe(cand, tmpl, RUNG_VARIABLES[step], note="probe: shape held, albedo projected")
+            probed, rung = lad.probe(cand, tmpl, PROBE_VARIABLES[step], note="probe: shape held, albedo projected")
             consider(cand, probed, rung, ref)
 
     if refl_auto:
@@ -496,7 +496,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         tmpl = eqx.tree_at(lambda p: p.material, lad.params,
                            _specular_material(lad.params.material, cfg, False, sc.shape))
         ref = lad.reference(lad.model, lad.params)
-        probed, rung = lad.probe(cand, tmpl, RUNG_VARIABLES["blinn_phong"], note="probe: shape held, albedo projected")
+        probed, rung = lad.probe(cand, tmpl, PROBE_VARIABLES["blinn_phong"], note="probe: shape held, albedo projected")
         if consider(cand, probed, rung, ref):
             cand = dict(lad.model, specular="per_pixel")
             tmpl = eqx.tree_at(lambda p: p.material, lad.params,
