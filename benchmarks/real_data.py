@@ -5,7 +5,7 @@ normals, the fit and compile times and the LM steps.
 
     python benchmarks/real_data.py [NAME ...] [--out runs/real_data] [--no-outputs]
 
-NAME picks runs by name (default: all; ``NAME@2`` is NAME at ``data.downsample: 2``).
+NAME picks runs by name (default: all; ``NAME@2`` is NAME at ``data.downsample: 2``, ``@4`` at 4).
 Prints a table and writes ``benchmarks/results/real_data.json``; each fit's output folder
 (PNGs, mesh, report.json) goes to ``--out``/NAME.  Needs ``../shared/data`` beside the clone.
 A benchmark prints and saves; it asserts nothing.
@@ -40,6 +40,7 @@ RUNS = [
     ("uw_cat", "uw_cat.yaml", []),
     ("uw_owl", "uw_owl.yaml", []),
     ("diligent_ball_baseline", "diligent_ball_baseline.yaml", []),
+    ("diligent_ball@4", "diligent_ball.yaml", ["data.downsample=4"]),
     ("diligent_ball@2", "diligent_ball.yaml", ["data.downsample=2"]),
     ("diligent_ball", "diligent_ball.yaml", []),
 ]
@@ -47,6 +48,13 @@ RUNS = [
 
 def _errors(metrics: dict) -> tuple:
     return metrics.get("mean_angular_error_deg"), metrics.get("median_angular_error_deg")
+
+
+def _masked_max(a, mask):
+    import numpy as np
+
+    v = np.asarray(a)[np.asarray(mask, bool)]
+    return float(np.nanmax(v)) if v.size else None
 
 
 def run_one(name: str, config: str, overrides: list, out_root: Path | None) -> dict:
@@ -75,6 +83,8 @@ def run_one(name: str, config: str, overrides: list, out_root: Path | None) -> d
         "baseline_mean_deg": bm, "baseline_median_deg": bmed, "mean_deg": fm, "median_deg": fmed,
         "model_mean_deg": res.metrics.get("model_mean_angular_error_deg"),
         "depth_rmse_after_shift": res.metrics.get("depth_rmse_after_shift"),
+        # sanity where there is no ground truth: a runaway albedo shows here (and makes image_rmse inf)
+        "image_rmse": res.metrics.get("image_rmse"), "albedo_max": _masked_max(res.albedo, scene.mask),
         "load_s": load_s, "fit_s": res.timing["fit_s"], "compile_s": res.timing["compile_s"],
         "total_s": res.timing["total_s"], "steps": sum(s.steps for s in res.stages),
         "stages": [f"{s.name}:{s.steps}:{s.result}" for s in res.stages],

@@ -19,5 +19,6 @@ fit:
 loss:
   data: geman_mcclure
   eta: 0.05              # relative to the median image intensity
+  lambda_albedo: 0.01    # weak L2 albedo smoothness: keeps the robust stage's albedo bounded
 output:
   dir: runs/diligent_ball

@@ -18,5 +18,8 @@ fit:
 loss:
   data: geman_mcclure
   eta: 0.05            # relative to the median image intensity
+  lambda_albedo: 0.01  # a weak L2 albedo smoothness prior: without it a few pixels' albedo runs away
+                       # (to ~1e25) in the robust stage, where the bounded Geman-McClure cost gives
+                       # pixels whose residuals are all outliers no pull back
 output:
   dir: runs/uw_cat

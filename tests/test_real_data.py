@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import shared_data_dir
+from conftest import REPO, shared_data_dir
 
 from sfs_jax.config import config_from_dict
 from sfs_jax.fit import fit_scene
@@ -51,3 +51,35 @@ def test_mitsuba_sphere_point_fit_beats_least_squares(mitsuba_sphere_point):
     ls, fit = base.metrics["mean_angular_error_deg"], res.metrics["mean_angular_error_deg"]
     assert fit <= 1.0 and fit < ls, (fit, ls)
     assert np.all(np.isfinite(res.depth[scene.mask])) and np.all(np.isfinite(res.albedo[scene.mask]))
+
+
+@pytest.mark.parametrize("config", ["uw_cat.yaml"])  # the UW and DiLiGenT configs share the prior; one keeps it fast
+def test_shipped_real_data_config_makes_an_albedo_runaway_cost_more_than_the_data_can_save(config):
+    """The robust stage's data cost is bounded (Geman-McClure: at most 1 per image and channel),
+    so a pixel whose residuals are all outliers feels no pull on its albedo: on the UW cat and owl
+    (downsample 2) a few albedos ran away to ~1e25 and the metrics went inf.  The shipped configs'
+    weak albedo prior must make such a runaway cost more than the data term could ever save at
+    that pixel (checked on the energy at the least-squares start, downsample 4; no LM solve)."""
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    from sfs_jax.config import load_config
+    from sfs_jax.energy import energy, to_raw
+    from sfs_jax.fit import _image_scale, _loss_weights, build_problem, crop_to_mask, default_stages, initial_params, model_lights
+
+    shared_data_dir()
+    cfg = load_config(REPO / "configs" / config, ["data.downsample=4"])
+    scene, _ = crop_to_mask(load_scene(cfg))
+    lights = model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init)
+    template, _ = initial_params(scene, cfg, lights)
+    robust = [s for s in default_stages(cfg) if s.loss == "geman_mcclure"][-1]
+    problem = build_problem(scene, cfg, template, robust.free)
+    problem = eqx.tree_at(lambda p: p.loss, problem, _loss_weights(robust, cfg, _image_scale(scene)))
+    raw = to_raw(template, robust.free, cfg.fit.log_depth)
+    v, u = (int(np.median(x)) for x in np.nonzero(scene.mask))  # a pixel inside the object
+    assert scene.mask[v, u]
+    runaway = dict(raw, albedo=raw["albedo"].at[v, u].add(np.log(1e6)))
+    channels = scene.images.shape[-1] if scene.images.ndim == 4 else 1
+    most_data_can_save = scene.num_images * channels
+    rise = float(energy(runaway, problem) - energy(raw, problem))
+    assert rise > most_data_can_save, (rise, most_data_can_save)
