@@ -19,7 +19,8 @@ image (from image 1) is held out of the *probes* and scored on:
    (variable projection, :func:`projected_residuals`; a small dense LM).  It is kept when that
    lowers the held-out error by more than ``model.min_improvement`` (relative, against the kept
    model measured the same way) without raising the BIC; then the rung is fitted in full
-   (shape, albedo and its parameters together) from the start's shape with the probed values.
+   (shape, albedo and its parameters together) as a plain fit of that model would be, from the
+   configured start with its new parameters at their starting values.
    Otherwise the climb of that family stops;
 4. the last kept fit is the result (when nothing richer pays, auto costs the plain fit plus
    the probes).
@@ -450,23 +451,23 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     def stages_for(m):
         return _stages(cfg, m.get("specular") == "per_pixel", _rung_globals(m))
 
-    start = template
     params, rung = lad.fit(model, template, stages_for(model), note="the simplest model: fitted in full")
     lad.keep(model, params, rung)
     say(_rung_line(rung))
 
-    def consider(cand, probed, rung, ref):
-        """Keep ``cand`` when its probe pays: refit shape and its globals together under it."""
+    def consider(cand, probed, rung, ref, lights):
+        """Keep ``cand`` when its probe pays: fit it in full as a plain fit of that model would,
+        from the configured start (``initial_params``, e.g. the Blinn–Phong start that
+        estimates the lobe) with ``lights`` at their nesting values.  Neither the last fit's
+        shape nor the probed values are a good start: the depth scale is the least observed
+        direction of a near-light fit and a model that misfits drifts along it (a point model of
+        area-lit data moves the object towards the lights); values probed on that shape carry
+        the drift, and the (depth scale, radius) valley keeps a fit started there."""
         ok = rung.held_out_error is None or np.isfinite(rung.held_out_error)
         if ok and lad.pays(rung, ref):
             lad.rungs.append(rung)
-            # the refit starts from the start's shape and albedo with the probed lights and
-            # material: the depth scale is the least observed direction of a near-light fit,
-            # and a model that misfits drifts along it (a point model of area-lit data moves
-            # the object towards the lights), so the last fit's shape is a poor start
-            restart = eqx.tree_at(lambda p: (p.lights, p.material), start,
-                                  (probed.lights, _with_albedo(probed, start.material.albedo).material))
-            params, full = lad.fit(cand, restart, stages_for(cand), note="kept: refitted from the start")
+            restart = _as_dtype(initial_params(sc, _config_for(cfg, cand), lights)[0], dtype)
+            params, full = lad.fit(cand, restart, stages_for(cand), note="kept: fitted in full from the start")
             if full.held_out_error is not None and not np.isfinite(full.held_out_error):
                 full.note = "refit diverged: dropped"
                 lad.rungs.append(full)
@@ -489,7 +490,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
             tmpl = eqx.tree_at(lambda p: p.lights, lad.params, lts)
             ref = lad.reference(lad.model, lad.params)
             probed, rung = lad.probe(cand, tmpl, PROBE_VARIABLES[step], note="probe: shape held, albedo projected")
-            consider(cand, probed, rung, ref)
+            consider(cand, probed, rung, ref, lts)
 
     if refl_auto:
         cand = dict(lad.model, reflectance="blinn_phong", specular="global")
@@ -497,7 +498,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
                            _specular_material(lad.params.material, cfg, False, sc.shape))
         ref = lad.reference(lad.model, lad.params)
         probed, rung = lad.probe(cand, tmpl, PROBE_VARIABLES["blinn_phong"], note="probe: shape held, albedo projected")
-        if consider(cand, probed, rung, ref):
+        if consider(cand, probed, rung, ref, lad.params.lights):
             cand = dict(lad.model, specular="per_pixel")
             tmpl = eqx.tree_at(lambda p: p.material, lad.params,
                                _specular_material(lad.params.material, cfg, True, sc.shape))
