@@ -49,12 +49,9 @@ def setup_jax(cache: bool = True):
     import jax
 
     if cache:
-        path = os.environ.get("SFS_JAX_CACHE", str(Path.home() / ".cache" / "sfs_jax" / "jax"))
-        try:
-            jax.config.update("jax_compilation_cache_dir", path)
-            jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
-        except Exception:  # pragma: no cover - older jax
-            pass
+        from sfs_jax.cli import _setup_jax_cache
+
+        _setup_jax_cache()
     return jax
 
 
