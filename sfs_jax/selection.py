@@ -50,7 +50,7 @@ import numpy as np
 from . import lights as L
 from .camera import backproject
 from .config import Config, StageConfig
-from .energy import residuals, to_physical, to_raw
+from .energy import residuals, to_physical
 from .reflectance import Material
 from .losses import robust_residual
 from .render import SceneParams, render
@@ -59,12 +59,10 @@ from .scene import Scene
 __all__ = ["Rung", "select_model", "held_out_images", "directional_deviation", "richer_lights",
            "held_out_error", "count_parameters"]
 
-#: the extra free variables each rung brings
+#: the light parameters each light rung frees in its full fit
 RUNG_VARIABLES = {
     "spot": ("light_axis", "light_exponent"),
     "sphere": ("light_radius",),
-    "blinn_phong": ("specular", "shininess"),
-    "specular_map": ("specular",),
 }
 #: what a probe of each rung fits: one value shared by all lights (an LED ring's lights are
 #: alike; the held-out images' lights get it too), spot lights aimed at the object
@@ -105,8 +103,7 @@ def held_out_images(num_images: int, every: int = 4) -> np.ndarray:
 
 
 def _without(scene: Scene, held) -> Scene:
-    """The scene with the ``held`` images carrying no residual (same shapes, so the compiled
-    solves are shared with the final fit on all images)."""
+    """The scene with the ``held`` images carrying no residual (same shapes as the whole)."""
     valid = np.ones(scene.images.shape[:3], bool) if scene.valid is None else np.array(scene.valid, bool)
     valid[np.asarray(held, bool)] = False
     return dataclasses.replace(scene, valid=valid)
@@ -172,12 +169,6 @@ def _specular_material(mat: Material, cfg: Config, per_pixel: bool, shape) -> Ma
     return Material(mat.albedo, spec, shin, mat.ambient, mat.emission, lobe="blinn_phong")
 
 
-def _build_problem(scene, cfg, template, names):
-    from .fit import build_problem
-
-    return build_problem(scene, cfg, template, tuple(dict.fromkeys(names)))
-
-
 def count_parameters(model: dict, params: SceneParams, mask) -> int:
     """Free parameters of a candidate model: depth and albedo (× channels) over the mask, the
     specular map or the global specular strength and shininess, and the light parameters its
@@ -223,7 +214,8 @@ def project_albedo(params: SceneParams, problem) -> tuple:
     I = problem.images
     a = jnp.sum(w * A * (I - B), 0) / jnp.maximum(jnp.sum(w * A * A, 0), 1e-20)
     a = jnp.where(jnp.sum(w * A * A, 0) > 0, jnp.clip(a, 1e-4, None), jnp.asarray(mat.albedo) * jnp.ones_like(a))
-    a = a if jnp.ndim(mat.albedo) == a.ndim else a.reshape(jnp.shape(mat.albedo)) if jnp.size(mat.albedo) == a.size else a
+    if jnp.ndim(mat.albedo) == 2 and a.ndim == 3:  # a grey albedo of colour images: the channels' mean
+        a = jnp.mean(a, -1)
     return a, A, B
 
 
@@ -279,7 +271,6 @@ class _Ladder:
         self.rungs: list[Rung] = []
         self.model: dict | None = None
         self.params: SceneParams | None = None
-        self.score: float | None = None
 
     def _score(self, model, params, problem, free, extra_parameters: int | None = None):
         from .fit import _loss_weights
@@ -313,10 +304,10 @@ class _Ladder:
         return params, Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
 
     def _problem(self, model, template, names):
-        from .fit import _loss_weights
+        from .fit import _loss_weights, build_problem
 
         cfg = _config_for(self.cfg, model)
-        problem = _build_problem(self.train, cfg, template, tuple(names))
+        problem = build_problem(self.train, cfg, template, tuple(dict.fromkeys(names)))
         last = StageConfig(name="probe", free=list(names), loss=self.cfg.loss.data)
         return eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale))
 
@@ -326,7 +317,7 @@ class _Ladder:
         problem = self._problem(model, params, ("depth",))
         a, _, _ = project_albedo(params, problem)
         params = _with_albedo(params, a)
-        problem = self._problem(model, params, ("depth",))
+        problem = eqx.tree_at(lambda p: p.template, problem, params)
         _, held, bic, _ = self._score(model, params, problem, {})
         return held, bic
 
@@ -354,7 +345,7 @@ class _Ladder:
     def keep(self, model, params, rung: Rung):
         self.kept_result = self.last_result
         rung.kept = True
-        self.model, self.params, self.score = dict(model), params, rung.held_out_error
+        self.model, self.params = dict(model), params
         self.rungs.append(rung)
 
     def pays(self, rung: Rung, reference: tuple | None = None) -> bool:
