@@ -8,6 +8,7 @@ weights), ``render`` (for ``sfs-jax render``), ``output``.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any, Literal
 
@@ -58,11 +59,43 @@ class DataConfig(_Strict):
     channels_mode: Literal["mean", "rgb"] = "mean"
     downsample: int = Field(1, ge=1)
     saturation: float | None = Field(None, gt=0.0)
+    #: camera response of loaded data: a number g (the files store I^(1/g), so I = c^g) or "srgb";
+    #: the loaders mark saturation (``saturation``) on the raw values first, then linearise
+    gamma: float | Literal["srgb"] | None = None
+    #: or a tabulated inverse response: a text file of N (or N×C) increasing linear values at N
+    #: equally spaced pixel values 0..1 (relative to the working folder, or else to ``path``)
+    response: str | None = None
+
+    @field_validator("gamma", mode="before")
+    @classmethod
+    def _gamma(cls, v):
+        if v is None:
+            return v
+        if isinstance(v, str):
+            if v.strip().lower() == "srgb":
+                return "srgb"
+            raise ValueError("data.gamma must be a number > 0 or 'srgb'")
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            raise ValueError("data.gamma must be a number > 0 or 'srgb'")
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError("data.gamma must be a finite number > 0 (the files store I^(1/gamma), so I = c^gamma)")
+        return float(v)
+
+    @field_validator("response")
+    @classmethod
+    def _response(cls, v):
+        if v is not None and not v.strip():
+            raise ValueError("data.response must be the path of a response table (text file), not empty")
+        return v
 
     @model_validator(mode="after")
     def _path_needed(self):
         if self.format != "synthetic" and not self.path:
             raise ValueError(f"data.path is required for format {self.format!r}: give the folder of the data set")
+        if self.gamma is not None and self.response is not None:
+            raise ValueError("give data.gamma or data.response, not both (each undoes the camera response)")
+        if self.format == "synthetic" and (self.gamma is not None or self.response is not None):
+            raise ValueError("data.gamma/data.response apply to loaded data; synthetic images are rendered linear")
         return self
 
 

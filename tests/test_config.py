@@ -61,3 +61,43 @@ def test_every_shipped_config_is_valid():
     assert any(p.name == "demo.yaml" for p in paths)
     for path in paths:
         (load_rig if path.name.startswith("rig_") else load_config)(path)
+
+
+@pytest.mark.parametrize("value, expect", [(2.2, 2.2), (1, 1.0), (0.896, 0.896), ("srgb", "srgb"), ("sRGB", "srgb")])
+def test_data_gamma_accepts_numbers_and_srgb(value, expect):
+    cfg = config_from_dict({"data": {"format": "diligent", "path": "x", "gamma": value}})
+    assert cfg.data.gamma == expect and cfg.data.response is None
+    cfg = config_from_dict({"data": {"format": "folder", "path": "x", "response": "inv_response.txt"}})
+    assert cfg.data.response == "inv_response.txt" and cfg.data.gamma is None
+
+
+@pytest.mark.parametrize(
+    "data, needle",
+    [
+        ({"gamma": -1.0}, "data.gamma"),
+        ({"gamma": 0}, "data.gamma"),
+        ({"gamma": float("nan")}, "data.gamma"),
+        ({"gamma": float("inf")}, "data.gamma"),
+        ({"gamma": "linear"}, "'srgb'"),
+        ({"gamma": True}, "data.gamma"),
+        ({"gamma": [2.2]}, "data.gamma"),
+        ({"response": ""}, "data.response"),
+        ({"response": 3}, "data.response"),
+        ({"gamma": 2.2, "response": "r.txt"}, "not both"),
+        ({"gama": 2.2}, "unknown key 'data.gama'"),
+    ],
+)
+def test_data_gamma_and_response_errors(data, needle):
+    with pytest.raises(ConfigError) as e:
+        config_from_dict({"data": {"format": "uw_psm", "path": "x", **data}}, "run.yaml")
+    msg = str(e.value)
+    assert needle in msg and "\n" not in msg, msg
+
+
+def test_data_gamma_is_for_loaded_data_and_settable_from_the_command_line():
+    with pytest.raises(ConfigError, match="synthetic images are rendered linear"):
+        config_from_dict({"data": {"gamma": 2.2}})
+    raw = apply_overrides({"data": {"format": "diligent", "path": "x"}}, ["data.gamma=0.9"])
+    assert config_from_dict(raw).data.gamma == 0.9
+    raw = apply_overrides({"data": {"format": "diligent", "path": "x"}}, ["data.gamma=srgb"])
+    assert config_from_dict(raw).data.gamma == "srgb"

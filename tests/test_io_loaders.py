@@ -456,3 +456,106 @@ def test_folder_nan_and_non_unit(tmp_path):
     with pytest.raises(DataError, match="no light file"):
         (tmp_path / "empty").mkdir()
         load_folder(tmp_path / "empty")
+
+
+# --------------------------------------------------------------------------- camera response from the config
+
+
+def _data_cfg(**data):
+    from sfs_jax.config import config_from_dict
+
+    return config_from_dict({"data": data})
+
+
+def test_diligent_config_gamma_and_raw_saturation(tmp_path):
+    """data.gamma undoes the response (the intensities are in pixel units: (c / E)^g), and
+    data.saturation is decided on the raw values: a blue value at full scale is saturated although
+    dividing it by its intensity 4 and linearising takes it far below the threshold."""
+    from sfs_jax.io.load import load_scene
+
+    f = _mini_diligent(tmp_path / "obj")
+    q = np.asarray(read_image(f / "002.png", as_float=False)).copy()
+    q[3, 4, 2] = 65535
+    write_png(f / "002.png", q)
+    raw = read_image(f / "002.png")
+    E = np.array([1.0, 2.0, 4.0])
+    s = load_scene(_data_cfg(format="diligent", path=str(f), gamma=0.9, saturation=0.999))
+    np.testing.assert_allclose(s.images[1], (raw / E) ** 0.9, rtol=1e-5)
+    assert s.images[1, 3, 4, 2] < 0.5 and not s.valid[1, 3, 4] and s.valid.sum() == s.valid.size - 1
+    assert s.meta["gamma"] == 0.9
+    plain = load_scene(_data_cfg(format="diligent", path=str(f)))
+    assert plain.valid is None
+    np.testing.assert_allclose(plain.images[1], raw / E, rtol=1e-6)
+    srgb = load_scene(_data_cfg(format="diligent", path=str(f), gamma="srgb"))
+    np.testing.assert_allclose(srgb.images[1], srgb_to_linear(raw) / E, rtol=1e-5)
+
+
+def _grey_folder(folder: Path, light_file: dict | None = None):
+    import yaml
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for k in range(2):
+        write_png(folder / f"{k}.png", np.full((6, 7), 20000 * (k + 1), np.uint16))
+    (folder / "lights.yaml").write_text(yaml.safe_dump({"lights": [{"direction": [0, 0, -1]}] * 2, **(light_file or {})}))
+    return folder
+
+
+def test_folder_config_response_and_light_file_response(tmp_path):
+    """The config's data.gamma/data.response is used where the light file gives none; both given
+    must agree, else a DataError naming both."""
+    from sfs_jax.io.load import load_scene
+
+    f = _grey_folder(tmp_path / "a")
+    c = np.array([20000, 40000]) / 65535
+    s = load_scene(_data_cfg(format="folder", path=str(f), gamma=2.2))
+    np.testing.assert_allclose(s.images[:, 0, 0], c**2.2, rtol=1e-5)
+    # a response table, found relative to data.path
+    np.savetxt(f / "inv.txt", np.linspace(0, 1, 1001) ** 2)
+    s = load_scene(_data_cfg(format="folder", path=str(f), response="inv.txt"))
+    np.testing.assert_allclose(s.images[:, 0, 0], c**2, rtol=1e-3)
+    # the light file's gamma alone, and the same value in both
+    g = _grey_folder(tmp_path / "b", {"gamma": 2.2})
+    np.testing.assert_allclose(load_scene(_data_cfg(format="folder", path=str(g))).images[:, 0, 0], c**2.2, rtol=1e-5)
+    np.testing.assert_allclose(load_scene(_data_cfg(format="folder", path=str(g), gamma=2.2)).images[:, 0, 0],
+                               c**2.2, rtol=1e-5)
+    with pytest.raises(DataError, match=r"data.gamma 1.8 in the config disagrees with gamma 2.2 in .*lights.yaml"):
+        load_scene(_data_cfg(format="folder", path=str(g), gamma=1.8))
+    with pytest.raises(DataError, match="data.response .*disagrees with gamma 2.2"):
+        np.savetxt(g / "inv.txt", np.linspace(0, 1, 11) ** 2)
+        load_scene(_data_cfg(format="folder", path=str(g), response="inv.txt"))
+    # config and light file both name the same table: fine
+    h = _grey_folder(tmp_path / "c", {"response": "inv.txt"})
+    np.savetxt(h / "inv.txt", np.linspace(0, 1, 1001) ** 2)
+    s = load_scene(_data_cfg(format="folder", path=str(h), response=str(h / "inv.txt")))
+    np.testing.assert_allclose(s.images[:, 0, 0], c**2, rtol=1e-3)
+
+
+def test_config_response_table_errors(tmp_path):
+    from sfs_jax.io.load import load_scene
+
+    f = _grey_folder(tmp_path / "a")
+    with pytest.raises(DataError, match="data.response 'nope.txt' not found"):
+        load_scene(_data_cfg(format="folder", path=str(f), response="nope.txt"))
+    np.savetxt(f / "bad.txt", [0.0, 0.5, 0.4, 1.0])
+    with pytest.raises(DataError, match="bad.txt must hold N >= 2 finite, increasing"):
+        load_scene(_data_cfg(format="folder", path=str(f), response="bad.txt"))
+    (f / "text.txt").write_text("zero\none\n")
+    with pytest.raises(DataError, match="text.txt is not a numeric table"):
+        load_scene(_data_cfg(format="folder", path=str(f), response="text.txt"))
+
+
+@pytest.mark.shared_data
+def test_uw_and_mitsuba_loaders_apply_config_gamma():
+    from sfs_jax.io.load import load_scene
+
+    need(UW)
+    plain = load_scene(_data_cfg(format="uw_psm", path=str(UW), object="gray"))
+    s = load_scene(_data_cfg(format="uw_psm", path=str(UW), object="gray", gamma=1.112, saturation=0.5))
+    np.testing.assert_allclose(s.images, plain.images**1.112, rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(~s.valid, np.any(plain.images >= 0.5, axis=-1))  # any channel
+    assert (~s.valid).any() and s.valid.any()
+    path = need(DATA / "mitsuba_dev" / "sphere_point_diffuse")
+    plain = load_scene(_data_cfg(format="mitsuba", path=str(path)))
+    s = load_scene(_data_cfg(format="mitsuba", path=str(path), gamma=2.0, saturation=0.2))
+    np.testing.assert_allclose(s.images, plain.images**2.0, rtol=1e-5, atol=1e-7)
+    np.testing.assert_array_equal(s.valid, plain.valid & (plain.images < 0.2))

@@ -6,6 +6,13 @@ direction per line), ``light_intensities.txt`` (R G B per line), the 16-bit RGB 
 ``Normal_gt.png`` (RGB = (n + 1)/2).  DiLiGenT's frame is x right, y up, z towards the camera;
 lights and normals are returned in the OpenCV camera frame (x right, y down, z forward), so the
 normals face the camera with n_z < 0.  Lights are directional, the camera orthographic.
+
+Camera response (``gamma``/``response``, default none: the release calls its images linear):
+saturation is marked on the raw values first; then the response is undone and each image divided
+by its light's intensity.  ``light_intensities.txt`` is in the files' pixel units (checked on the
+ball: the per-light scales of the response calibration follow it with exponent 1.01, not 1/g), so
+with ``gamma: g`` each image is divided by intensity^g, which is (c / intensity)^g exactly; with
+``srgb`` or a table the intensities are taken as linear.
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ from ..camera import OrthographicCamera
 from ..lights import DirectionalLight, stack
 from ..scene import DataError, Scene
 from ._common import read_mask, read_matrix, require_file, stack_images, unit_directions, y_up_to_opencv
-from .images import read_image
+from .images import apply_response, raw_valid, read_image
 
 __all__ = ["load_diligent", "read_diligent_normals"]
 
@@ -63,7 +70,8 @@ def _skip_set(skip, names) -> set[int]:
     return out
 
 
-def load_diligent(path, skip=(), flip_normals: bool = False, normalize_intensity: bool = True) -> Scene:
+def load_diligent(path, skip=(), flip_normals: bool = False, normalize_intensity: bool = True,
+                  gamma=None, response=None, saturation: float | None = None) -> Scene:
     """Load a DiLiGenT-layout object folder as a :class:`Scene`.
 
     path:       the object folder (e.g. ``.../pmsData/ballPNG``)
@@ -72,6 +80,8 @@ def load_diligent(path, skip=(), flip_normals: bool = False, normalize_intensity
     flip_normals: mirror the ground-truth normal map top to bottom (rows reversed, n_y negated),
                 for releases whose map is stored upside down relative to the images
     normalize_intensity: divide each image by its light's RGB intensity (``light_intensities.txt``)
+    gamma, response: the camera response to undo (:func:`sfs_jax.io.images.linearize`; see above)
+    saturation: raw values ≥ this (any channel) carry no residual (``Scene.valid``)
     """
     folder = Path(path)
     if not folder.is_dir():
@@ -94,8 +104,12 @@ def load_diligent(path, skip=(), flip_normals: bool = False, normalize_intensity
     images = stack_images([read_image(p, expect_16bit=True) for p in paths], paths)
     if images.ndim != 4 or images.shape[-1] != 3:
         raise DataError(f"DiLiGenT images must be RGB; {paths[0]} has shape {images.shape[1:]}")
+    valid = raw_valid(images, saturation)
+    images = apply_response(images, gamma, response, f"DiLiGenT images in {folder}")
     if normalize_intensity:
-        images = images / ints[keep][:, None, None, :].astype(np.float32)
+        power = gamma is not None and not isinstance(gamma, str)
+        scale = ints[keep] ** float(gamma) if power else ints[keep]
+        images = images / scale[:, None, None, :].astype(np.float32)
 
     h, w = images.shape[1:3]
     mask = read_mask(folder / "mask.png", (h, w))
@@ -112,6 +126,7 @@ def load_diligent(path, skip=(), flip_normals: bool = False, normalize_intensity
         camera=OrthographicCamera(1.0, (w - 1) / 2.0, (h - 1) / 2.0),
         lights=lights,
         normals=normals,
+        valid=valid,
         name=folder.name,
         meta={
             "source": "DiLiGenT",
@@ -119,6 +134,8 @@ def load_diligent(path, skip=(), flip_normals: bool = False, normalize_intensity
             "filenames": [names[i] for i in keep],
             "light_intensities": ints[keep],
             "intensity_normalized": normalize_intensity,
+            "gamma": gamma,
+            "response": None if response is None else "table",
             "frame": "OpenCV (converted from DiLiGenT's x right, y up, z towards the camera)",
         },
     )

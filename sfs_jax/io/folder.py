@@ -10,6 +10,8 @@ TGA.  The light file (``lights.yaml``, ``lights.yml`` or ``lights.json`` in the 
     dark: dark.png                     # ambient / dark frame, subtracted from every image
     gamma: 2.2                         # or "srgb": files store I^(1/gamma); I = c^gamma
     response: [0.0, 0.1, ..., 1.0]     # or a text file: tabulated inverse response (N,) or (N, C)
+                                       # (the config's data.gamma/data.response is used where the
+                                       # file gives neither; if both give one, they must agree)
     saturation: 0.98                   # raw values >= this (any channel) carry no residual (valid)
     frame: opencv                      # frame of the vectors below: "opencv" (x right, y down,
                                        # z forward) or "y_up" (x right, y up, z towards the camera,
@@ -48,7 +50,7 @@ from ..camera import Distortion, OrthographicCamera, PinholeCamera
 from ..lights import DirectionalLight, PointLight, PowerFalloff, SphereLight, stack
 from ..scene import DataError, Scene
 from ._common import read_mask, require_file, stack_images, unit_directions, y_up_to_opencv
-from .images import linearize, read_image
+from .images import apply_response, raw_valid, read_image, read_response_table
 
 __all__ = ["load_folder", "read_light_file", "IMAGE_SUFFIXES"]
 
@@ -192,8 +194,43 @@ def _image_list(folder: Path, cfg, entries, exclude) -> list[Path]:
     return [folder / n for n in names]
 
 
-def load_folder(path, light_file=None, name: str | None = None) -> Scene:
-    """Load a folder of images described by a light file (schema in the module docstring)."""
+def _same_response(a, b) -> bool:
+    if isinstance(a, str) or isinstance(b, str):
+        return isinstance(a, str) and isinstance(b, str) and a.lower() == b.lower()
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return a.shape == b.shape and bool(np.allclose(a, b, rtol=1e-9, atol=1e-12))
+
+
+def _camera_response(cfg, light_file, folder, gamma, response, response_source):
+    """The response to undo: the light file's ``gamma``/``response``, or the caller's (the config's
+    ``data.gamma``/``data.response``) where the file gives none; both given must agree."""
+    file_gamma, file_response = cfg.get("gamma"), cfg.get("response")
+    if isinstance(file_response, str):
+        file_response = read_response_table(require_file(folder / file_response, "response table"))
+    elif file_response is not None:
+        file_response = np.asarray(file_response, np.float64)
+    if gamma is None and response is None:
+        return file_gamma, file_response
+    if file_gamma is None and file_response is None:
+        return gamma, response
+    given = f"data.gamma {gamma!r}" if gamma is not None else f"data.response {response_source or 'table'}"
+    in_file = f"gamma {file_gamma!r}" if file_gamma is not None else f"response {cfg.get('response')!r}"
+    same = (gamma is not None and file_gamma is not None and _same_response(gamma, file_gamma)) or (
+        response is not None and file_response is not None and _same_response(response, file_response))
+    if not same:
+        raise DataError(f"{given} in the config disagrees with {in_file} in {light_file}: the response would be "
+                        "undone with the wrong curve; remove one of them (or make them equal)")
+    return gamma, response
+
+
+def load_folder(path, light_file=None, name: str | None = None, gamma=None, response=None,
+                response_source=None, saturation: float | None = None) -> Scene:
+    """Load a folder of images described by a light file (schema in the module docstring).
+
+    gamma, response: the camera response (the config's ``data.gamma``/``data.response``), used
+    where the light file gives none; if both give one they must agree (else a DataError).
+    ``response_source`` names the table's file in messages.  saturation: the config's
+    ``data.saturation``, applied to the raw values as well as the light file's."""
     folder = Path(path)
     if not folder.is_dir():
         raise DataError(f"image folder {folder} not found")
@@ -213,21 +250,19 @@ def load_folder(path, light_file=None, name: str | None = None) -> Scene:
                         f"({[p.name for p in paths][:5]}...): give one light per image")
     lights, channel_intensity, radii = _build_lights(entries, cfg.get("frame"), light_file)
 
+    gamma, response = _camera_response(cfg, light_file, folder, gamma, response, response_source)
     raw = stack_images([read_image(require_file(p, "image")) for p in paths], paths)
     h, w = raw.shape[1:3]
     valid = None
-    if cfg.get("saturation") is not None:
-        sat = float(cfg["saturation"])
-        valid = raw < sat if raw.ndim == 3 else np.all(raw < sat, axis=-1)
+    for sat in (cfg.get("saturation"), saturation):  # the light file's and the config's: both apply
+        if sat is not None:
+            below = raw_valid(raw, float(sat))
+            valid = below if valid is None else valid & below
 
-    response = cfg.get("response")
-    if isinstance(response, str):
-        response = np.loadtxt(require_file(folder / response, "response table"))
-    gamma = cfg.get("gamma")
-    images = linearize(raw, gamma=gamma, response=response)
+    images = apply_response(raw, gamma, response, f"images of {folder} (response from {light_file} or data.gamma/response)")
     if dark_name is not None:
         dark_path = require_file(folder / dark_name, "dark image")
-        dark = linearize(read_image(dark_path), gamma=gamma, response=response)
+        dark = apply_response(read_image(dark_path), gamma, response, f"dark image {dark_path}")
         if dark.shape != images.shape[1:]:
             raise DataError(f"dark image {dark_path} has shape {dark.shape}, the images {images.shape[1:]}")
         images = np.clip(images - dark[None], 0.0, None)
@@ -249,6 +284,7 @@ def load_folder(path, light_file=None, name: str | None = None) -> Scene:
         valid=valid,
         name=name or folder.name,
         meta={"source": "folder", "path": str(folder), "filenames": [p.name for p in paths],
-              "light_radii": radii, "channel_intensity": channel_intensity, "gamma": gamma},
+              "light_radii": radii, "channel_intensity": channel_intensity, "gamma": gamma,
+              "response": None if response is None else "table"},
     )
     return scene.validate()

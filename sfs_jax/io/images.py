@@ -20,7 +20,8 @@ import numpy as np
 
 from ..scene import DataError
 
-__all__ = ["read_image", "read_png16", "png_bit_depth", "linearize", "srgb_to_linear"]
+__all__ = ["read_image", "read_png16", "png_bit_depth", "linearize", "srgb_to_linear", "read_response_table",
+           "apply_response", "raw_valid"]
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # Pillow's 16-bit PNG raw modes whose little-endian twin extracts the low byte of each sample.
@@ -172,3 +173,42 @@ def linearize(image, gamma=None, response=None) -> np.ndarray:
     if not float(gamma) > 0:
         raise ValueError(f"linearize: gamma must be > 0, got {gamma}")
     return np.power(np.clip(image, 0.0, None), float(gamma)).astype(np.float32)
+
+
+def read_response_table(path) -> np.ndarray:
+    """A tabulated inverse response from a text file: N lines of 1 (grey) or C numbers, the linear
+    value at N equally spaced pixel values 0..1, increasing."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"response table {path} not found: give a text file of N increasing linear values "
+                        "(one line per pixel value 0..1, one column per channel)")
+    try:
+        table = np.loadtxt(path, dtype=np.float64)
+    except ValueError as e:
+        raise DataError(f"response table {path} is not a numeric table: {e}") from e
+    if table.ndim == 2 and table.shape[1] == 1:
+        table = table[:, 0]
+    if not np.isfinite(table).all() or table.ndim not in (1, 2) or table.shape[0] < 2 or np.any(np.diff(table, axis=0) < 0):
+        raise DataError(f"response table {path} must hold N >= 2 finite, increasing values per column "
+                        f"(got shape {table.shape}); fix the file")
+    return table
+
+
+def apply_response(images, gamma=None, response=None, source="images") -> np.ndarray:
+    """:func:`linearize`, with its complaints as DataErrors that name ``source``."""
+    if gamma is None and response is None:
+        return np.asarray(images, np.float32)
+    try:
+        return linearize(images, gamma=gamma, response=response)
+    except ValueError as e:
+        raise DataError(f"{source}: {e}") from e
+
+
+def raw_valid(raw, saturation) -> np.ndarray | None:
+    """(K, H, W) bool: pixels whose raw values (every channel) are below ``saturation`` (None: no test).
+    Saturation is decided on the values as stored, before any response is undone."""
+    if saturation is None:
+        return None
+    raw = np.asarray(raw)
+    below = raw < float(saturation)
+    return below if raw.ndim == 3 else np.all(below, axis=-1)

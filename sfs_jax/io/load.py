@@ -6,6 +6,7 @@ from pathlib import Path
 
 from ..camera import OrthographicCamera, PinholeCamera
 from ..scene import DataError, Scene
+from .images import read_response_table
 
 __all__ = ["load_scene", "camera_from_config"]
 
@@ -25,9 +26,22 @@ def camera_from_config(cam_cfg, size: int, default=None):
     return PinholeCamera(fx, c.fy or fx, cx, cy)
 
 
+def _response_path(name: str, data_path: Path) -> Path:
+    """``data.response`` as given (relative to the working folder), or else relative to ``data.path``."""
+    p = Path(name)
+    if p.is_file() or p.is_absolute():
+        return p
+    q = (data_path if data_path.is_dir() else data_path.parent) / p
+    if q.is_file():
+        return q
+    raise DataError(f"data.response {name!r} not found (looked in the working folder and in {data_path}): "
+                    "give the path of the response table")
+
+
 def load_scene(cfg) -> Scene:
     """The scene a config describes (synthetic, or loaded from ``data.path``), downsampled by
-    ``data.downsample``."""
+    ``data.downsample``.  For loaded data, ``data.saturation`` marks raw values (before any
+    response is undone) in ``Scene.valid``, then ``data.gamma`` or ``data.response`` is undone."""
     d = cfg.data
     if d.format == "synthetic":
         from ..synthetic import default_camera, make_scene
@@ -42,24 +56,30 @@ def load_scene(cfg) -> Scene:
         path = Path(d.path)
         if not path.exists():
             raise DataError(f"data.path {str(path)!r} not found: give the folder of the {d.format} data")
+        response, response_path = None, None
+        if d.response is not None:
+            response_path = _response_path(d.response, path)
+            response = read_response_table(response_path)
+        # saturation is marked on the raw values, then the response is undone (every format)
+        cam_response = {"gamma": d.gamma, "response": response, "saturation": d.saturation}
         if d.format == "mitsuba":
             from .mitsuba import load_mitsuba
 
-            scene = load_mitsuba(path, channels=d.channels_mode)
+            scene = load_mitsuba(path, channels=d.channels_mode, **cam_response)
         elif d.format == "diligent":
             from .diligent import load_diligent
 
-            scene = load_diligent(path, skip=tuple(d.skip))
+            scene = load_diligent(path, skip=tuple(d.skip), **cam_response)
         elif d.format == "uw_psm":
             from .uw_psm import load_uw_psm
 
             if not d.object:
                 raise DataError("data.object is required for format uw_psm (e.g. gray, cat, owl)")
-            scene = load_uw_psm(path, object=d.object)
+            scene = load_uw_psm(path, object=d.object, **cam_response)
         elif d.format == "folder":
             from .folder import load_folder
 
-            scene = load_folder(path)
+            scene = load_folder(path, response_source=response_path, **cam_response)
         else:  # pragma: no cover - the config schema forbids it
             raise DataError(f"unknown data.format {d.format!r}")
     if d.downsample > 1:

@@ -30,6 +30,7 @@ from ..lights import BeamFalloff, PointLight, stack
 from ..reflectance import Material
 from ..scene import DataError, Scene
 from ._common import require_file, y_up_to_opencv
+from .images import apply_response, raw_valid
 
 __all__ = ["load_mitsuba", "GL_TO_CV"]
 
@@ -137,7 +138,7 @@ def _to_channels(a: np.ndarray, channels: str, name: str, path: Path, grey_ndim:
 
 
 def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = True, full_coverage_only: bool = True,
-                 point_lights: bool = False) -> Scene:
+                 point_lights: bool = False, gamma=None, response=None, saturation: float | None = None) -> Scene:
     """Load one Mitsuba scene folder as a validated :class:`~sfs_jax.scene.Scene` (OpenCV frame).
 
     Parameters
@@ -150,6 +151,9 @@ def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = True, ful
     full_coverage_only : leave silhouette pixels (``coverage.npy`` < 1, where the pixel mixes
         object and background) out of ``valid``.
     point_lights : load sphere emitters as point lights at their centres (the R = 0 model).
+    gamma, response : a camera response to undo (:func:`sfs_jax.io.images.linearize`; the renders
+        are linear, so this is for images re-encoded by the user); ``saturation``: values ≥ it
+        (any channel, before the response is undone) are left out of ``valid``.
 
     ``valid`` = mask [& ~shadow] [& coverage == 1].  Ground truth: ``depth`` (camera z),
     ``normals`` (OpenCV frame, facing the camera), ``albedo`` (rho), ``material``
@@ -163,6 +167,10 @@ def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = True, ful
                         "(e.g. ../shared/data/mitsuba_dev/sphere_point_diffuse)")
     J = _read_json(folder / "scene.json")
     images = _load_npy(folder, "images.npy").astype(np.float32)
+    unsaturated = None
+    if images.ndim in (3, 4):  # the response is undone per channel, before any channel mean
+        unsaturated = raw_valid(images, saturation)
+        images = apply_response(images, gamma, response, str(folder / "images.npy"))
     images = _to_channels(images, channels, "images.npy", folder, 3)
     mask = _load_npy(folder, "mask.npy").astype(bool)
     k, h, w = images.shape[:3]
@@ -194,6 +202,8 @@ def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = True, ful
         if shadow is None:
             raise DataError(f"{folder / 'shadow.npy'} not found; load with use_shadow_mask=False to use every masked pixel")
         valid &= ~shadow.astype(bool)
+    if unsaturated is not None:
+        valid &= unsaturated
     if full_coverage_only:
         if coverage is None:
             raise DataError(f"{folder / 'coverage.npy'} not found; load with full_coverage_only=False to keep silhouette pixels")
@@ -216,6 +226,8 @@ def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = True, ful
         "radiometry": "pixel = rho/pi * I * f * max(n.l,0)/r^2; lights carry I/pi, albedo is rho",
         "frame": "OpenCV (converted from Mitsuba's OpenGL camera frame by diag(1,-1,-1))",
         "channels": channels,
+        "gamma": gamma,
+        "response": None if response is None else "table",
     }
     scene = Scene(
         images=images,

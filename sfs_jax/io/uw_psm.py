@@ -21,7 +21,7 @@ from ..camera import OrthographicCamera
 from ..lights import DirectionalLight, stack
 from ..scene import DataError, Scene
 from ._common import read_mask, read_matrix, require_file, stack_images, unit_directions, y_up_to_opencv
-from .images import read_image
+from .images import apply_response, raw_valid, read_image
 
 __all__ = ["load_uw_psm", "read_uw_lights", "sphere_normals_from_mask", "SPHERES"]
 
@@ -57,8 +57,12 @@ def read_uw_lights(path) -> np.ndarray:
     return y_up_to_opencv(unit_directions(dirs, path))
 
 
-def load_uw_psm(path, object: str = "cat", lights_file: str = "lights.txt") -> Scene:
-    """Load one object (``gray``, ``chrome``, ``cat``, ``owl``, ...) of the UW set as a :class:`Scene`."""
+def load_uw_psm(path, object: str = "cat", lights_file: str = "lights.txt", gamma=None, response=None,
+                saturation: float | None = None) -> Scene:
+    """Load one object (``gray``, ``chrome``, ``cat``, ``owl``, ...) of the UW set as a :class:`Scene`.
+
+    gamma, response: the camera response to undo (:func:`sfs_jax.io.images.linearize`), after
+    ``saturation`` (raw values ≥ it, any channel, carry no residual) is marked on the raw values."""
     root = Path(path)
     if not root.is_dir():
         raise DataError(f"UW photometric-stereo folder {root} not found: give the folder holding {object}.txt")
@@ -74,6 +78,8 @@ def load_uw_psm(path, object: str = "cat", lights_file: str = "lights.txt") -> S
         raise DataError(f"{root / lights_file} has {len(dirs)} lights but {listing} lists {n} images: "
                         "give one light per image")
     images = stack_images([read_image(p) for p in image_paths], image_paths)
+    valid = raw_valid(images, saturation)
+    images = apply_response(images, gamma, response, f"UW images of {object} in {root}")
     h, w = images.shape[1:3]
     mask = read_mask(mask_path, (h, w))
     normals, meta = None, {}
@@ -86,8 +92,10 @@ def load_uw_psm(path, object: str = "cat", lights_file: str = "lights.txt") -> S
         camera=OrthographicCamera(1.0, (w - 1) / 2.0, (h - 1) / 2.0),
         lights=stack([DirectionalLight(d) for d in dirs]),
         normals=normals,
+        valid=valid,
         name=object,
         meta={"source": "UW PSM (Seitz)", "path": str(root), "filenames": [str(p) for p in image_paths],
-              "frame": "OpenCV (converted from x right, y up, z towards the camera)", **meta},
+              "frame": "OpenCV (converted from x right, y up, z towards the camera)",
+              "gamma": gamma, "response": None if response is None else "table", **meta},
     )
     return scene.validate()
