@@ -1,9 +1,10 @@
-"""Command line: ``sfs-jax fit | render | integrate | rig``.
+"""Command line: ``sfs-jax fit | render | integrate | rig | calibrate``.
 
     sfs-jax fit CONFIG.yaml [--set key.sub=value ...] [--out DIR] [--overwrite] [--verbose]
     sfs-jax render CONFIG.yaml --out DIR [--set ...] [--overwrite]
     sfs-jax integrate NORMALS --mask MASK [--K K.txt] --out DIR [--method ...] [--overwrite]
     sfs-jax rig RIG.yaml [--out DIR] [--overwrite]
+    sfs-jax calibrate response CONFIG.yaml [--set ...] [--out DIR] [--overwrite]
 
 Errors in the input (config keys and values, files, shapes) print one line naming the problem
 and the fix, and exit with status 2; nothing is written.
@@ -202,6 +203,51 @@ def cmd_rig(args) -> int:
     return 0
 
 
+def cmd_calibrate_response(args) -> int:
+    """The response exponent g (``data.gamma``) from the config's images of a matte sphere."""
+    import json
+
+    import numpy as np
+
+    from .calibration import response_exponent_from_reference
+    from .io.load import load_scene
+    from .lights import DirectionalLight
+    from .scene import DataError
+
+    cfg = _load(args)
+    out = Path(args.out)
+    _check_out(out, args.overwrite)
+    if cfg.data.format == "synthetic":
+        raise DataError("calibrate response needs loaded images of a matte sphere (data.format diligent, uw_psm, folder, mitsuba)")
+    given = cfg.data.gamma if cfg.data.gamma is not None else cfg.data.response
+    cfg.data.gamma, cfg.data.response = None, None  # calibrate on the values as stored
+    # at the files' resolution: a downsampled mask (blocks wholly inside) is a smaller circle, and
+    # block means of unlinearised values are not values of the response (both bias the exponent)
+    downsample, cfg.data.downsample = cfg.data.downsample, 1
+    if cfg.data.saturation is None:
+        cfg.data.saturation = args.saturation
+    scene = load_scene(cfg)
+    if not isinstance(scene.lights, DirectionalLight):
+        raise DataError(f"calibrate response needs directional lights; {scene.name} has {type(scene.lights).__name__}")
+    cal = response_exponent_from_reference(scene.images, scene.mask, np.asarray(scene.lights.direction),
+                                           valid=scene.valid, saturation=None, min_cos=args.min_cos, erode=args.erode)
+    report = {"config": str(args.config), "overrides": args.set, "object": scene.name, "gamma": cal.gamma,
+              "per_channel": cal.per_channel, "rms": cal.rms, "rms_without_response": cal.rms_linear,
+              "pixels_used": cal.n_pixels, "circle_cx_cy_radius": cal.circle, "min_cos": args.min_cos,
+              "erode": args.erode, "saturation": cfg.data.saturation, "ignored_config_response": given,
+              "ignored_downsample": downsample,
+              "intensities": np.asarray(cal.intensities).tolist(),
+              "normals": "sphere fitted to the mask's outline (orthographic), not any ground truth"}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "response.json").write_text(json.dumps(report, indent=1))
+    chans = "" if cal.per_channel is None else " (per channel " + ", ".join(f"{g:.4f}" for g in cal.per_channel) + ")"
+    print(f"response exponent of {scene.name}: gamma = {cal.gamma:.4f}{chans}; raw rms {cal.rms:.5f} "
+          f"(exponent 1: {cal.rms_linear:.5f}) over {cal.n_pixels} values")
+    print(f"use it with: data: {{gamma: {cal.gamma:.4f}}}   (or --set data.gamma={cal.gamma:.4f})")
+    print(f"outputs in {out}/response.json")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sfs-jax", description="Shape from shading and photometric stereo in JAX.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -239,6 +285,19 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", default="runs/rig", help="output folder (default: runs/rig)")
     q.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     q.set_defaults(fn=cmd_rig)
+
+    c = sub.add_parser("calibrate", help="calibrate from a reference object (response: the camera-response exponent)")
+    csub = c.add_subparsers(dest="what", required=True)
+    cr = csub.add_parser("response", help="fit data.gamma to a config's images of a matte sphere (normals from its mask)")
+    cr.add_argument("config", help="config whose data are the sphere (e.g. configs/uw_gray.yaml)")
+    cr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (YAML value)")
+    cr.add_argument("--out", default="runs/calibrate_response", help="folder for response.json (default: runs/calibrate_response)")
+    cr.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    cr.add_argument("--min-cos", type=float, default=0.2, help="use pixels with n.l above this (default 0.2)")
+    cr.add_argument("--erode", type=int, default=2, help="pixels taken off the mask's edge (default 2)")
+    cr.add_argument("--saturation", type=float, default=0.99,
+                    help="raw values at or above this are left out, unless data.saturation is set (default 0.99)")
+    cr.set_defaults(fn=cmd_calibrate_response)
     return p
 
 

@@ -14,6 +14,7 @@ from sfs_jax.calibration import (
     light_directions_from_chrome_sphere,
     light_intensities_from_reference,
     reflect_view,
+    response_exponent_from_reference,
     sphere_normals,
     sphere_normals_from_mask,
 )
@@ -133,3 +134,130 @@ def test_chrome_calibration_against_uw_lights():
     g = load_uw_psm(UW, "gray")
     E = light_intensities_from_reference(g.images.mean(-1), g.normals, g.mask, np.asarray(g.lights.direction))
     assert E.shape == (12,) and np.all(E > 0) and E.std() / E.mean() < 0.05
+
+
+# --------------------------------------------------------------------------- camera-response exponent
+
+
+@pytest.fixture(scope="module")
+def lambert_sphere():
+    """A Lambert sphere rendered by sfs_jax.synthetic (orthographic, 8 directional lights, 96²)."""
+    from sfs_jax.camera import OrthographicCamera
+    from sfs_jax.synthetic import make_scene
+
+    size = 96
+    cam = OrthographicCamera(2.0 / size, (size - 1) / 2.0, (size - 1) / 2.0)
+    s = make_scene(scene="sphere", size=size, num_lights=8, light="directional", camera=cam, dtype=np.float64)
+    return s, np.asarray(s.lights.direction)
+
+
+@pytest.mark.parametrize("gamma", [0.885, 1.0, 1.112, 2.2])
+def test_response_exponent_recovered_from_rendered_sphere(lambert_sphere, gamma):
+    """Encode the linear render as the files would (c = (E_k I)^(1/g), 16 bit, each light its own
+    intensity): the exponent comes back to 0.3 % from the mask's circle alone, and the
+    per-light intensities are the eliminated scales."""
+    s, dirs = lambert_sphere
+    E = np.linspace(0.6, 1.3, len(dirs))[:, None, None]
+    lin = s.images / s.images.max() * 0.9 * E / E.max()
+    enc = np.round(np.clip(lin, 0, 1) ** (1 / gamma) * 65535) / 65535
+    cal = response_exponent_from_reference(enc, s.mask, dirs)
+    assert abs(cal.gamma / gamma - 1) < 3e-3, cal.gamma
+    A = cal.intensities
+    assert A.shape == (len(dirs),)
+    np.testing.assert_allclose(A / A.mean(), (E.ravel() ** (1 / gamma)) / (E.ravel() ** (1 / gamma)).mean(), rtol=3e-3)
+    if gamma != 1.0:
+        assert cal.rms < 0.1 * cal.rms_linear
+    # colour, 8 bit, a scale per channel: one exponent for all channels and one per channel
+    rgb = np.round(np.clip(lin[..., None] * [1.0, 0.8, 0.6], 0, 1) ** (1 / gamma) * 255) / 255
+    cal = response_exponent_from_reference(rgb, s.mask, dirs)
+    assert abs(cal.gamma / gamma - 1) < 5e-3 and cal.intensities.shape == (len(dirs), 3)
+    assert all(abs(g / gamma - 1) < 1e-2 for g in cal.per_channel), cal.per_channel
+
+
+def test_response_exponent_ignores_highlights_and_saturation(lambert_sphere):
+    """Bright outliers (a highlight-like spot per image) and clipped values are dropped, not fitted."""
+    s, dirs = lambert_sphere
+    lin = s.images / s.images.max() * 0.95
+    enc = np.clip(lin, 0, 1) ** (1 / 0.9)
+    v, u = np.mgrid[:96, :96]
+    spot = (u - 40) ** 2 + (v - 50) ** 2 < 16
+    enc = np.where(spot[None], np.minimum(enc + 0.3, 1.0), enc)
+    enc = np.minimum(enc * 1.1, 1.0)  # a brighter exposure: the brightest values clip at 1
+    assert (enc[:, s.mask] >= 1.0).any()
+    cal = response_exponent_from_reference(enc, s.mask, dirs)
+    assert abs(cal.gamma / 0.9 - 1) < 5e-3, cal.gamma
+    naive = response_exponent_from_reference(enc, s.mask, dirs, saturation=None, rounds=1)
+    assert abs(naive.gamma / 0.9 - 1) > abs(cal.gamma / 0.9 - 1)
+
+
+def test_response_exponent_bad_input(lambert_sphere):
+    s, dirs = lambert_sphere
+    with pytest.raises(DataError, match="dirs must be"):
+        response_exponent_from_reference(s.images, s.mask, dirs[:3])
+    with pytest.raises(DataError, match="differ in size"):
+        response_exponent_from_reference(s.images, s.mask[:-1], dirs)
+    with pytest.raises(DataError, match="lit .* and unsaturated"):
+        response_exponent_from_reference(s.images, s.mask, -dirs)  # lights behind the sphere
+    with pytest.raises(DataError, match="valid must be"):
+        response_exponent_from_reference(s.images, s.mask, dirs, valid=s.mask)
+
+
+def _sphere_folder(folder: Path, gamma: float):
+    """A folder-format capture of a matte sphere: gamma-encoded 16-bit PNGs, mask, light file."""
+    import yaml
+
+    from test_io_loaders import write_png
+
+    folder.mkdir(parents=True)
+    m = disc(80, 90, 44.5, 39.5, 30.0)
+    n = sphere_normals_from_mask(m)
+    d = np.array([[0.3, -0.2, -1.0], [-0.5, 0.1, -1.0], [0.0, 0.6, -1.0], [0.4, 0.4, -1.0], [-0.2, -0.5, -1.0]])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    for k, l in enumerate(d):
+        lin = 0.8 * np.maximum(n @ l, 0) * m
+        write_png(folder / f"im{k}.png", np.round(lin ** (1 / gamma) * 65535).astype(np.uint16))
+    write_png(folder / "mask.png", (m * 255).astype(np.uint8))
+    (folder / "lights.yaml").write_text(yaml.safe_dump({"lights": [{"direction": l.tolist()} for l in d]}))
+    cfg = folder / "run.yaml"
+    cfg.write_text(yaml.safe_dump({"data": {"format": "folder", "path": str(folder), "gamma": 3.0, "downsample": 2}}))
+    return cfg
+
+
+def test_cli_calibrate_response(tmp_path, capsys):
+    """sfs-jax calibrate response CONFIG prints the exponent and writes response.json; it ignores the
+    config's own gamma and downsample (it calibrates the files as stored); errors are one line, exit 2."""
+    import json
+
+    from sfs_jax.cli import main
+
+    cfg = _sphere_folder(tmp_path / "sphere", 1.8)
+    out = tmp_path / "cal"
+    assert main(["calibrate", "response", str(cfg), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    rep = json.loads((out / "response.json").read_text())
+    assert abs(rep["gamma"] - 1.8) < 5e-3, rep
+    assert f"gamma = {rep['gamma']:.4f}" in printed and "--set data.gamma=" in printed
+    assert rep["ignored_config_response"] == 3.0 and rep["ignored_downsample"] == 2
+    assert main(["calibrate", "response", str(cfg), "--out", str(out)]) == 2  # exists, no --overwrite
+    err = capsys.readouterr().err
+    assert "--overwrite" in err and err.count("\n") == 1
+    demo = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
+    assert main(["calibrate", "response", str(demo), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err
+    assert "matte sphere" in err and err.count("\n") == 1 and not (tmp_path / "x").exists()
+
+
+@pytest.mark.shared_data
+def test_uw_gray_response_exponent():
+    """The UW grey sphere from its mask's circle: exponent 1.11 (measured; 1.08-1.12 with the n·l
+    cut-off), per-light intensities near equal as the course's lights are."""
+    if not UW.exists():
+        pytest.skip("../shared/data not found (CI places it beside the clone)")
+    from sfs_jax.io.uw_psm import load_uw_psm
+
+    g = load_uw_psm(UW, "gray")
+    cal = response_exponent_from_reference(g.images, g.mask, np.asarray(g.lights.direction))
+    assert 1.08 < cal.gamma < 1.14, cal.gamma
+    assert cal.rms < cal.rms_linear
+    A = cal.intensities.mean(-1)
+    assert A.std() / A.mean() < 0.05
