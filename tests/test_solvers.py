@@ -211,3 +211,31 @@ def test_structured_and_generic_lm_agree(tiny_fit_scene):
     # float32 fits of depth ≈ 4–5: a few ulps × the conditioning of the depth scale
     assert np.max(np.abs(a.depth - b.depth)[m]) < 5e-5
     assert np.max(np.abs(a.albedo - b.albedo)[m] / scene.albedo[m]) < 5e-5
+
+
+# --------------------------------------------------------------------------- closed-form stencils
+
+
+@pytest.mark.parametrize("shape", [(12, 12), (13, 11)], ids=["even", "odd"])
+def test_galerkin_stencil_equals_probed_galerkin_product(shape):
+    """The closed-form coarse stencil is R·A·P of the fine stencil, P bilinear, on a mask with a
+    hole and odd sizes (what probing the composed operator with 25 colours gives)."""
+    from sfs_jax.solvers.multigrid import (coarse_shape, extract_stencil, galerkin_stencil, prolong, restrict,
+                                           stencil_mask)
+
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(3)
+        F_ = 2
+        v, u = np.mgrid[0 : shape[0], 0 : shape[1]]
+        mask = ((u - shape[1] / 2) ** 2 + (v - shape[0] / 2) ** 2 < (shape[0] / 2.2) ** 2) & ~((u == 6) & (v == 5))
+        S = jnp.asarray(rng.standard_normal((25, F_, F_) + shape)) * stencil_mask(jnp.asarray(mask, jnp.float64))
+        cs = coarse_shape(shape)
+        cmask = np.asarray(restrict(jnp.asarray(mask, jnp.float64), cs)) > 0
+        m, cm = jnp.asarray(mask, jnp.float64)[None], jnp.asarray(cmask, jnp.float64)[None]
+
+        def galerkin(vc):
+            return restrict(apply_stencil(S, prolong(vc * cm, shape) * m) * m, cs) * cm
+
+        ref = extract_stencil(galerkin, cs, F_, jnp.float64)
+        got = galerkin_stencil(S, jnp.asarray(cmask))
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=1e-12)

@@ -24,6 +24,7 @@ from collections.abc import Callable
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
 __all__ = [
@@ -115,6 +116,11 @@ def block_inverse(B, mask):
     return jnp.moveaxis(inv, (-2, -1), (0, 1))
 
 
+def stencil_mask(m):
+    """(25, 1, 1, H, W): 1 where both a stencil entry's row and its column pixel are in ``m``."""
+    return (m * jnp.stack([shift_plane(m, du, dv) for du, dv in OFFSETS]))[:, None, None]
+
+
 def extract_stencil(apply_fn: Callable, shape, F: int, dtype):
     """The 5 × 5 stencil (25, F, F, H, W) of a linear operator of radius ≤ 2 on (F, H, W)
     fields, by probing: 25 colours × F fields in one batch.  With colour c(i) = (u mod 5,
@@ -133,6 +139,42 @@ def extract_stencil(apply_fn: Callable, shape, F: int, dtype):
     colour = (u[None] + du) % 5 + 5 * ((v[None] + dv) % 5)  # (25 slots, H, W)
     S = jnp.take_along_axis(cols, colour[:, None, None], axis=0)  # (25 slots, F_in, F_out, H, W)
     return jnp.swapaxes(S, 1, 2)
+
+
+#: the bilinear prolongation's fine offsets t of a coarse node (fine node 2I + t), weights 1, ½, ¼
+_PROLONG_OFFSETS = [(tu, tv) for tv in (-1, 0, 1) for tu in (-1, 0, 1)]
+
+
+def _galerkin_weights():
+    """M[t] (25 coarse slots × 25 fine slots): A_c[I, I+D] = Σ_t Σ_o M[t][D, o] A_o(2I + t), the
+    Galerkin product R·A·P written out: Σ over prolongation offsets t, t' with t + o − t' = 2D of
+    w(t)·w(t')."""
+    w1 = {-1: 0.5, 0: 1.0, 1: 0.5}
+    M = np.zeros((len(_PROLONG_OFFSETS), 25, 25))
+    for i, t in enumerate(_PROLONG_OFFSETS):
+        for k, o in enumerate(OFFSETS):
+            for t2 in _PROLONG_OFFSETS:
+                du, dv = t[0] + o[0] - t2[0], t[1] + o[1] - t2[1]
+                if du % 2 == 0 and dv % 2 == 0:
+                    M[i, OFFSETS.index((du // 2, dv // 2)), k] += w1[t[0]] * w1[t[1]] * w1[t2[0]] * w1[t2[1]]
+    return M
+
+
+_GALERKIN_WEIGHTS = _galerkin_weights()
+
+
+def galerkin_stencil(S, coarse_mask):
+    """The coarse stencil R A P of a fine stencil (25, F, F, H, W) in closed form (what probing
+    ``restrict ∘ apply_stencil ∘ prolong`` with 25 colours gives, without the probes): for each
+    prolongation offset t, the fine stencil at the pixels 2I + t, mixed over slots by one small
+    matrix product (XLA:CPU runs those far faster than hundreds of strided plane additions).
+    Rows and columns outside ``coarse_mask`` are zero."""
+    cshape = coarse_mask.shape
+    out = 0.0
+    for i, t in enumerate(_PROLONG_OFFSETS):
+        sub = shift_plane(S, t[0], t[1])[..., ::2, ::2][..., : cshape[0], : cshape[1]]
+        out = out + jnp.tensordot(jnp.asarray(_GALERKIN_WEIGHTS[i], S.dtype), sub, axes=1)
+    return out * stencil_mask(coarse_mask.astype(S.dtype))
 
 
 class Level(eqx.Module):
@@ -162,12 +204,8 @@ def build_hierarchy(fine_stencil, fine_mask, num_levels: int, omega=0.6):
         shape = mask.shape
         cshape = coarse_shape(shape)
         cmask = restrict(mask.astype(dtype), cshape) > 0
-        m, cm = mask.astype(dtype)[None], cmask.astype(dtype)[None]
 
-        def galerkin(vc, S=S, m=m, cm=cm, shape=shape, cshape=cshape):
-            return restrict(apply_stencil(S, prolong(vc * cm, shape) * m) * m, cshape) * cm
-
-        S = extract_stencil(galerkin, cshape, F, dtype)
+        S = galerkin_stencil(S * stencil_mask(mask.astype(dtype)), cmask)
         levels.append(Level(S, block_inverse(S[12], cmask), cmask.astype(dtype)[None]))
         mask = cmask
     # dense Cholesky on the coarsest grid

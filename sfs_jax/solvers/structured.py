@@ -35,7 +35,8 @@ from jaxtyping import Array
 
 from ..energy import Problem, data_residuals_local, local_quantities, prior_terms, to_physical
 from ..geometry import depth_gradients
-from .multigrid import Hierarchy, apply_blocks, apply_stencil, block_inverse, build_hierarchy, extract_stencil, v_cycle
+from .multigrid import (OFFSETS, Hierarchy, apply_blocks, apply_stencil, block_inverse, build_hierarchy, extract_stencil,
+                        shift_plane, v_cycle)
 
 
 def num_coarse_levels(shape, max_levels: int, coarsest: int = 8) -> int:
@@ -148,18 +149,115 @@ def _data_fn(layout: PixelLayout, y: dict, problem: Problem):
 
 
 def gauss_newton_blocks(layout: PixelLayout, y: dict, problem: Problem):
-    """Per-pixel H = Σ_k J_qᵀ J_q (P, P, H, W) and b = Σ_k J_qᵀ r (P, H, W)."""
+    """Per-pixel H = Σ_k J_qᵀ J_q (P, P, H, W) and b = Σ_k J_qᵀ r (P, H, W).
+
+    One JVP per local quantity, run as a ``lax.map`` so each J_q is materialised once: XLA:CPU
+    otherwise fuses the whole shading JVP into each of the P² reductions (8× slower)."""
     fn, q0 = _data_fn(layout, y, problem)
-    r, lin = jax.linearize(fn, q0)
     p = q0.shape[-1]
     basis = jnp.eye(p, dtype=q0.dtype)[:, None, None, :] * jnp.ones_like(q0)[None]
-    jq = jax.vmap(lin)(basis)  # (P, K, H, W[, C])
+    r = fn(q0)
+    jq = jax.lax.map(lambda t: jax.jvp(fn, (q0,), (t,))[1], basis)  # (P, K, H, W[, C])
     if jq.ndim == 5:  # colour channels are more residuals of the same pixel
         jq = jnp.moveaxis(jq, -1, 1).reshape((p, -1) + jq.shape[2:4])
         r = jnp.moveaxis(r, -1, 0).reshape((-1,) + r.shape[1:3])
     H = jnp.sum(jq[:, None] * jq[None, :], axis=2)
     b = jnp.sum(jq * r[None], axis=1)
     return H, b
+
+
+def _difference_weights(mask, du: int, dv: int):
+    """Weights (w₋, w₀, w₊) of :func:`~sfs_jax.geometry.depth_gradients` along (du, dv) per pixel:
+    g_u(i) = w₋ g(i−e) + w₀ g(i) + w₊ g(i+e) — central inside the mask, one-sided at its borders."""
+    from ..geometry import shift
+
+    fwd = mask & shift(mask, du, dv, False)
+    bwd = mask & shift(mask, -du, -dv, False)
+    central = fwd & bwd
+    one_f, one_b = fwd & ~bwd, bwd & ~fwd
+    f = lambda c: c.astype(jnp.float32)  # noqa: E731
+    w_minus = -0.5 * f(central) - f(one_b)
+    w_zero = -f(one_f) + f(one_b)
+    w_plus = 0.5 * f(central) + f(one_f)
+    return w_minus, w_zero, w_plus
+
+
+def local_entries(layout: PixelLayout, tprime: dict, dg_dz, mask):
+    """B·T' as sparse entries (p, f, offset, coefficient plane): q_p(i) = Σ c(i)·x_f(i + offset)
+    over the entries, for the local quantities q = (z, g_u, g_v, albedo…, specular) and the
+    free raw fields x (the chain rule of :func:`_local_tangent` written out)."""
+    entries, p, f = [], 0, 0
+    for n in layout.names:
+        if n == "depth":
+            t = tprime[n]
+            e = t * dg_dz
+            entries.append((0, f, (0, 0), t))
+            for comp, (du, dv) in ((1, (1, 0)), (2, (0, 1))):
+                wm, w0, wp = _difference_weights(mask, du, dv)
+                entries.append((comp, f, (-du, -dv), wm.astype(e.dtype) * shift_plane(e, -du, -dv)))
+                entries.append((comp, f, (0, 0), w0.astype(e.dtype) * e))
+                entries.append((comp, f, (du, dv), wp.astype(e.dtype) * shift_plane(e, du, dv)))
+            p, f = 3, f + 1
+        else:
+            t = tprime[n]
+            planes = jnp.moveaxis(t, -1, 0) if t.ndim == 3 else t[None]
+            for c in range(layout.channels(n)):
+                entries.append((p, f, (0, 0), planes[c]))
+                p, f = p + 1, f + 1
+    return entries
+
+
+def data_stencil(layout: PixelLayout, H, tprime: dict, dg_dz, mask):
+    """The 5 × 5 stencil of T'BᵀHBT' in closed form: row pixel j = i + o, column j + (o' − o),
+    value c(i)·H_i[p, p']·c'(i), over pairs of :func:`local_entries`."""
+    F = layout.num_fields
+    entries = local_entries(layout, tprime, dg_dz, mask)
+    acc = {}
+    for p, f, o, c in entries:
+        for p2, f2, o2, c2 in entries:
+            key = (OFFSETS.index((o2[0] - o[0], o2[1] - o[1])), f, f2)
+            term = shift_plane(c * H[p, p2] * c2, -o[0], -o[1])  # value at i lands on j = i + o
+            acc[key] = acc[key] + term if key in acc else term
+    zero = jnp.zeros(mask.shape, H.dtype)
+    return jnp.stack([jnp.stack([jnp.stack([acc.get((k, f, g), zero) for g in range(F)]) for f in range(F)])
+                      for k in range(25)])
+
+
+def prior_stencil(layout: PixelLayout, lin, kinds, y: dict, shape, dtype):
+    """The 5 × 5 stencil of J_pᵀJ_p for the local priors, from 4·F JVPs: each prior residual
+    couples a pixel with its right or lower neighbour (or none), so a 2 × 2 colouring of the
+    grid separates the two pixels of every residual."""
+    F = layout.num_fields
+    h, w = shape
+    v, u = jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij")
+    colours = jnp.stack([((u % 2) == cu) & ((v % 2) == cv) for cv in (0, 1) for cu in (0, 1)]).astype(dtype)
+    tangents = colours[:, None, None] * jnp.eye(F, dtype=dtype)[None, :, :, None, None]  # (4, F_in, F, H, W)
+    flat = tangents.reshape((4 * F, F, h, w))
+    outs = jax.lax.map(lambda t: lin(layout.unstack(t, y)), flat)  # tuple of (4F, H, W[, C])
+    colour_of = lambda du, dv: ((u + du) % 2) + 2 * ((v + dv) % 2)  # noqa: E731
+    S = jnp.zeros((25, F, F, h, w), dtype)
+    for kind, out in zip(kinds, outs):
+        out = out.reshape((4, F) + out.shape[1:])
+        if out.ndim == 5:  # channels of one residual location
+            out = jnp.moveaxis(out, -1, 2)
+        else:
+            out = out[:, :, None]
+        # J at the residual's own pixel (a) and at its partner (b), (F, R, H, W)
+        pick = lambda col: jnp.take_along_axis(out, col[None, None, None], axis=0)[0]  # noqa: E731
+        a = pick(colour_of(0, 0))
+        if kind == "pixel":
+            S = S.at[12].add(jnp.sum(a[:, None] * a[None, :], axis=2))
+            continue
+        step = (1, 0) if kind == "right" else (0, 1)
+        b = pick(colour_of(*step))
+        aa = jnp.sum(a[:, None] * a[None, :], axis=2)
+        bb = jnp.sum(b[:, None] * b[None, :], axis=2)
+        ab = jnp.sum(a[:, None] * b[None, :], axis=2)
+        S = S.at[12].add(aa)
+        S = S.at[12].add(shift_plane(bb, -step[0], -step[1]))
+        S = S.at[OFFSETS.index(step)].add(ab)
+        S = S.at[OFFSETS.index((-step[0], -step[1]))].add(shift_plane(jnp.swapaxes(ab, 0, 1), -step[0], -step[1]))
+    return S
 
 
 def differenced_derivative(y: dict, problem: Problem):
@@ -319,19 +417,12 @@ class StructuredDescent(optx.AbstractDescent):
             rows = jax.vmap(layout.stack)(jg) * mask
             grad = {n: grad[n] + jnp.tensordot(res_g, jg[n], 1) for n in grad}
 
-        def jtj(x):
-            v = layout.unstack(x * mask, y)
-            dphys = {n: v[n] * tprime[n] for n in layout.names}
-            hq = jnp.sum(H * local(dphys)[None], axis=1)
-            back = local_t(hq)[0]
-            out = {n: back[n] * tprime[n] for n in layout.names}
-            if lin_l is not None:
-                jp = lin_lt(lin_l(v))[0]
-                out = {n: out[n] + jp[n] for n in out}
-            return layout.stack(out) * mask
-
-        F = layout.num_fields
-        S = extract_stencil(jtj, mask.shape, F, H.dtype)
+        S = data_stencil(layout, H, tprime, dg_dz, mask)
+        if lin_l is not None:
+            local_kinds = tuple(k for k in kinds if k != "global")
+            S = S + prior_stencil(layout, lin_l, local_kinds, y, mask.shape, H.dtype)
+        fm = mask.astype(H.dtype)
+        S = S * fm * jnp.stack([shift_plane(fm, du, dv) for du, dv in OFFSETS])[:, None, None]
         grad = {n: jnp.where(mask if grad[n].ndim == 2 else mask[..., None], grad[n], 0.0) for n in grad}
         return _StructuredState(y=y, grad=grad, stencil=S, global_rows=rows, hierarchy=self._hierarchy(S))
 
