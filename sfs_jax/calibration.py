@@ -173,6 +173,10 @@ class ResponseCalibration:
     n_pixels:    pixel values (light × pixel × channel) used in the last round
     circle:      (cx, cy, radius) in pixels of the circle fitted to the mask
     per_channel: for colour images, the exponent fitted to each channel alone (else None)
+    gamma_check: the exponent fitted again to the brighter pixels only (n·l > ``check_cos``): a
+                 power-law response gives the same value; one that moves (by more than a few
+                 per cent, see :attr:`stable`) says the shading is not a power of n·l — e.g. the
+                 light model is off near the shadow edge — and the exponent is no camera property
     """
 
     gamma: float
@@ -182,6 +186,12 @@ class ResponseCalibration:
     n_pixels: int
     circle: tuple
     per_channel: tuple | None = None
+    gamma_check: float | None = None
+    check_cos: float | None = None
+
+    def stable(self, tolerance: float = 0.03) -> bool:
+        """Whether the exponent of the brighter pixels agrees to ``tolerance`` (relative)."""
+        return self.gamma_check is None or abs(self.gamma_check / self.gamma - 1.0) <= tolerance
 
 
 def _erode(mask, pixels: int):
@@ -224,7 +234,8 @@ def _fit_power(c, s, group, ngroups, bounds=(0.1, 10.0)):
 
 def response_exponent_from_reference(images, mask, dirs, *, valid=None, min_cos: float = 0.2,
                                      saturation: float | None = 0.99, min_value: float = 0.0,
-                                     erode: int = 2, rounds: int = 4, clip: float = 3.0) -> ResponseCalibration:
+                                     erode: int = 2, rounds: int = 4, clip: float = 3.0,
+                                     check_cos: float | None = 0.6) -> ResponseCalibration:
     """The camera-response exponent g from images of a matte sphere of known shape.
 
     images: (K, H, W[, C]) pixel values as the files store them (no response applied; a
@@ -241,6 +252,8 @@ def response_exponent_from_reference(images, mask, dirs, *, valid=None, min_cos:
     rounds, clip: after each fit, values whose residual exceeds ``clip`` robust standard
             deviations (1.4826·MAD) are dropped and the fit repeated (highlights, dust, cast
             shadows); ``rounds`` fits in all
+    check_cos: the exponent is fitted again to the pixels with n·l > ``check_cos`` only (same
+            outlier rule) as a consistency check (``gamma_check``; None: no check)
 
     Model: c = A_k · max(n·l_k, 0)^(1/g) with one A per light (and channel): the linearised
     image c^g is then proportional to max(n·l, 0), which is what ``data.gamma: g`` assumes.  The
@@ -306,7 +319,13 @@ def response_exponent_from_reference(images, mask, dirs, *, valid=None, min_cos:
     if C > 1:
         per_channel = tuple(1.0 / _fit_power(c1[ch[sel] == j], s1[ch[sel] == j], g1[ch[sel] == j], k * C)[0]
                             for j in range(C))
+    gamma_check = None
+    if check_cos is not None and check_cos > min_cos:
+        bright = sel & (s_all > check_cos)
+        if bright.sum() >= 100:
+            gamma_check = 1.0 / _fit_power(c_all[bright], s_all[bright], g_all[bright], k * C)[0]
     A = A.reshape(k, C)
     return ResponseCalibration(gamma=1.0 / beta, intensities=A[:, 0] if C == 1 else A,
                                rms=float(np.sqrt(np.mean(r**2))), rms_linear=rms_linear,
-                               n_pixels=int(sel.sum()), circle=circle, per_channel=per_channel)
+                               n_pixels=int(sel.sum()), circle=circle, per_channel=per_channel,
+                               gamma_check=gamma_check, check_cos=check_cos if gamma_check is not None else None)

@@ -234,6 +234,7 @@ def cmd_calibrate_response(args) -> int:
     report = {"config": str(args.config), "overrides": args.set, "object": scene.name, "gamma": cal.gamma,
               "per_channel": cal.per_channel, "rms": cal.rms, "rms_without_response": cal.rms_linear,
               "pixels_used": cal.n_pixels, "circle_cx_cy_radius": cal.circle, "min_cos": args.min_cos,
+              "gamma_check": cal.gamma_check, "check_cos": cal.check_cos, "stable": cal.stable(),
               "erode": args.erode, "saturation": cfg.data.saturation, "ignored_config_response": given,
               "ignored_downsample": downsample,
               "intensities": np.asarray(cal.intensities).tolist(),
@@ -243,7 +244,13 @@ def cmd_calibrate_response(args) -> int:
     chans = "" if cal.per_channel is None else " (per channel " + ", ".join(f"{g:.4f}" for g in cal.per_channel) + ")"
     print(f"response exponent of {scene.name}: gamma = {cal.gamma:.4f}{chans}; raw rms {cal.rms:.5f} "
           f"(exponent 1: {cal.rms_linear:.5f}) over {cal.n_pixels} values")
-    print(f"use it with: data: {{gamma: {cal.gamma:.4f}}}   (or --set data.gamma={cal.gamma:.4f})")
+    if cal.gamma_check is not None:
+        print(f"check: the pixels with n.l > {cal.check_cos} alone give gamma = {cal.gamma_check:.4f}")
+    if not cal.stable():
+        print(f"warning: the exponent is not stable ({cal.gamma:.4f} vs {cal.gamma_check:.4f}): this shading is not "
+              "a power of n.l (light model or response not a power law); it is no camera property, do not use it")
+    else:
+        print(f"use it with: data: {{gamma: {cal.gamma:.4f}}}   (or --set data.gamma={cal.gamma:.4f})")
     print(f"outputs in {out}/response.json")
     return 0
 

@@ -167,6 +167,7 @@ def test_response_exponent_recovered_from_rendered_sphere(lambert_sphere, gamma)
     np.testing.assert_allclose(A / A.mean(), (E.ravel() ** (1 / gamma)) / (E.ravel() ** (1 / gamma)).mean(), rtol=3e-3)
     if gamma != 1.0:
         assert cal.rms < 0.1 * cal.rms_linear
+    assert cal.stable() and abs(cal.gamma_check / gamma - 1) < 5e-3, cal.gamma_check
     # colour, 8 bit, a scale per channel: one exponent for all channels and one per channel
     rgb = np.round(np.clip(lin[..., None] * [1.0, 0.8, 0.6], 0, 1) ** (1 / gamma) * 255) / 255
     cal = response_exponent_from_reference(rgb, s.mask, dirs)
@@ -247,10 +248,26 @@ def test_cli_calibrate_response(tmp_path, capsys):
     assert "matte sphere" in err and err.count("\n") == 1 and not (tmp_path / "x").exists()
 
 
+def test_response_exponent_check_flags_a_response_that_is_no_power_law(lambert_sphere):
+    """A response with a shoulder (c = 1 - (1 - I)^1.5) fits some exponent, but the brighter
+    pixels alone give another: not stable, so no single data.gamma describes it.  The sRGB curve
+    (a power law bar its short linear toe) passes the check."""
+    s, dirs = lambert_sphere
+    from sfs_jax.io.images import srgb_to_linear
+
+    lin = np.clip(s.images / s.images.max() * 0.9, 0, 1)
+    cal = response_exponent_from_reference(1 - (1 - lin) ** 1.5, s.mask, dirs)
+    assert not cal.stable(), (cal.gamma, cal.gamma_check)
+    x = np.linspace(0, 1, 100001)
+    cal = response_exponent_from_reference(np.interp(lin, srgb_to_linear(x), x), s.mask, dirs)
+    assert cal.stable() and 2.1 < cal.gamma < 2.4, (cal.gamma, cal.gamma_check)
+
+
 @pytest.mark.shared_data
 def test_uw_gray_response_exponent():
-    """The UW grey sphere from its mask's circle: exponent 1.11 (measured; 1.08-1.12 with the n·l
-    cut-off), per-light intensities near equal as the course's lights are."""
+    """The UW grey sphere from its mask's circle: exponent 1.11 (measured), but 1.01 from the
+    pixels with n·l > 0.6 alone: not stable, so the UW configs use none.  Per-light intensities
+    near equal, as the course's lights are."""
     if not UW.exists():
         pytest.skip("../shared/data not found (CI places it beside the clone)")
     from sfs_jax.io.uw_psm import load_uw_psm
@@ -259,5 +276,6 @@ def test_uw_gray_response_exponent():
     cal = response_exponent_from_reference(g.images, g.mask, np.asarray(g.lights.direction))
     assert 1.08 < cal.gamma < 1.14, cal.gamma
     assert cal.rms < cal.rms_linear
+    assert 0.97 < cal.gamma_check < 1.05 and not cal.stable(), cal.gamma_check
     A = cal.intensities.mean(-1)
     assert A.std() / A.mean() < 0.05
