@@ -7,6 +7,13 @@
 data:
   format: diligent
   path: ../../shared/data/diligent/ballPNG
+  # Camera response: the files store I^(1/gamma), I = c^gamma.  DiLiGenT has no separate diffuse
+  # reference, so this exponent is the ball calibrating itself: fitted to the ball's own images
+  # with normals from the circle fitted to its mask (not Normal_gt), per-light intensities
+  # eliminated, by  sfs-jax calibrate response configs/diligent_ball.yaml  (0.896; per channel
+  # 0.890/0.898/0.911; the pixels with n.l > 0.6 alone: 0.914).  The ball has highlights: the
+  # calibration drops them as outliers.  --set data.gamma=null for the files as stored.
+  gamma: 0.896
 model:
   light: data            # directional
   reflectance: blinn_phong

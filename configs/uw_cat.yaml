@@ -7,6 +7,9 @@ data:
   format: uw_psm
   path: ../../shared/data/uw_psm
   object: cat
+  # Camera response: none (linear).  The grey sphere of the same set is the reference, but its
+  # calibrated exponent is not stable (1.112 with n.l > 0.2, 1.012 with n.l > 0.6; see uw_gray.yaml),
+  # so it is not applied here as a camera property.
 model:
   light: data          # directional
   reflectance: lambert

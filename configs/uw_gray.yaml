@@ -7,6 +7,12 @@ data:
   format: uw_psm
   path: ../../shared/data/uw_psm
   object: gray
+  # Camera response: none (linear).  sfs-jax calibrate response configs/uw_gray.yaml (this grey
+  # sphere, normals from the circle fitted to its mask) gives gamma 1.112 with n.l > 0.2 but 1.012
+  # with n.l > 0.6 (0.94 with n.l > 0.7): no single exponent, so no power-law camera property - the
+  # shading is not a power of n.l (a response with a shoulder, or the light model; the sphere's
+  # residual barely drops, 0.0368 -> 0.0345).  With data.gamma: 1.112 least squares got worse
+  # (5.97 deg against 5.86; benchmarks/real_data.py row uw_gray@2_gamma).
 model:
   light: data          # directional
   reflectance: lambert

@@ -83,3 +83,17 @@ def test_shipped_real_data_config_makes_an_albedo_runaway_cost_more_than_the_dat
     most_data_can_save = scene.num_images * channels
     rise = float(energy(runaway, problem) - energy(raw, problem))
     assert rise > most_data_can_save, (rise, most_data_can_save)
+
+
+def test_diligent_ball_calibrated_response_lowers_least_squares_error():
+    """configs/diligent_ball.yaml's data.gamma (the ball's own exponent from its mask-fitted
+    sphere, not Normal_gt) lowers least squares at downsample 4: measured 2.50° against 3.11°
+    with the files as stored."""
+    from sfs_jax.config import load_config
+
+    shared_data_dir("diligent", "ballPNG")
+    errs = {}
+    for name, extra in (("gamma", []), ("linear", ["data.gamma=null"])):
+        cfg = load_config(REPO / "configs" / "diligent_ball.yaml", ["data.downsample=4", "fit.method=baseline", *extra])
+        errs[name] = fit_scene(load_scene(cfg), cfg, log=None).metrics["mean_angular_error_deg"]
+    assert errs["gamma"] < 2.7 and errs["linear"] > 3.0, errs
