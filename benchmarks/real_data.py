@@ -5,7 +5,8 @@ normals, the fit and compile times and the LM steps.
 
     python benchmarks/real_data.py [NAME ...] [--out runs/real_data] [--no-outputs]
 
-NAME picks runs by name (default: all; ``NAME@2`` is NAME at ``data.downsample: 2``, ``@4`` at 4).
+NAME picks runs by name (default: all; ``NAME@2`` is NAME at ``data.downsample: 2``, ``@4`` at 4;
+``_linear``: without the config's ``data.gamma``; ``_gamma``: with a calibrated one it does not use).
 Prints a table and writes ``benchmarks/results/real_data.json``; each fit's output folder
 (PNGs, mesh, report.json) goes to ``--out``/NAME.  Needs ``../shared/data`` beside the clone.
 A benchmark prints and saves; it asserts nothing.
@@ -34,6 +35,8 @@ RUNS = [
     ("mitsuba_sphere_area_sphere", "mitsuba_sphere_area_sphere.yaml", []),
     ("mitsuba_sphere_area_point", "mitsuba_sphere_area_point.yaml", []),
     ("uw_gray@2", "uw_gray.yaml", ["data.downsample=2"]),
+    # with the grey sphere's own calibrated exponent, which the config does not use (unstable)
+    ("uw_gray@2_gamma", "uw_gray.yaml", ["data.downsample=2", "data.gamma=1.112"]),
     ("uw_cat@2", "uw_cat.yaml", ["data.downsample=2"]),
     ("uw_owl@2", "uw_owl.yaml", ["data.downsample=2"]),
     ("uw_gray", "uw_gray.yaml", []),
@@ -41,6 +44,8 @@ RUNS = [
     ("uw_owl", "uw_owl.yaml", []),
     ("diligent_ball_baseline", "diligent_ball_baseline.yaml", []),
     ("diligent_ball@4", "diligent_ball.yaml", ["data.downsample=4"]),
+    # the files as stored (no response), the same fit otherwise
+    ("diligent_ball@4_linear", "diligent_ball.yaml", ["data.downsample=4", "data.gamma=null"]),
     ("diligent_ball@2", "diligent_ball.yaml", ["data.downsample=2"]),
     ("diligent_ball", "diligent_ball.yaml", []),
 ]
@@ -79,7 +84,7 @@ def run_one(name: str, config: str, overrides: list, out_root: Path | None) -> d
         "name": name, "date": datetime.datetime.now().isoformat(timespec="seconds"), "config": f"configs/{config}", "overrides": overrides,
         "images": scene.num_images, "height": scene.shape[0], "width": scene.shape[1],
         "mask_pixels": int(scene.mask.sum()), "light": res.model["light"], "reflectance": res.model["reflectance"],
-        "method": cfg.fit.method,
+        "method": cfg.fit.method, "gamma": cfg.data.gamma, "response": cfg.data.response,
         "baseline_mean_deg": bm, "baseline_median_deg": bmed, "mean_deg": fm, "median_deg": fmed,
         "model_mean_deg": res.metrics.get("model_mean_angular_error_deg"),
         "depth_rmse_after_shift": res.metrics.get("depth_rmse_after_shift"),
