@@ -13,7 +13,8 @@ import numpy as np
 from .camera import Distortion, OrthographicCamera, PinholeCamera, undistort_image
 from .scene import DataError, Scene
 
-__all__ = ["auto_mask", "downsample", "block_mean", "undistort_scene", "separate_direct_global"]
+__all__ = ["auto_mask", "downsample", "downsample_known_depth", "block_mean", "undistort_scene",
+           "separate_direct_global"]
 
 
 def auto_mask(images, threshold=None, min_size: int = 64, closing: int = 2, fill_holes: bool = True,
@@ -84,10 +85,31 @@ def _downsampled_camera(camera, factor: int):
                          (camera.cy - shift) / factor, camera.distortion)
 
 
+def downsample_known_depth(known_depth, known_weight, factor: int):
+    """Sparse known depths (NaN where unknown) and their weights (None: 1) at 1/``factor``
+    resolution: each block's depth is the weighted mean of its known entries (NaN where it has
+    none), its weight the block mean of the weights with unknown pixels counted 0 — the sum
+    over the block / factor², so the prior keeps its balance with the data term, whose pixel
+    count also falls factor²-fold.  Returns (depth, weight), float32."""
+    d = np.asarray(known_depth, np.float64)
+    known = np.isfinite(d)
+    w = np.ones(d.shape) if known_weight is None else np.asarray(known_weight, np.float64)
+    w = np.where(known, w, 0.0)
+    dz = np.where(known, d, 0.0)
+    ws, wd = block_mean(w, factor), block_mean(w * dz, factor)
+    cnt, plain = block_mean(known.astype(np.float64), factor), block_mean(dz, factor)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(ws > 0, wd / np.where(ws > 0, ws, 1.0),
+                       np.where(cnt > 0, plain / np.where(cnt > 0, cnt, 1.0), np.nan))
+    return out.astype(np.float32), ws.astype(np.float32)
+
+
 def downsample(scene: Scene, factor: int) -> Scene:
     """A scene at 1/``factor`` resolution: images, depth, albedo and visibility block-averaged,
     normals averaged and renormalised, mask and valid kept where the whole block is, intrinsics
-    scaled so every 3D point still projects to the same (scaled) place."""
+    scaled so every 3D point still projects to the same (scaled) place; known depths of a
+    partial-depth prior averaged over each block's known entries
+    (:func:`downsample_known_depth`)."""
     if int(factor) != factor or factor < 1:
         raise ValueError(f"downsample: factor must be a positive integer, got {factor}")
     factor = int(factor)
@@ -105,6 +127,9 @@ def downsample(scene: Scene, factor: int) -> Scene:
         n = block_mean(scene.normals, factor)
         length = np.linalg.norm(n, axis=-1, keepdims=True)
         normals = np.where(mask[..., None], n / np.maximum(length, 1e-12), 0.0).astype(np.float32)
+    known_depth, known_weight = None, None
+    if scene.known_depth is not None:
+        known_depth, known_weight = downsample_known_depth(scene.known_depth, scene.known_weight, factor)
     return dataclasses.replace(
         scene,
         images=block_mean(scene.images, factor, (1, 2)).astype(np.float32),
@@ -116,6 +141,8 @@ def downsample(scene: Scene, factor: int) -> Scene:
         albedo=opt(scene.albedo, lambda a: block_mean(a, factor).astype(np.float32)),
         specular=opt(scene.specular, lambda a: block_mean(a, factor).astype(np.float32)),
         visibility=opt(scene.visibility, lambda v: block_mean(v, factor, (1, 2)).astype(np.float32)),
+        known_depth=known_depth,
+        known_weight=known_weight,
         meta={**scene.meta, "downsample": scene.meta.get("downsample", 1) * factor},
     ).validate()
 
@@ -140,6 +167,14 @@ def undistort_scene(scene: Scene) -> Scene:
     valid = None if scene.valid is None else np.stack([nearest(v) for v in scene.valid])
     vis = None if scene.visibility is None else np.stack([lin(v) for v in scene.visibility])
     mask = nearest(scene.mask)
+    known_depth, known_weight = None, None
+    if scene.known_depth is not None:
+        # sparse samples: nearest neighbour, so no known depth is blended with an unknown one
+        kd = np.asarray(scene.known_depth, np.float32)
+        known = nearest(np.isfinite(kd))
+        known_depth = np.where(known, undistort_image(cam, np.nan_to_num(kd, nan=0.0), order=0), np.nan)
+        if scene.known_weight is not None:
+            known_weight = undistort_image(cam, np.asarray(scene.known_weight, np.float32), order=0)
     normals = lin(scene.normals)
     if normals is not None:
         normals = np.where(mask[..., None], normals / np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12), 0.0)
@@ -154,6 +189,8 @@ def undistort_scene(scene: Scene) -> Scene:
         albedo=lin(scene.albedo),
         specular=lin(scene.specular),
         visibility=vis,
+        known_depth=known_depth,
+        known_weight=known_weight,
         meta={**scene.meta, "undistorted": True},
     ).validate()
 

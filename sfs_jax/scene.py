@@ -27,6 +27,10 @@ class Scene:
               frame (x right, y down, z forward), facing the camera
     visibility: optional (K, H, W) float cast-shadow factor used when rendering ground truth
     material: optional ground-truth :class:`~sfs_jax.reflectance.Material`
+    known_depth: optional (H, W) float, sparse known depths for the partial-depth prior (e.g.
+              from a depth sensor; camera-frame z in the fit's units), NaN where unknown
+    known_weight: optional (H, W) float >= 0, the per-pixel confidence of ``known_depth``
+              (None: 1 at every known pixel)
     meta:     free-form facts (source, units, light model the data were made with, ...)
     """
 
@@ -41,6 +45,8 @@ class Scene:
     specular: np.ndarray | None = None
     visibility: np.ndarray | None = None
     material: Any = None
+    known_depth: np.ndarray | None = None
+    known_weight: np.ndarray | None = None
     name: str = "scene"
     meta: dict = dataclasses.field(default_factory=dict)
 
@@ -75,4 +81,17 @@ class Scene:
             a = getattr(self, name)
             if a is not None and a.shape[:2] != self.mask.shape:
                 raise DataError(f"ground-truth {name} has shape {a.shape}, expected {self.mask.shape}")
+        for name in ("known_depth", "known_weight"):
+            a = getattr(self, name)
+            if a is not None and np.shape(a) != self.mask.shape:
+                raise DataError(f"{name} has shape {np.shape(a)}, expected the image size {self.mask.shape}")
         return self
+
+    def known_depth_weights(self) -> np.ndarray | None:
+        """(H, W) float64 weight of each known depth (0 where unknown or outside the mask), or
+        None without a partial-depth prior."""
+        if self.known_depth is None:
+            return None
+        known = np.isfinite(np.asarray(self.known_depth)) & np.asarray(self.mask, bool)
+        w = np.ones(self.mask.shape) if self.known_weight is None else np.asarray(self.known_weight, np.float64)
+        return np.where(known, w, 0.0)
