@@ -3,7 +3,8 @@ names the key, the bad value and what is allowed.
 
 Sections: ``data`` (where the images come from), ``camera`` (overrides), ``model`` (light and
 reflectance models), ``fit`` (method, solver, stages), ``loss`` (robust-loss and prior
-weights), ``render`` (for ``sfs-jax render``), ``output``.
+weights), ``render`` (for ``sfs-jax render``), ``output``, ``depth_prior`` (optional sparse
+known depths).
 """
 
 from __future__ import annotations
@@ -185,6 +186,34 @@ class LossConfig(_Strict):
     relative_eta: bool = True
 
 
+class DepthPriorConfig(_Strict):
+    """The partial-depth prior: sparse known depths (camera-frame z, the fit's units) pulling the
+    fitted depth by Σ weight·w_i·(z_i − ẑ_i)².  Either ``path`` (an (H, W) ``.npy`` of the image
+    files' size, NaN or 0 where unknown, with optional ``weights``) or ``fraction`` (samples of
+    the ground-truth depth: synthetic data or data with a true depth map, for demos and tests)."""
+
+    path: str | None = None
+    #: an (H, W) ``.npy`` of per-pixel confidences >= 0 (default 1 at every known depth)
+    weights: str | None = None
+    #: overall weight of the prior residuals (per known pixel, against one pixel's data residuals)
+    weight: float = Field(100.0, gt=0)
+    fraction: float | None = Field(None, gt=0, le=1)
+    #: standard deviation of Gaussian noise added to the sampled depths (fraction only)
+    noise: float = Field(0.0, ge=0)
+    seed: int = 0
+
+    @model_validator(mode="after")
+    def _one_source(self):
+        if (self.path is None) == (self.fraction is None):
+            raise ValueError("depth_prior needs exactly one of path (a .npy depth map, NaN where unknown) "
+                             "and fraction (samples of the true depth)")
+        if self.weights is not None and self.path is None:
+            raise ValueError("depth_prior.weights goes with depth_prior.path (sampled depths all weigh 1)")
+        if self.path is not None and self.noise > 0:
+            raise ValueError("depth_prior.noise applies to fraction sampling, not to a loaded depth_prior.path")
+        return self
+
+
 class RenderConfig(_Strict):
     geometry: Literal["synthetic", "ground_truth"] = "synthetic"
 
@@ -204,6 +233,7 @@ class Config(_Strict):
     loss: LossConfig = LossConfig()
     render: RenderConfig = RenderConfig()
     output: OutputConfig = OutputConfig()
+    depth_prior: DepthPriorConfig | None = None
 
     @model_validator(mode="after")
     def _auto_builds_its_stages(self):
@@ -283,4 +313,11 @@ def load_config(path, overrides: list[str] | None = None) -> Config:
         cand = (path.parent / cfg.data.path).resolve()
         if not Path(cfg.data.path).exists() and cand.exists():
             cfg.data.path = str(cand)
+    dp = cfg.depth_prior
+    for key in ("path", "weights"):
+        given = getattr(dp, key, None) if dp is not None else None
+        if given and not Path(given).is_absolute() and not Path(given).exists():
+            cand = (path.parent / given).resolve()
+            if cand.exists():
+                setattr(dp, key, str(cand))
     return cfg

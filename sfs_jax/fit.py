@@ -29,7 +29,7 @@ import numpy as np
 import optimistix as optx
 
 from . import lights as L
-from .config import Config, StageConfig
+from .config import Config, DepthPriorConfig, StageConfig
 from .energy import (
     PIXEL_FIELDS,
     LossWeights,
@@ -45,7 +45,8 @@ from .render import SceneParams
 from .scene import DataError, Scene
 from .solvers.structured import PixelLayout, StructuredLevenbergMarquardt
 
-__all__ = ["FitResult", "fit_scene", "initial_params", "model_lights", "default_stages", "metrics", "angular_error_deg"]
+__all__ = ["FitResult", "fit_scene", "initial_params", "model_lights", "default_stages", "metrics", "angular_error_deg",
+           "attach_depth_prior", "depth_prior_report"]
 
 
 # --------------------------------------------------------------------------- metrics
@@ -236,6 +237,8 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
         depth = jnp.where(mask, depth, z0)
         info["normals"] = normals  # the least-squares normals: fit.method baseline's result
     depth = jnp.where(mask & jnp.isfinite(depth) & (depth > 0), depth, z0)
+    if mode != "truth" and scene.known_depth is not None:
+        depth, info["depth_prior_alignment"] = _align_to_known_depth(depth, scene)
     if albedo is None:
         # a plane start: the uniform albedo that best matches the images at the starting depth
         ones = Material(jnp.ones(scene.shape), lobe="none")
@@ -263,6 +266,28 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
                                    (spec, jnp.asarray(shin, material.albedo.dtype)))
     params = SceneParams(depth, material, lights, jnp.ones(k))
     return params, info
+
+
+def _align_to_known_depth(depth, scene: Scene):
+    """The start moved onto the partial-depth prior's known depths: shifted (orthographic, where
+    the images do not observe a depth offset) or scaled (perspective, where directional lights
+    do not observe the depth scale and near lights observe it weakly) by the weighted least-squares
+    fit to them.  Returns the depth and what was done."""
+    w = scene.known_depth_weights()
+    sel = w > 0
+    if not sel.any():
+        return depth, None
+    d = np.asarray(depth, np.float64)
+    k = np.asarray(scene.known_depth, np.float64)
+    ws, ds, ks = w[sel], d[sel], k[sel]
+    m = np.asarray(scene.mask, bool)
+    if scene.camera.orthographic:
+        shift = float(np.sum(ws * (ks - ds)) / np.sum(ws))
+        return jnp.where(m, depth + jnp.asarray(shift, depth.dtype), depth), {"shift": shift}
+    scale = float(np.sum(ws * ks * ds) / max(np.sum(ws * ds * ds), 1e-300))
+    if not (np.isfinite(scale) and scale > 0):
+        return depth, None
+    return jnp.where(m, depth * jnp.asarray(scale, depth.dtype), depth), {"scale": scale}
 
 
 #: rounds of specular-compensated least squares in the start of a specular model
@@ -396,8 +421,9 @@ def _loss_weights(stage: StageConfig, cfg: Config, scale: float) -> LossWeights:
         eta = (stage.eta or lc.eta) * rel
     lam_a = lc.lambda_albedo if stage.lambda_albedo is None else stage.lambda_albedo
     lam_s = lc.lambda_specular if stage.lambda_specular is None else stage.lambda_specular
+    prior_w = cfg.depth_prior.weight if cfg.depth_prior is not None else DepthPriorConfig.model_fields["weight"].default
     return LossWeights(eta=eta, lambda_albedo=lam_a, eta_albedo=lc.eta_albedo, lambda_specular=lam_s,
-                       eta_specular=lc.eta_specular, lambda_depth=lc.lambda_depth)
+                       eta_specular=lc.eta_specular, lambda_depth=lc.lambda_depth, depth_prior_weight=prior_w)
 
 
 def _check_free(names, template: SceneParams):
@@ -622,6 +648,8 @@ class FitResult:
     model: dict
     metrics: dict
     init: dict
+    #: the partial-depth prior's use (:func:`depth_prior_report`), None without one
+    depth_prior: dict | None = None
 
 
 def _image_scale(scene: Scene) -> float:
@@ -644,6 +672,12 @@ def build_problem(scene: Scene, cfg: Config, template: SceneParams, names) -> Pr
     dtype = template.depth.dtype
     weights = jnp.asarray(_valid_weights(scene, cfg), dtype)
     ortho_directional = scene.camera.orthographic and isinstance(template.lights, L.DirectionalLight)
+    known_depth = known_weight = None
+    kw = scene.known_depth_weights()
+    if kw is not None and np.any(kw > 0):
+        # 0 (not NaN) where unknown: the residual w·(z − ẑ) must be 0 there, not NaN
+        known_depth = jnp.asarray(np.where(kw > 0, np.nan_to_num(np.asarray(scene.known_depth, np.float64)), 0.0), dtype)
+        known_weight = jnp.asarray(kw, dtype)
     return Problem(
         images=jnp.asarray(scene.images, dtype),
         mask=jnp.asarray(scene.mask),
@@ -652,12 +686,13 @@ def build_problem(scene: Scene, cfg: Config, template: SceneParams, names) -> Pr
         template=template,
         init_raw=to_raw(template, names, cfg.fit.log_depth),
         visibility=None,
-        known_depth=None,
-        known_weight=None,
+        known_depth=known_depth,
+        known_weight=known_weight,
         loss=LossWeights(),
         log_depth=cfg.fit.log_depth,
         specular_per_pixel=cfg.model.specular == "per_pixel",
-        gauge_depth=ortho_directional,
+        # known depths fix the depth offset the images do not observe; no gauge residual then
+        gauge_depth=ortho_directional and known_depth is None,
         anchors=gauge_anchors(names),
     )
 
@@ -682,7 +717,8 @@ def crop_to_mask(scene: Scene, margin: int = 2) -> tuple[Scene, tuple[slice, sli
     return dataclasses.replace(
         scene, images=cut(scene.images, 1), mask=cut(scene.mask), camera=cam, valid=cut(scene.valid, 1),
         depth=cut(scene.depth), normals=cut(scene.normals), albedo=cut(scene.albedo),
-        specular=cut(scene.specular), visibility=cut(scene.visibility, 1), material=None), (rows, cols)
+        specular=cut(scene.specular), visibility=cut(scene.visibility, 1), material=None,
+        known_depth=cut(scene.known_depth), known_weight=cut(scene.known_weight)), (rows, cols)
 
 
 def _uncrop(a, box, shape, lead: int = 0, fill=0.0):
@@ -783,6 +819,114 @@ def _prolong_params(params: SceneParams, coarse: Scene, fine: Scene) -> ScenePar
     return eqx.tree_at(lambda p: (p.depth, p.material), params, (jnp.asarray(depth, dtype), mat))
 
 
+# --------------------------------------------------------------------------- partial-depth prior
+
+
+def _read_prior_map(path, key: str) -> np.ndarray:
+    from pathlib import Path
+
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(f"depth_prior.{key} {str(p)!r} not found: give the path of an (H, W) .npy file")
+    try:
+        a = np.load(p, allow_pickle=False)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same error for the user
+        raise DataError(f"depth_prior.{key} {p}: not a readable .npy array ({type(e).__name__}: "
+                        f"{str(e).splitlines()[0] if str(e) else ''}); save it with numpy.save") from None
+    if a.ndim == 3 and a.shape[-1] == 1:
+        a = a[..., 0]
+    if a.ndim != 2 or not np.issubdtype(a.dtype, np.number):
+        raise DataError(f"depth_prior.{key} {p}: expected an (H, W) array of numbers, got {a.dtype} {a.shape}")
+    return np.asarray(a, np.float64)
+
+
+def _prior_from_file(scene: Scene, dp) -> tuple[np.ndarray, np.ndarray | None, dict]:
+    from .preprocess import downsample_known_depth
+
+    z = _read_prior_map(dp.path, "path")
+    bad = np.isinf(z) | (z < 0)
+    if bad.any():
+        raise DataError(f"depth_prior.path {dp.path}: {int(bad.sum())} depths are negative or infinite; depths are "
+                        "camera-frame z > 0, with NaN or 0 where unknown")
+    z = np.where(z > 0, z, np.nan)
+    w = None
+    if dp.weights is not None:
+        w = _read_prior_map(dp.weights, "weights")
+        if w.shape != z.shape:
+            raise DataError(f"depth_prior.weights {dp.weights}: shape {w.shape} differs from depth_prior.path's "
+                            f"{z.shape}; give one weight per pixel of the depth map")
+        known = np.isfinite(z)
+        if not np.all(np.isfinite(w[known])) or np.any(w[known] < 0):
+            n = int(np.sum(~np.isfinite(w[known]) | (w[known] < 0)))
+            raise DataError(f"depth_prior.weights {dp.weights}: {n} weights at known depths are negative or not "
+                            "finite; give confidences >= 0")
+        w = np.where(known, w, 0.0)
+    h, wd = scene.shape
+    f = int(scene.meta.get("downsample", 1))
+    if z.shape == (h, wd):
+        pass
+    elif f > 1 and (z.shape[0] // f, z.shape[1] // f) == (h, wd):
+        z, w = downsample_known_depth(z, w, f)  # the files' resolution: as data.downsample did the images
+    else:
+        at = f" ({h * f}x{wd * f} before data.downsample {f}; {h}x{wd} after)" if f > 1 else f" ({h}x{wd})"
+        raise DataError(f"depth_prior.path {dp.path}: shape {z.shape[0]}x{z.shape[1]} differs from the images'"
+                        f"{at}; give a depth map of the image size")
+    return z, w, {"source": str(dp.path)} | ({"weights": str(dp.weights)} if dp.weights else {})
+
+
+def _prior_from_truth(scene: Scene, dp) -> tuple[np.ndarray, None, dict]:
+    if scene.depth is None:
+        raise DataError(f"depth_prior.fraction samples the true depth, which {scene.name!r} has none of (loaded data "
+                        "without ground truth): give depth_prior.path, a .npy depth map, instead")
+    m = np.asarray(scene.mask, bool)
+    idx = np.flatnonzero(m)
+    n = max(1, int(round(dp.fraction * idx.size)))
+    rng = np.random.default_rng(dp.seed)
+    pick = rng.choice(idx, size=n, replace=False)
+    z = np.full(m.shape, np.nan)
+    z.flat[pick] = np.asarray(scene.depth, np.float64).flat[pick] + dp.noise * rng.standard_normal(n)
+    return z, None, {"source": f"fraction {dp.fraction} of the true depth", "noise": dp.noise, "seed": dp.seed}
+
+
+def attach_depth_prior(scene: Scene, cfg: Config) -> Scene:
+    """The scene with ``cfg.depth_prior``'s known depths as ``Scene.known_depth``/``known_weight``
+    (read from ``depth_prior.path`` at the image files' resolution and block-averaged as
+    ``data.downsample`` did the images, or sampled from the true depth at ``depth_prior.fraction``
+    of the mask pixels).  A scene that already carries known depths, or a config without the
+    section, is returned as it is.  Every scene transform (downsample, crop, pyramid) carries
+    them from here on."""
+    dp = cfg.depth_prior
+    if dp is None or scene.known_depth is not None:
+        return scene
+    z, w, info = _prior_from_file(scene, dp) if dp.path is not None else _prior_from_truth(scene, dp)
+    out = dataclasses.replace(scene, known_depth=np.asarray(z, np.float32),
+                              known_weight=None if w is None else np.asarray(w, np.float32))
+    kw = out.known_depth_weights()
+    n = int(np.sum(kw > 0))
+    if n == 0:
+        why = "all NaN or 0" if not np.isfinite(z).any() else "every known depth lies outside the mask or weighs 0"
+        raise DataError(f"depth_prior.path {dp.path}: no usable known depth inside the mask ({why}); check the file "
+                        "(NaN or 0 marks unknown depths) and depth_prior.weights")
+    return dataclasses.replace(out, meta={**scene.meta, "depth_prior": {**info, "weight": dp.weight}})
+
+
+def depth_prior_report(scene: Scene, depth, start_depth=None) -> dict | None:
+    """How the partial-depth prior was used: the number of known depths (inside the mask, weight
+    > 0) and the RMSE of ``depth`` (and of ``start_depth``) against them, at the fit's resolution."""
+    kw = scene.known_depth_weights()
+    if kw is None:
+        return None
+    sel = kw > 0
+    k = np.asarray(scene.known_depth, np.float64)[sel]
+    rmse = lambda d: float(np.sqrt(np.mean((np.asarray(d, np.float64)[sel] - k) ** 2)))  # noqa: E731
+    out = dict(scene.meta.get("depth_prior", {}))
+    out["known_depths"] = int(sel.sum())
+    out["rmse"] = rmse(depth)
+    if start_depth is not None:
+        out["start_rmse"] = rmse(start_depth)
+    return out
+
+
 def _fit_level(scene: Scene, cfg: Config, template: SceneParams, stage_cfgs, log, verbose, tag: str = ""):
     """Every stage on one scene from ``template``: the fitted parameters and stage reports."""
     names = _all_names(stage_cfgs)
@@ -807,6 +951,7 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
     ``fit.coarse_to_fine: L`` fits the scene at 1/2^L, …, 1/2 resolution first, each level
     started from the one below (:func:`pyramid`, :func:`upsample_field`).  ``init_params``
     (whole-grid parameters, e.g. an earlier fit's) replaces the configured start."""
+    scene = attach_depth_prior(scene, cfg)
     if init_params is None and "auto" in (cfg.model.light, cfg.model.reflectance):
         from .selection import select_model
 
@@ -831,6 +976,7 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
         template = _as_dtype(template, dtype)
     init["seconds"] = time.perf_counter() - t0
     init["levels"] = [list(s.shape) for s in levels]
+    start_depth = np.asarray(template.depth) if len(levels) == 1 else None
     ps_normals = init.pop("normals", None)
     if cfg.fit.method == "baseline":
         params = template
@@ -841,10 +987,12 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
                 # the coarse level's shape, at the starting depth scale: the overall scale is
                 # the least observed direction (near lights see it only through 1/r² and the
                 # light directions), and a coarse level's block-averaged images bias it
+                # (known depths of a partial-depth prior observe the scale themselves: kept)
                 m = np.asarray(lv.mask, bool)
                 z = np.asarray(template.depth)
-                template = eqx.tree_at(lambda p: p.depth, template,
-                                       jnp.asarray(z * (start_median / np.median(z[m])), template.depth.dtype))
+                if lv.known_depth is None:
+                    template = eqx.tree_at(lambda p: p.depth, template,
+                                           jnp.asarray(z * (start_median / np.median(z[m])), template.depth.dtype))
             else:
                 start_median = float(np.median(np.asarray(template.depth)[np.asarray(lv.mask, bool)]))
             tag = "" if i == len(levels) - 1 else f"@1/{2 ** (len(levels) - 1 - i)}"
@@ -872,8 +1020,12 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
              "reflectance": "lambert" if lobe == "none" else lobe,
              "albedo": cfg.model.albedo, "specular": cfg.model.specular if lobe != "none" else None}
     scores = metrics(scene, depth, normals, albedo, pred)
+    prior = depth_prior_report(scene, depth, start_depth)
+    if prior is not None and log:
+        log(f"  depth prior: {prior['known_depths']} known depths, RMSE {prior['rmse']:.4g} against them"
+            + (f" (start {prior['start_rmse']:.4g})" if "start_rmse" in prior else ""))
     params = _uncrop_params(params, box, full_shape)
     depth = _uncrop(depth, box, full_shape, fill=float(np.median(depth)))
     normals, albedo, spec = (_uncrop(a, box, full_shape) for a in (normals, albedo, spec))
     pred = _uncrop(pred, box, full_shape, lead=1)
-    return FitResult(params, depth, normals, albedo, spec, pred, reports, timing, model, scores, init)
+    return FitResult(params, depth, normals, albedo, spec, pred, reports, timing, model, scores, init, prior)

@@ -11,7 +11,8 @@
     normals.png, albedo.png, depth.png, residuals.png[, angular_error.png]   (``output.png``)
     mesh.ply      the depth map as a triangle mesh with albedo vertex colours   (``output.ply``)
     config.yaml   the resolved configuration
-    report.json   metrics, timing, solver steps per stage, model, start, machine
+    report.json   metrics, timing, solver steps per stage, model, start, machine; with a
+                  partial-depth prior, ``depth_prior`` (known depths used, the fit's RMSE against them)
 
 The folder appears complete or not at all: everything is written into a hidden sibling
 ``.<name>.tmp-XXXX`` that is renamed into place at the end (and removed if anything fails).
@@ -400,6 +401,9 @@ def build_report(result, scene, extra_report: dict | None = None) -> dict:
         "init": dict(result.init),
         "machine": _machine(),
     }
+    if getattr(result, "depth_prior", None) is not None:
+        # the partial-depth prior: known depths used and the fit's RMSE against them
+        report["depth_prior"] = dict(result.depth_prior)
     report.update(extra)
     return to_jsonable(report)
 

@@ -155,6 +155,56 @@ def test_structured_normal_operator_and_gradient(camera, lam, channels):
                                    atol=1e-10 * float(jnp.max(jnp.abs(grad_ref))))
 
 
+@pytest.mark.parametrize("camera", ["pinhole", "orthographic"])
+def test_structured_normal_operator_with_known_depth_prior(camera):
+    """The partial-depth prior's "pixel" residuals (sparse known depths, per-pixel weights) in
+    the assembled stencil and gradient: again JᵀJ and Jᵀr of the flattened residuals."""
+    names = ("depth", "albedo")
+    with jax.enable_x64(True):
+        scene = _scene(camera)
+        problem = _problem(scene, names, 0.1)
+        rng = np.random.default_rng(2)
+        m = np.asarray(problem.mask)
+        known = m & (rng.random(m.shape) < 0.2)
+        true = np.asarray(problem.template.depth)
+        kd = jnp.asarray(np.where(known, true + 0.01 * rng.standard_normal(m.shape), 0.0))
+        kw = jnp.asarray(np.where(known, rng.uniform(0.5, 2.0, m.shape), 0.0))
+        problem = eqx.tree_at(lambda p: (p.known_depth, p.known_weight), problem, (kd, kw),
+                              is_leaf=lambda x: x is None)
+        problem = eqx.tree_at(lambda p: p.loss, problem, LossWeights(lambda_albedo=0.1, depth_prior_weight=30.0))
+        y = _perturbed(problem, names)
+        layout = PixelLayout(names, 1)
+        descent = StructuredDescent(problem, layout)
+        state = descent.query(y, None, descent.init(y, None))
+
+        x, unravel, fun = _flat(y, problem)
+        r, lin = jax.linearize(fun, x)
+        lin_t = jax.linear_transpose(lin, x)
+        # the prior is among the residuals: one "pixel" residual per known depth
+        from sfs_jax.energy import prior_terms, to_physical
+
+        terms = prior_terms(to_physical({**problem.init_raw, **y}, problem), problem, names)
+        pixel = [np.asarray(res) for kind, res in terms if kind == "pixel"]
+        assert len(pixel) == 1 and np.array_equal(pixel[0] != 0, known)
+        v = jnp.asarray(rng.standard_normal((layout.num_fields,) + problem.mask.shape))
+        v_flat, _ = ravel_pytree(layout.unstack(v, y))
+        ref = layout.stack(unravel(lin_t(lin(v_flat))[0]))
+        rows = state.global_rows
+        got = apply_stencil(state.stencil, v)
+        if rows.shape[0]:
+            got = got + jnp.tensordot(jnp.tensordot(rows, v, axes=3), rows, axes=1)
+        scale = float(jnp.max(jnp.abs(ref)))
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=1e-10 * scale)
+        grad_ref = layout.stack(unravel(lin_t(r)[0]))
+        np.testing.assert_allclose(np.asarray(layout.stack(state.grad)), np.asarray(grad_ref), rtol=0,
+                                   atol=1e-10 * float(jnp.max(jnp.abs(grad_ref))))
+        # without the prior's term the operators differ at the known pixels: the test sees it
+        plain = eqx.tree_at(lambda p: (p.known_depth, p.known_weight), problem, (None, None))
+        state0 = StructuredDescent(plain, layout).query(y, None, StructuredDescent(plain, layout).init(y, None))
+        diff = np.asarray(state.stencil[12, 0, 0] - state0.stencil[12, 0, 0])
+        assert np.all(diff[known] > 0) and np.allclose(diff[~known], 0.0, atol=1e-12 * scale)
+
+
 # --------------------------------------------------------------------------- every solver fits
 
 
