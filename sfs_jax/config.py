@@ -183,7 +183,33 @@ class LossConfig(_Strict):
     eta_specular: float | None = Field(None, gt=0)
     lambda_depth: float = Field(0.0, ge=0)
     anneal_eta: list[float] | None = None
+    #: graduated smoothness: λ_albedo of the generated stages, large to small (replaces
+    #: lambda_albedo there; a specular prior, lambda_specular > 0, is annealed by the same factors)
+    anneal_lambda: list[float] | None = None
     relative_eta: bool = True
+
+    @field_validator("anneal_lambda")
+    @classmethod
+    def _graduated(cls, v):
+        if v is None:
+            return v
+        if not v:
+            raise ValueError("loss.anneal_lambda must list at least one value (or be null)")
+        if any(not (math.isfinite(x) and x >= 0) for x in v):
+            raise ValueError(f"loss.anneal_lambda values must be finite and >= 0, got {v}")
+        if v[0] <= 0:
+            raise ValueError(f"loss.anneal_lambda must start above 0 (it anneals a prior from large to small), got {v}")
+        if any(b > a for a, b in zip(v, v[1:])):
+            raise ValueError(f"loss.anneal_lambda must be non-increasing (large to small), got {v}; "
+                             f"sorted: {sorted(v, reverse=True)}")
+        return v
+
+    @model_validator(mode="after")
+    def _anneal_pairs(self):
+        if self.anneal_lambda and self.anneal_eta and len(self.anneal_lambda) != len(self.anneal_eta):
+            raise ValueError(f"loss.anneal_lambda ({len(self.anneal_lambda)} values) and loss.anneal_eta "
+                             f"({len(self.anneal_eta)} values) pair stage by stage: give both the same length")
+        return self
 
 
 class DepthPriorConfig(_Strict):
@@ -241,6 +267,9 @@ class Config(_Strict):
         if auto and self.fit.stages:
             raise ValueError("model.light/reflectance 'auto' builds its own stages for each candidate model: "
                              "remove fit.stages, or name the model (e.g. model.light: point)")
+        if self.loss.anneal_lambda and self.fit.stages:
+            raise ValueError("loss.anneal_lambda generates the stages, but fit.stages declares them: remove "
+                             "fit.stages, or give each declared stage its lambda_albedo instead")
         return self
 
 

@@ -401,15 +401,41 @@ def _estimate_lobe(scene: Scene, cfg: Config, depth, albedo, lights, valid, retu
 def default_stages(cfg: Config) -> list[StageConfig]:
     """An L2 warm start, then the robust loss (a cold Geman–McClure start stalls), each over
     the variables the model has: depth, albedo and, for a specular model, specular strength
-    and shininess."""
+    and shininess.
+
+    ``loss.anneal_eta`` gives one robust stage per η.  ``loss.anneal_lambda`` (λ_albedo large
+    to small, graduated) gives one stage per λ: with the L2 data loss, L2 stages ``l2_0``,
+    ``l2_1``, …; with Geman–McClure, the L2 warm start at the first (largest) λ and then one
+    robust stage per λ, paired with ``anneal_eta`` element by element when both are given (the
+    config checks they have one length).  A specular prior (``loss.lambda_specular`` > 0) is
+    annealed by the same factors λ_i/λ_0 from ``loss.lambda_specular``."""
     free = ["depth", "albedo"]
     if cfg.model.reflectance in ("blinn_phong", "phong"):
         free += ["specular", "shininess"]
-    stages = [StageConfig(name="l2", free=free, loss="l2")]
-    if cfg.loss.data == "geman_mcclure":
-        etas = cfg.loss.anneal_eta or [cfg.loss.eta]
-        for i, eta in enumerate(etas):
-            stages.append(StageConfig(name=f"robust{i if len(etas) > 1 else ''}", free=free, loss="geman_mcclure", eta=eta))
+    lams = cfg.loss.anneal_lambda
+    if not lams:
+        stages = [StageConfig(name="l2", free=free, loss="l2")]
+        if cfg.loss.data == "geman_mcclure":
+            etas = cfg.loss.anneal_eta or [cfg.loss.eta]
+            for i, eta in enumerate(etas):
+                stages.append(StageConfig(name=f"robust{i if len(etas) > 1 else ''}", free=free, loss="geman_mcclure", eta=eta))
+        return stages
+
+    def lam_kw(lam):
+        kw = {"lambda_albedo": float(lam)}
+        if cfg.loss.lambda_specular > 0:
+            kw["lambda_specular"] = float(cfg.loss.lambda_specular * lam / lams[0])
+        return kw
+
+    many = len(lams) > 1
+    if cfg.loss.data == "l2":
+        return [StageConfig(name=f"l2_{i}" if many else "l2", free=free, loss="l2", **lam_kw(lam))
+                for i, lam in enumerate(lams)]
+    etas = cfg.loss.anneal_eta or [cfg.loss.eta] * len(lams)
+    stages = [StageConfig(name="l2", free=free, loss="l2", **lam_kw(lams[0]))]
+    for i, (eta, lam) in enumerate(zip(etas, lams)):
+        stages.append(StageConfig(name=f"robust{i if many else ''}", free=free, loss="geman_mcclure", eta=eta,
+                                  **lam_kw(lam)))
     return stages
 
 
