@@ -161,10 +161,14 @@ class FitConfig(_Strict):
     integrator: Literal["masked_poisson", "poisson", "fft"] = "masked_poisson"
     stages: list[StageConfig] | None = None
     max_steps: int = Field(40, ge=1)
+    # LM stops when a step changes the variables by < atol + rtol·|y| (rms) and the cost by
+    # < atol + rtol·cost.  rtol 1e-4 / atol 1e-5 end a noise-free 128² fit after ~7 steps at the
+    # error 30 more steps reach, but stop a 16² fit early along the depth-scale valley (depth
+    # RMSE 2e-3 instead of 1e-5), so the defaults stay strict (benchmarks/fit_speed.py uses both)
     rtol: float = Field(1e-5, gt=0)
     atol: float = Field(1e-6, gt=0)
-    cg_steps: int = Field(30, ge=1)
-    cg_rtol: float = Field(1e-3, gt=0)
+    cg_steps: int = Field(20, ge=1)
+    cg_rtol: float = Field(3e-3, gt=0)
     multigrid: int = Field(6, ge=0)
     lambda0: float = Field(1e-3, gt=0)
     log_depth: bool = True

@@ -179,7 +179,9 @@ def _valid_weights(scene: Scene, cfg: Config):
     if scene.valid is not None:
         w &= np.asarray(scene.valid, bool)
     im = scene.images if scene.images.ndim == 3 else scene.images.mean(-1)
-    if cfg.data.saturation is not None:
+    if cfg.data.saturation is not None and cfg.data.format == "synthetic":
+        # loaded data: the loader marked saturation on the raw values (Scene.valid) before
+        # undoing the response; generated images are their own raw values
         w &= im < cfg.data.saturation
     if cfg.fit.shadow_threshold is not None:
         w &= im > cfg.fit.shadow_threshold

@@ -475,7 +475,7 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
     search: optx.ClassicalTrustRegion
     verbose: Callable
 
-    def __init__(self, problem, layout, rtol=1e-5, atol=1e-6, lambda0=1e-3, cg_steps=30, cg_rtol=1e-3,
+    def __init__(self, problem, layout, rtol=1e-5, atol=1e-6, lambda0=1e-3, cg_steps=20, cg_rtol=3e-3,
                  multigrid=6, verbose=None, norm=optx.rms_norm):
         self.rtol, self.atol, self.norm = rtol, atol, norm
         self.descent = StructuredDescent(problem, layout, lambda0, cg_steps, cg_rtol, multigrid)
