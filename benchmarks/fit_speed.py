@@ -2,6 +2,7 @@
 
     python benchmarks/fit_speed.py --quick      # 64², 128² (a few minutes on 2 cores)
     python benchmarks/fit_speed.py              # 64² … 512², and scipy_trf at 256²
+    python benchmarks/fit_speed.py --sizes 64 128 256 --tol 1e-4 1e-5   # both solvers stop at 1e-4
 
 Scene: the synthetic sphere with a blob albedo, 8 near point lights, Lambert, noise-free; the
 fit starts from the least-squares + integration baseline.  Problems: depth + albedo free, and
@@ -43,10 +44,12 @@ def machine():
     return common.machine()
 
 
-def one(size, solver, problem_kind, max_steps=40, seed=0):
+def one(size, solver, problem_kind, max_steps=40, seed=0, tol=None, repeats=1):
     sc = make_scene(scene="sphere", size=size, num_lights=8, albedo="blobs", seed=seed)
-    cfg = config_from_dict({"data": {"size": size, "seed": seed}, "fit": {"solver": solver, "max_steps": max_steps},
-                            "loss": {"data": "l2"}})
+    fit = {"solver": solver, "max_steps": max_steps}
+    if tol:
+        fit.update(rtol=tol[0], atol=tol[1])
+    cfg = config_from_dict({"data": {"size": size, "seed": seed}, "fit": fit, "loss": {"data": "l2"}})
     lights = sc.lights
     template, _ = initial_params(sc, cfg, lights)
     names = ("depth", "albedo") if problem_kind == "depth+albedo" else ("depth",)
@@ -59,12 +62,17 @@ def one(size, solver, problem_kind, max_steps=40, seed=0):
     from sfs_jax.config import StageConfig
 
     st = StageConfig(name=problem_kind, free=list(names), loss="l2")
-    raw, rep = run_stage(st, dict(problem.init_raw), problem, cfg, _image_scale(sc), log=None)
+    runs, compile_s = [], None
+    for _ in range(repeats):  # the first run compiles (in-process cache): later runs time the fit alone
+        raw, rep = run_stage(st, dict(problem.init_raw), problem, cfg, _image_scale(sc), log=None)
+        runs.append(rep.seconds)
+        compile_s = rep.compile_seconds if compile_s is None else compile_s
     params = to_physical(raw, problem)
     n = np.asarray(normals_from_depth(sc.camera, params.depth, jnp.asarray(sc.mask)))
     m = metrics(sc, np.asarray(params.depth), n, np.asarray(params.material.albedo))
     return {"size": size, "solver": solver, "problem": problem_kind, "steps": rep.steps, "result": rep.result,
-            "fit_s": rep.seconds, "compile_s": rep.compile_seconds, "cost": rep.cost,
+            "fit_s": float(np.median(runs)), "fit_runs_s": runs, "repeats": repeats, "compile_s": compile_s,
+            "cost": rep.cost, "rtol": cfg.fit.rtol, "atol": cfg.fit.atol, "cg_steps": cfg.fit.cg_steps,
             "model_mean_angular_error_deg": m["model_mean_angular_error_deg"],
             "depth_rel_rmse": m["depth_rel_rmse"], "seed": seed, "max_steps": max_steps}
 
@@ -74,6 +82,9 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--sizes", type=int, nargs="*")
     ap.add_argument("--solvers", nargs="*")
+    ap.add_argument("--tol", type=float, nargs=2, metavar=("RTOL", "ATOL"),
+                    help="fit.rtol and fit.atol for every solver (scipy: ftol = xtol = RTOL); default the config's")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs of each lm fit (median; scipy_trf runs once)")
     args = ap.parse_args()
     sizes = args.sizes or ([64, 128] if args.quick else [64, 128, 256, 512])
     solvers = args.solvers or ["lm", "scipy_trf"]
@@ -84,7 +95,7 @@ def main():
             for solver in solvers:
                 if solver == "scipy_trf" and size > (128 if args.quick else 256):
                     continue
-                row = one(size, solver, kind)
+                row = one(size, solver, kind, tol=args.tol, repeats=1 if solver == "scipy_trf" else args.repeats)
                 row["machine"] = mach
                 rows.append(row)
                 RESULTS.mkdir(parents=True, exist_ok=True)  # rows so far survive an interrupted run

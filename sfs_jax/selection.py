@@ -189,7 +189,7 @@ def count_parameters(model: dict, params: SceneParams, mask) -> int:
 def held_out_error(params: SceneParams, scene: Scene, weights, held, eta) -> float:
     """Mean data-term cost per residual over the ``held`` images (ρ_GM with ``eta``, or the
     squared residual when ``eta`` is None)."""
-    pred = np.asarray(render(params, scene.camera, jnp.asarray(scene.mask)), np.float64)
+    pred = np.asarray(_render(params, scene.camera, jnp.asarray(scene.mask)), np.float64)
     r = pred - np.asarray(scene.images, np.float64)
     w = np.asarray(weights, np.float64)
     if r.ndim == 4:
@@ -219,6 +219,20 @@ def project_albedo(params: SceneParams, problem) -> tuple:
     return a, A, B
 
 
+#: most LM steps of a probe
+PROBE_STEPS = 20
+
+# compiled once per shape: scoring a rung op by op cost as much as a probe's solve
+_render = eqx.filter_jit(render)
+_project_albedo = eqx.filter_jit(project_albedo)
+
+
+@eqx.filter_jit
+def _total_cost(free, problem):
+    """Σ r² over every residual of the energy."""
+    return sum(jnp.sum(x * x) for x in residuals(free, problem))
+
+
 def _expand_shared(free, problem) -> dict:
     """Variables given as one shared value (a scalar for a per-light (K,) variable) broadcast to
     their full shape."""
@@ -240,7 +254,7 @@ def projected_residuals(free, problem):
 def _solve_projected(free0, problem, max_steps: int):
     import optimistix as optx
 
-    solver = optx.LevenbergMarquardt(rtol=1e-6, atol=1e-8, norm=optx.rms_norm)
+    solver = optx.LevenbergMarquardt(rtol=1e-5, atol=1e-7, norm=optx.rms_norm)
     sol = optx.least_squares(projected_residuals, solver, free0, args=problem, max_steps=max_steps, throw=False)
     return sol.value, sol.stats["num_steps"]
 
@@ -277,8 +291,7 @@ class _Ladder:
 
         last = StageConfig(name="score", free=["depth"], loss=self.cfg.loss.data)  # its loss weights
         problem = eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale))
-        r = residuals(free, problem)
-        cost = float(sum(jnp.sum(x * x) for x in r))
+        cost = float(_total_cost(free, problem))
         n = int(np.sum(np.asarray(problem.weights) > 0))
         p = count_parameters(model, params, problem.mask)
         # a probe's BIC counts what it fitted: the kept model's parameters plus its shared values
@@ -315,7 +328,7 @@ class _Ladder:
         """The kept model's held-out error measured as a probe measures it (shape held, albedo
         projected): the (held-out error, BIC) a probe's are compared with."""
         problem = self._problem(model, params, ("depth",))
-        a, _, _ = project_albedo(params, problem)
+        a, _, _ = _project_albedo(params, problem)
         params = _with_albedo(params, a)
         problem = eqx.tree_at(lambda p: p.template, problem, params)
         _, held, bic, _ = self._score(model, params, problem, {})
@@ -328,10 +341,12 @@ class _Ladder:
         problem = self._problem(model, template, free_names)
         free0 = {n: jnp.mean(problem.init_raw[n]) if n.startswith("light_") else problem.init_raw[n]
                  for n in free_names}
-        value, steps = _solve_projected(free0, problem, self.cfg.fit.max_steps)
+        # one or two shared values: 20 steps settle them, or show they drift to the simpler
+        # model's boundary (a falloff exponent or radius shrinking to 0), which is the answer
+        value, steps = _solve_projected(free0, problem, min(self.cfg.fit.max_steps, PROBE_STEPS))
         value = _expand_shared(value, problem)
         params = to_physical(value, problem)
-        a, _, _ = project_albedo(params, problem)
+        a, _, _ = _project_albedo(params, problem)
         params = _with_albedo(params, a)
         if self.log:
             self.log(f"  probe {_name(model):<22} {', '.join(free_names)} free, shape held, albedo projected: "
