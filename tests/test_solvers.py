@@ -119,6 +119,30 @@ def test_sparse_jacobian_rejects_a_residual_beyond_the_stencil(monkeypatch):
 # --------------------------------------------------------------------------- structured normal operator
 
 
+def _check_structured_step(problem, y, layout, rng):
+    """The stencil StructuredDescent.query assembles (plus its global rows) against JᵀJ·v, and
+    its gradient against Jᵀr, with J from ``jax.linearize`` of the flattened residuals; returns
+    the descent state."""
+    descent = StructuredDescent(problem, layout)
+    state = descent.query(y, None, descent.init(y, None))
+    x, unravel, fun = _flat(y, problem)
+    r, lin = jax.linearize(fun, x)
+    lin_t = jax.linear_transpose(lin, x)
+    v = jnp.asarray(rng.standard_normal((layout.num_fields,) + problem.mask.shape))
+    v_flat, _ = ravel_pytree(layout.unstack(v, y))
+    ref = layout.stack(unravel(lin_t(lin(v_flat))[0]))
+    rows = state.global_rows
+    got = apply_stencil(state.stencil, v)
+    if rows.shape[0]:
+        got = got + jnp.tensordot(jnp.tensordot(rows, v, axes=3), rows, axes=1)
+    scale = float(jnp.max(jnp.abs(ref)))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=1e-10 * scale)
+    grad_ref = layout.stack(unravel(lin_t(r)[0]))
+    np.testing.assert_allclose(np.asarray(layout.stack(state.grad)), np.asarray(grad_ref), rtol=0,
+                               atol=1e-10 * float(jnp.max(jnp.abs(grad_ref))))
+    return state
+
+
 @pytest.mark.parametrize("channels", [None, 3], ids=["grey", "rgb"])
 @pytest.mark.parametrize("lam", [0.0, 0.1], ids=["no-prior", "prior"])
 @pytest.mark.parametrize("camera", ["pinhole", "orthographic"])
@@ -130,29 +154,8 @@ def test_structured_normal_operator_and_gradient(camera, lam, channels):
         scene = _scene(camera, channels)
         problem = _problem(scene, names, lam)
         y = _perturbed(problem, names)
-        layout = PixelLayout(names, channels or 1)
-        descent = StructuredDescent(problem, layout)
-        state = descent.query(y, None, descent.init(y, None))
-
-        x, unravel, fun = _flat(y, problem)
-        r, lin = jax.linearize(fun, x)
-        lin_t = jax.linear_transpose(lin, x)
-        rng = np.random.default_rng(1)
-        v = jnp.asarray(rng.standard_normal((layout.num_fields,) + problem.mask.shape))
-        v_flat, _ = ravel_pytree(layout.unstack(v, y))
-        ref = layout.stack(unravel(lin_t(lin(v_flat))[0]))
-        rows = state.global_rows
-        got = apply_stencil(state.stencil, v)
-        if rows.shape[0]:
-            got = got + jnp.tensordot(jnp.tensordot(rows, v, axes=3), rows, axes=1)
-        assert (rows.shape[0] > 0) == (camera == "orthographic")
-        scale = float(jnp.max(jnp.abs(ref)))
-        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=1e-10 * scale)
-
-        grad_ref = layout.stack(unravel(lin_t(r)[0]))
-        grad = layout.stack(state.grad)
-        np.testing.assert_allclose(np.asarray(grad), np.asarray(grad_ref), rtol=0,
-                                   atol=1e-10 * float(jnp.max(jnp.abs(grad_ref))))
+        state = _check_structured_step(problem, y, PixelLayout(names, channels or 1), np.random.default_rng(1))
+        assert (state.global_rows.shape[0] > 0) == (camera == "orthographic")
 
 
 @pytest.mark.parametrize("camera", ["pinhole", "orthographic"])
@@ -174,34 +177,19 @@ def test_structured_normal_operator_with_known_depth_prior(camera):
         problem = eqx.tree_at(lambda p: p.loss, problem, LossWeights(lambda_albedo=0.1, depth_prior_weight=30.0))
         y = _perturbed(problem, names)
         layout = PixelLayout(names, 1)
-        descent = StructuredDescent(problem, layout)
-        state = descent.query(y, None, descent.init(y, None))
-
-        x, unravel, fun = _flat(y, problem)
-        r, lin = jax.linearize(fun, x)
-        lin_t = jax.linear_transpose(lin, x)
+        state = _check_structured_step(problem, y, layout, rng)
         # the prior is among the residuals: one "pixel" residual per known depth
         from sfs_jax.energy import prior_terms, to_physical
 
         terms = prior_terms(to_physical({**problem.init_raw, **y}, problem), problem, names)
         pixel = [np.asarray(res) for kind, res in terms if kind == "pixel"]
         assert len(pixel) == 1 and np.array_equal(pixel[0] != 0, known)
-        v = jnp.asarray(rng.standard_normal((layout.num_fields,) + problem.mask.shape))
-        v_flat, _ = ravel_pytree(layout.unstack(v, y))
-        ref = layout.stack(unravel(lin_t(lin(v_flat))[0]))
-        rows = state.global_rows
-        got = apply_stencil(state.stencil, v)
-        if rows.shape[0]:
-            got = got + jnp.tensordot(jnp.tensordot(rows, v, axes=3), rows, axes=1)
-        scale = float(jnp.max(jnp.abs(ref)))
-        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=1e-10 * scale)
-        grad_ref = layout.stack(unravel(lin_t(r)[0]))
-        np.testing.assert_allclose(np.asarray(layout.stack(state.grad)), np.asarray(grad_ref), rtol=0,
-                                   atol=1e-10 * float(jnp.max(jnp.abs(grad_ref))))
+
         # without the prior's term the operators differ at the known pixels: the test sees it
         plain = eqx.tree_at(lambda p: (p.known_depth, p.known_weight), problem, (None, None))
         state0 = StructuredDescent(plain, layout).query(y, None, StructuredDescent(plain, layout).init(y, None))
         diff = np.asarray(state.stencil[12, 0, 0] - state0.stencil[12, 0, 0])
+        scale = float(jnp.max(jnp.abs(state.stencil[12, 0, 0])))
         assert np.all(diff[known] > 0) and np.allclose(diff[~known], 0.0, atol=1e-12 * scale)
 
 
