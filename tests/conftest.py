@@ -31,3 +31,16 @@ def shared_data_dir(*parts: str) -> Path:
 def shared_data() -> Path:
     """The ``../shared/data`` folder; tests using it skip when it is absent."""
     return shared_data_dir()
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_compiled_programs():
+    """Drop each test module's compiled programs when it ends (the fitter's in-process cache and
+    JAX's): one pytest process runs every module, and holding all their executables grew it
+    until a persistent-cache write aborted late in a CI run.  Later modules reload what they
+    share from the persistent cache on disk."""
+    yield
+    from sfs_jax import fit
+
+    fit._COMPILED.clear()
+    jax.clear_caches()
