@@ -415,29 +415,26 @@ def default_stages(cfg: Config) -> list[StageConfig]:
     if cfg.model.reflectance in ("blinn_phong", "phong"):
         free += ["specular", "shininess"]
     lams = cfg.loss.anneal_lambda
-    if not lams:
-        stages = [StageConfig(name="l2", free=free, loss="l2")]
-        if cfg.loss.data == "geman_mcclure":
-            etas = cfg.loss.anneal_eta or [cfg.loss.eta]
-            for i, eta in enumerate(etas):
-                stages.append(StageConfig(name=f"robust{i if len(etas) > 1 else ''}", free=free, loss="geman_mcclure", eta=eta))
-        return stages
 
     def lam_kw(lam):
+        if lam is None:
+            return {}
         kw = {"lambda_albedo": float(lam)}
         if cfg.loss.lambda_specular > 0:
             kw["lambda_specular"] = float(cfg.loss.lambda_specular * lam / lams[0])
         return kw
 
-    many = len(lams) > 1
-    if cfg.loss.data == "l2":
+    if cfg.loss.data == "l2" and lams:
+        many = len(lams) > 1
         return [StageConfig(name=f"l2_{i}" if many else "l2", free=free, loss="l2", **lam_kw(lam))
                 for i, lam in enumerate(lams)]
-    etas = cfg.loss.anneal_eta or [cfg.loss.eta] * len(lams)
-    stages = [StageConfig(name="l2", free=free, loss="l2", **lam_kw(lams[0]))]
-    for i, (eta, lam) in enumerate(zip(etas, lams)):
-        stages.append(StageConfig(name=f"robust{i if many else ''}", free=free, loss="geman_mcclure", eta=eta,
-                                  **lam_kw(lam)))
+    stages = [StageConfig(name="l2", free=free, loss="l2", **lam_kw(lams[0] if lams else None))]
+    if cfg.loss.data == "geman_mcclure":
+        etas = cfg.loss.anneal_eta or [cfg.loss.eta] * (len(lams) if lams else 1)
+        many = len(etas) > 1
+        for i, (eta, lam) in enumerate(zip(etas, lams or [None] * len(etas))):
+            stages.append(StageConfig(name=f"robust{i if many else ''}", free=free, loss="geman_mcclure", eta=eta,
+                                      **lam_kw(lam)))
     return stages
 
 

@@ -205,7 +205,7 @@ def build_hierarchy(fine_stencil, fine_mask, num_levels: int, omega=0.6):
         cshape = coarse_shape(shape)
         cmask = restrict(mask.astype(dtype), cshape) > 0
 
-        S = galerkin_stencil(S * stencil_mask(mask.astype(dtype)), cmask)
+        S = galerkin_stencil(S, cmask)  # S is zero off the mask (rows and columns), as query builds it
         levels.append(Level(S, block_inverse(S[12], cmask), cmask.astype(dtype)[None]))
         mask = cmask
     # dense Cholesky on the coarsest grid

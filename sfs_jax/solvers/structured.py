@@ -35,8 +35,8 @@ from jaxtyping import Array
 
 from ..energy import Problem, data_residuals_local, local_quantities, prior_terms, to_physical
 from ..geometry import depth_gradients
-from .multigrid import (OFFSETS, Hierarchy, apply_blocks, apply_stencil, block_inverse, build_hierarchy, extract_stencil,
-                        shift_plane, v_cycle)
+from .multigrid import (OFFSETS, Hierarchy, apply_blocks, apply_stencil, block_inverse, build_hierarchy, shift_plane,
+                        stencil_mask, v_cycle)
 
 
 def num_coarse_levels(shape, max_levels: int, coarsest: int = 8) -> int:
@@ -421,8 +421,7 @@ class StructuredDescent(optx.AbstractDescent):
         if lin_l is not None:
             local_kinds = tuple(k for k in kinds if k != "global")
             S = S + prior_stencil(layout, lin_l, local_kinds, y, mask.shape, H.dtype)
-        fm = mask.astype(H.dtype)
-        S = S * fm * jnp.stack([shift_plane(fm, du, dv) for du, dv in OFFSETS])[:, None, None]
+        S = S * stencil_mask(mask.astype(H.dtype))
         grad = {n: jnp.where(mask if grad[n].ndim == 2 else mask[..., None], grad[n], 0.0) for n in grad}
         return _StructuredState(y=y, grad=grad, stencil=S, global_rows=rows, hierarchy=self._hierarchy(S))
 
