@@ -45,6 +45,13 @@ CASES = {
                                  "reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0},
                                 ("sphere", "blinn_phong")),
 }
+#: the Mitsuba 3 renders of ../shared/data/mitsuba_dev (full preset, when the folder exists):
+#: name → (scene folder, generating model); fitted at downsample 2 (64²)
+MITSUBA = {
+    "mitsuba_sphere_point": ("sphere_point_diffuse", ("point", "lambert")),
+    "mitsuba_sphere_area_r0.3": ("sphere_area_r0.3", ("sphere", "lambert")),
+}
+MITSUBA_ROOT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mitsuba_dev"
 QUICK = ("point_lambert", "directional_lambert", "sphere_R0.3_lambert")
 
 
@@ -87,12 +94,32 @@ def _simpler_or_equal(chosen, gen) -> bool:
     return LIGHT_ORDER[chosen[0]] <= LIGHT_ORDER[gen[0]] and REFL_ORDER[chosen[1]] <= REFL_ORDER[gen[1]]
 
 
+def _radius_unknown(scene):
+    """``scene`` with sphere lights given as point lights at their centres (what a user of an
+    LED rig knows)."""
+    import dataclasses
+
+    import sfs_jax.lights as L
+
+    lt = scene.lights
+    if not isinstance(lt, L.SphereLight):
+        return scene
+    return dataclasses.replace(scene, lights=L.PointLight(lt.position, lt.intensity, lt.attenuation, lt.falloff))
+
+
 def run_case(name, data_kw, gen, size, base_fit, loss_data):
     from sfs_jax.synthetic import make_scene
 
-    kw = dict(scene="sphere", size=size, num_lights=8, albedo="blobs", noise=0.002, seed=0)
-    kw.update(data_kw)
-    scene = make_scene(**kw)
+    if "mitsuba" in data_kw:
+        from sfs_jax.config import config_from_dict
+        from sfs_jax.io.load import load_scene
+
+        kw = {"format": "mitsuba", "path": str(MITSUBA_ROOT / data_kw["mitsuba"]), "downsample": data_kw["downsample"]}
+        scene = load_scene(config_from_dict({"data": kw}))
+    else:
+        kw = dict(scene="sphere", size=size, num_lights=8, albedo="blobs", noise=0.002, seed=0)
+        kw.update(data_kw)
+        scene = make_scene(**kw)
     base = {"fit": dict(base_fit), "loss": {"data": loss_data}}
     auto = _fit(scene, {**base, "model": {"light": "auto", "reflectance": "auto"}}, "auto")
     oracle_free = ["depth", "albedo"] + (["specular", "shininess"] if gen[1] == "blinn_phong" else [])
@@ -100,7 +127,9 @@ def run_case(name, data_kw, gen, size, base_fit, loss_data):
                           "fit": {**base_fit, "stages": _stages(oracle_free, loss_data)}}, "oracle")
     rich_light = "directional" if gen[0] == "directional" else "sphere"
     rich_free = ["depth", "albedo", "specular", "shininess"] + (["light_radius"] if rich_light == "sphere" else [])
-    richest = _fit(scene, {**base, "model": {"light": rich_light, "reflectance": "blinn_phong", "specular": "per_pixel"},
+    # the richest fit knows what auto knows: the lights' positions, not their radii (it starts
+    # from model.light_radius_init, as auto's sphere rung does)
+    richest = _fit(_radius_unknown(scene), {**base, "model": {"light": rich_light, "reflectance": "blinn_phong", "specular": "per_pixel"},
                            "fit": {**base_fit, "stages": _stages(rich_free, loss_data)}}, "richest")
     row = {"case": name, "generating": list(gen), "size": size, "seed": 0, "scene": kw,
            "auto": auto, "oracle": oracle, "richest": richest}
@@ -134,15 +163,21 @@ def summarize(rows) -> dict:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="3 scenes at 32²")
-    ap.add_argument("--cases", nargs="*", choices=list(CASES), help="run only these")
+    ap.add_argument("--cases", nargs="*", choices=list(CASES) + list(MITSUBA), help="run only these")
     ap.add_argument("--size", type=int, default=None)
     args = ap.parse_args(argv)
     common.setup_jax(cache=True)
-    names = args.cases or (QUICK if args.quick else tuple(CASES))
+    names = args.cases or (QUICK if args.quick else tuple(CASES) + (tuple(MITSUBA) if MITSUBA_ROOT.is_dir() else ()))
+    if not args.quick and not args.cases and not MITSUBA_ROOT.is_dir():
+        print(f"model_selection: {MITSUBA_ROOT} not found: the Mitsuba cases are skipped", flush=True)
     size = args.size or (32 if args.quick else 48)
     res = common.Results("model_selection", "quick" if args.quick else "full")
     for name in names:
-        data_kw, gen = CASES[name]
+        if name in MITSUBA:
+            folder, gen = MITSUBA[name]
+            data_kw = {"mitsuba": folder, "downsample": 2}
+        else:
+            data_kw, gen = CASES[name]
         row = res.add(run_case(name, data_kw, gen, size, {"max_steps": 30}, "geman_mcclure"))
         a = row["auto"]
         print(f"{name:<26} auto chose {row.get('chosen')} (generating {gen}): correct {row.get('correct')}; "

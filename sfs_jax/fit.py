@@ -607,6 +607,12 @@ def _run_solver(kind, free0, problem, cfg, max_steps, verbose, name):
     return value, int(steps), _result_name(res), dt, compile_s
 
 
+#: the most scalars shared by all pixels (lights, global material, gains) that the structured
+#: LM step takes jointly with the pixel fields (one more batched CG solve per scalar, then a
+#: dense Schur complement); beyond it a stage alternates
+MAX_SHARED = 64
+
+
 def run_stage(stage: StageConfig, raw: dict, base_problem: Problem, cfg: Config, scale: float,
               log: Callable | None = None, verbose: bool = False) -> tuple[dict, StageReport]:
     """One stage: the variables in ``stage.free`` are solved, the others held at ``raw``."""
@@ -620,11 +626,10 @@ def run_stage(stage: StageConfig, raw: dict, base_problem: Problem, cfg: Config,
     glob = [n for n in names if not _is_pixel_field(n, problem)]
     vb = _verbose_printer(stage.name) if verbose else None
     groups = [names]
-    if kind == "lm" and pix and glob:
-        # alternation (shape/reflectance | globals), then a joint polish on the generic path:
-        # shape and lights are coupled (the shape bends to absorb light errors), and
-        # alternating alone converges slowly; the structured step has no dense block for the
-        # globals yet
+    shared = sum(int(np.size(raw[n])) for n in glob)
+    if kind == "lm" and pix and glob and shared > MAX_SHARED:
+        # too many shared scalars for the structured step's dense block: alternation (shape /
+        # reflectance | globals), then a joint polish on the generic path
         groups = [tuple(pix), tuple(glob)]
     steps, total_t, comp_t, res = 0, 0.0, 0.0, "successful"
     rounds = stage.rounds if len(groups) > 1 else 1

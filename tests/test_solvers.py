@@ -277,3 +277,72 @@ def test_galerkin_stencil_equals_probed_galerkin_product(shape):
         ref = extract_stencil(galerkin, cs, F_, jnp.float64)
         got = galerkin_stencil(S, jnp.asarray(cmask))
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- shared variables
+
+
+def _dense_damped_step(problem, y, layout, lam):
+    """−(JᵀJ + λ·D)⁻¹ Jᵀr over the mask's pixel entries and the shared variables, with D the
+    floored diagonal StructuredDescent damps with, from the dense Jacobian."""
+    x, unravel, fun = _flat(y, problem)
+    J = jax.jacfwd(fun)(x)
+    r = fun(x)
+    M, g = J.T @ J, J.T @ r
+    d = jnp.diagonal(M)
+    mask = np.asarray(problem.mask)
+    # which flat entries are masked pixels of each field, or shared
+    idx = unravel(jnp.arange(x.size, dtype=jnp.float64))
+    keep, floors = [], []
+    for n in y:
+        ids = np.asarray(idx[n]).astype(int)
+        if n in layout.names:
+            m = mask if ids.ndim == 2 else np.broadcast_to(mask[..., None], ids.shape)
+            chans = ids[..., None] if ids.ndim == 2 else ids
+            for c in range(chans.shape[-1]):
+                sel = chans[..., c][mask]
+                dd = np.asarray(d)[sel]
+                keep.append(sel)
+                floors.append(np.full(sel.size, 1e-4 * dd.mean() + np.finfo(np.float64).tiny ** 0.5))
+        else:
+            sel = ids.ravel()
+            keep.append(sel)
+            floors.append(None)
+    shared_sel = np.concatenate([k for k, f in zip(keep, floors) if f is None])
+    dd = np.asarray(d)[shared_sel]
+    shared_floor = 1e-4 * dd.mean() + np.finfo(np.float64).tiny ** 0.5
+    floors = [np.full(k.size, shared_floor) if f is None else f for k, f in zip(keep, floors)]
+    keep, floors = np.concatenate(keep), np.concatenate(floors)
+    Mk = np.asarray(M)[np.ix_(keep, keep)]
+    damp = (lam + 1e-7) * np.maximum(np.asarray(d)[keep], floors)
+    step = np.zeros(x.size)
+    step[keep] = np.linalg.solve(Mk + np.diag(damp), -np.asarray(g)[keep])
+    return unravel(jnp.asarray(step))
+
+
+@pytest.mark.parametrize("case", ["blinn_phong", "sphere_light"])
+def test_structured_step_with_shared_variables_equals_dense_solve(case):
+    """With shared variables (global specular and shininess; light radii) the structured step
+    (pixel fields by CG, the shared block by its Schur complement) is the damped Gauss–Newton
+    step of the dense Jacobian."""
+    with jax.enable_x64(True):
+        if case == "blinn_phong":
+            scene = _scene("pinhole", reflectance="blinn_phong")
+            names = ("depth", "albedo", "specular", "shininess")
+            problem = _problem(scene, names, 0.1, reflectance="blinn_phong")
+        else:
+            scene = make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", light="sphere", light_radius=1.0)
+            names = ("depth", "albedo", "light_radius")
+            problem = _problem(scene, names, 0.1)
+        y = _perturbed(problem, names)
+        layout = PixelLayout(("depth", "albedo"), 1)
+        lam = 0.1
+        descent = StructuredDescent(problem, layout, lambda0=lam, cg_steps=400, cg_rtol=1e-13, multigrid=0)
+        state = descent.query(y, None, descent.init(y, None))
+        got, _ = descent.step(jnp.asarray(1.0), state)
+        ref = _dense_damped_step(problem, y, layout, lam)
+        assert set(got) == set(names)
+        for n in names:
+            scale = float(jnp.max(jnp.abs(ref[n])))
+            assert scale > 0, n
+            np.testing.assert_allclose(np.asarray(got[n]), np.asarray(ref[n]), rtol=0, atol=1e-6 * scale, err_msg=n)

@@ -33,7 +33,9 @@ import optimistix as optx
 from equinox.internal import ω
 from jaxtyping import Array
 
-from ..energy import Problem, data_residuals_local, local_quantities, prior_terms, to_physical
+from jax.flatten_util import ravel_pytree
+
+from ..energy import Problem, data_residuals_local, local_quantities, prior_terms, residuals, to_physical
 from ..geometry import depth_gradients
 from .multigrid import (OFFSETS, Hierarchy, apply_blocks, apply_stencil, block_inverse, build_hierarchy, shift_plane,
                         stencil_mask, v_cycle)
@@ -317,6 +319,33 @@ class _StructuredState(eqx.Module):
     stencil: Array  # undamped JᵀJ without global terms, (25, F, F, H, W)
     global_rows: Array  # Jacobian rows of global residuals, (M, F, H, W)
     hierarchy: Hierarchy | None  # multigrid levels, built once per accepted step
+    # the shared variables' block of JᵀJ (G = how many scalars are shared by all pixels):
+    coupling: Array  # J_pixᵀ J_g, (G, F, H, W)
+    shared_block: Array  # J_gᵀ J_g, (G, G)
+    shared_grad: Array  # J_gᵀ r, (G,)
+
+
+def shared_names(layout: PixelLayout, y: dict) -> tuple:
+    """The free variables that are not pixel fields (lights, global material, gains)."""
+    return tuple(n for n in y if n not in layout.names)
+
+
+def _flat_residuals(y: dict, problem: Problem):
+    return jnp.concatenate([jnp.ravel(r) for r in residuals(y, problem)])
+
+
+def shared_blocks(layout: PixelLayout, y: dict, problem: Problem):
+    """The Gauss–Newton blocks of the shared variables g: C = J_gᵀJ_g (G × G), the coupling
+    columns J_pixᵀ J_g (G, F, H, W) and J_gᵀ r — by G JVPs of the residuals (one per shared
+    scalar) and G VJPs of their pixel part, each under ``lax.map`` (J_g is K·H·W × G)."""
+    names = shared_names(layout, y)
+    g0, unravel = ravel_pytree({n: y[n] for n in names})
+    pix = {n: y[n] for n in layout.names}
+    r, vjp_pix = jax.vjp(lambda p: _flat_residuals({**p, **unravel(g0)}, problem), pix)
+    basis = jnp.eye(g0.size, dtype=g0.dtype)
+    jg = jax.lax.map(lambda e: jax.jvp(lambda g: _flat_residuals({**pix, **unravel(g)}, problem), (g0,), (e,))[1], basis)
+    coupling = jax.lax.map(lambda t: layout.stack(vjp_pix(t)[0]), jg) * problem.mask
+    return coupling, jg @ jg.T, jg @ r
 
 
 def _split_prior(layout, y, problem):
@@ -356,13 +385,20 @@ class StructuredDescent(optx.AbstractDescent):
         F = self.layout.num_fields
         dt = jax.tree.leaves(y)[0].dtype
         m = self._num_global(y)
+        G = self._num_shared(y)
         return _StructuredState(
             y=y,
             grad=jax.tree.map(jnp.zeros_like, y),
             stencil=jnp.zeros((25, F, F) + hw, dt),
             global_rows=jnp.zeros((m, F) + hw, dt),
             hierarchy=self._hierarchy(jnp.zeros((25, F, F) + hw, dt)),
+            coupling=jnp.zeros((G, F) + hw, dt),
+            shared_block=jnp.zeros((G, G), dt),
+            shared_grad=jnp.zeros((G,), dt),
         )
+
+    def _num_shared(self, y):
+        return sum(int(np.size(y[n])) for n in shared_names(self.layout, y))
 
     def _damped(self, S, lam):
         """S + λ·diag(S) (Marquardt), the diagonal floored where no image constrains a pixel."""
@@ -384,6 +420,7 @@ class StructuredDescent(optx.AbstractDescent):
         return build_hierarchy(self._damped(S, self.lambda0), self.problem.mask, levels)
 
     def _num_global(self, y):
+        y = {n: y[n] for n in self.layout.names}
         _, fn = _split_prior(self.layout, y, self.problem)
         out = jax.eval_shape(lambda yy: fn(yy, True), y)
         return sum(int(np.prod(o.shape)) for o in out)
@@ -393,6 +430,16 @@ class StructuredDescent(optx.AbstractDescent):
 
     def query(self, y, f_info, state):
         problem, layout = self.problem, self.layout
+        shared = {n: y[n] for n in shared_names(layout, y)}
+        if shared:
+            # the pixel blocks at the current shared values (held in the template)
+            coupling, C, gg = shared_blocks(layout, y, problem)
+            problem = eqx.tree_at(lambda p: p.init_raw, problem, {**problem.init_raw, **shared})
+            pix = {n: y[n] for n in layout.names}
+            st = eqx.tree_at(lambda d: d.problem, self, problem).query(pix, f_info, state)
+            _, unravel = ravel_pytree(shared)
+            return _StructuredState(y=y, grad={**st.grad, **unravel(gg)}, stencil=st.stencil, global_rows=st.global_rows,
+                                    hierarchy=st.hierarchy, coupling=coupling, shared_block=C, shared_grad=gg)
         mask = problem.mask
         tprime = self._tprime(y)
         dg_dz = differenced_derivative(y, problem)
@@ -423,7 +470,9 @@ class StructuredDescent(optx.AbstractDescent):
             S = S + prior_stencil(layout, lin_l, local_kinds, y, mask.shape, H.dtype)
         S = S * stencil_mask(mask.astype(H.dtype))
         grad = {n: jnp.where(mask if grad[n].ndim == 2 else mask[..., None], grad[n], 0.0) for n in grad}
-        return _StructuredState(y=y, grad=grad, stencil=S, global_rows=rows, hierarchy=self._hierarchy(S))
+        return _StructuredState(y=y, grad=grad, stencil=S, global_rows=rows, hierarchy=self._hierarchy(S),
+                                coupling=state.coupling, shared_block=state.shared_block,
+                                shared_grad=state.shared_grad)
 
     def step(self, step_size, state):
         problem, layout = self.problem, self.layout
@@ -455,8 +504,33 @@ class StructuredDescent(optx.AbstractDescent):
                 return apply_blocks(inv_center, r) * fmask
 
         rhs = -layout.stack(state.grad) * fmask
-        delta, k = pcg(matvec, rhs, precond, self.cg_steps, self.cg_rtol)
-        return layout.unstack(delta, y), optx.RESULTS.successful
+        G = state.shared_block.shape[0]
+        if not G:
+            delta, k = pcg(matvec, rhs, precond, self.cg_steps, self.cg_rtol)
+            return layout.unstack(delta, y), optx.RESULTS.successful
+        # shared variables g by the Schur complement of the pixel block A:
+        #   [A B; Bᵀ C] [δp; δg] = -[∇p; ∇g],  (C − BᵀA⁻¹B) δg = −∇g − Bᵀδ0,  δp = δ0 − A⁻¹B δg
+        # with δ0 = −A⁻¹∇p; the G + 1 solves by one batched CG
+        B = state.coupling
+        solve = jax.vmap(lambda b: pcg(matvec, b, precond, self.cg_steps, self.cg_rtol)[0])
+        sol = solve(jnp.concatenate([rhs[None], B * fmask], axis=0))
+        delta0, X = sol[0], sol[1:]
+        Cd = _damped_dense(state.shared_block, lam)
+        schur = Cd - jnp.tensordot(B, X, axes=((1, 2, 3), (1, 2, 3)))
+        schur = 0.5 * (schur + schur.T)
+        dg = jnp.linalg.solve(schur, -state.shared_grad - jnp.tensordot(B, delta0, axes=3))
+        delta = delta0 - jnp.tensordot(dg, X, axes=1)
+        names = shared_names(layout, y)
+        _, unravel = ravel_pytree({n: y[n] for n in names})
+        return {**layout.unstack(delta, y), **unravel(dg)}, optx.RESULTS.successful
+
+
+def _damped_dense(C, lam):
+    """C + λ·diag(C) for the shared variables' block, the diagonal floored like the pixels'
+    (a shared value no residual sees, e.g. a gauge-anchored gain, gets a step of 0)."""
+    d = jnp.diagonal(C)
+    floor = 1e-4 * jnp.mean(d) + jnp.finfo(C.dtype).tiny ** 0.5
+    return C + jnp.diag((lam + 1e-7) * jnp.maximum(d, floor))
 
 
 def _quiet(**kwargs):
