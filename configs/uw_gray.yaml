@@ -1,4 +1,4 @@
-# UW photometric-stereo images (S. Seitz's course), object "gray": a matte grey sphere; ground-truth normals from the sphere fitted to its mask.
+# UW photometric-stereo images (S. Seitz's course), object "gray": a grey sphere (nearly matte: a faint lobe); ground-truth normals from the sphere fitted to its mask.
 # 12 images 512x340 (8-bit TGA), orthographic camera, 12 directional lights calibrated from
 # the chrome sphere (lights.txt).  Start: Woodham least squares + integration; then an L2
 # warm start and the Geman-McClure robust loss against shadows and highlights.
@@ -15,12 +15,17 @@ data:
   # (5.97 deg against 5.86; benchmarks/real_data.py row uw_gray@2_gamma).
 model:
   light: data          # directional
-  reflectance: lambert
+  # the grey sphere shows a faint lobe (the Blinn-Phong start estimates s 0.05-0.07): with a
+  # global lobe 3.93 deg at 512x340 against 4.18 deg Lambertian (least squares 6.06)
+  reflectance: blinn_phong
 fit:
   method: lm
   solver: lm
   init: baseline
   max_steps: 40
+  # fitted at 256x170 first: started at full resolution the Blinn-Phong fit folds the dimly lit
+  # bottom of the sphere (10.5 deg mean); the half-resolution fit does not (3.7 deg)
+  coarse_to_fine: 1
 loss:
   data: geman_mcclure
   eta: 0.05            # relative to the median image intensity

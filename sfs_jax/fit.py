@@ -7,8 +7,9 @@ Pipeline (each step a small function):
     residuals over its free variables → :class:`FitResult`.
 
 Solvers (``fit.solver``), all on the same residual function:
-    ``lm``           structured LM (:mod:`sfs_jax.solvers.structured`) for the pixel fields,
-                     alternating with a small dense LM for global / light parameters;
+    ``lm``           structured LM (:mod:`sfs_jax.solvers.structured`): the pixel fields by
+                     multigrid-preconditioned CG, up to :data:`MAX_SHARED` global / light
+                     scalars jointly by a Schur complement (more: alternation);
     ``lm_generic``   optimistix LM with matrix-free truncated CG (the reference path);
     ``gauss_newton``, ``dogleg``  optimistix's, matrix-free CG;
     ``jaxopt_lm``    jaxopt's LevenbergMarquardt (CG);

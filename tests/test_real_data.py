@@ -97,3 +97,26 @@ def test_diligent_ball_calibrated_response_lowers_least_squares_error():
         cfg = load_config(REPO / "configs" / "diligent_ball.yaml", ["data.downsample=4", "fit.method=baseline", *extra])
         errs[name] = fit_scene(load_scene(cfg), cfg, log=None).metrics["mean_angular_error_deg"]
     assert errs["gamma"] < 2.7 and errs["linear"] > 3.0, errs
+
+
+#: measured 3.63° at downsample 4 (least squares through the same config 6.37°, Lambertian
+#: Woodham 5.59°; the Lambertian fit 3.95°)
+BOUND_UW_GRAY_DS4 = 3.8
+
+
+@pytest.mark.slow
+def test_uw_gray_shipped_config_beats_least_squares():
+    """configs/uw_gray.yaml (Blinn–Phong, coarse to fine) at downsample 4 against the sphere
+    fitted to the mask: below least squares and within the bound measured at this size
+    (benchmarks/real_data.py measures 512x340 and 256x170; the target there is 4°)."""
+    from sfs_jax.config import load_config
+
+    cfg = load_config(REPO / "configs" / "uw_gray.yaml", ["data.downsample=4"])
+    scene = load_scene(cfg)
+    base = fit_scene(scene, load_config(REPO / "configs" / "uw_gray.yaml", ["data.downsample=4", "fit.method=baseline"]),
+                     log=None)
+    res = fit_scene(scene, cfg, log=None)
+    ls, fit = base.metrics["mean_angular_error_deg"], res.metrics["mean_angular_error_deg"]
+    assert res.model["reflectance"] == "blinn_phong"
+    assert fit < ls and fit <= BOUND_UW_GRAY_DS4, (fit, ls)
+    assert np.all(np.isfinite(res.depth[scene.mask])) and np.all(np.isfinite(res.albedo[scene.mask]))

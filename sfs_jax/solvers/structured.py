@@ -17,6 +17,15 @@ is solved by conjugate gradients on JᵀJ assembled as a 5×5 stencil (by probin
 colouring of the grid: same-coloured pixels' stencils do not overlap), preconditioned by its
 per-pixel diagonal blocks or a geometric multigrid V-cycle (:mod:`.multigrid`).
 
+Free variables shared by all pixels (light radii, positions, a global specular lobe, gains:
+G scalars) join the same step through the Schur complement of the pixel block A:
+
+    [A B; Bᵀ C] [δp; δg] = −[∇p; ∇g],   (C − BᵀA⁻¹B) δg = −∇g + BᵀA⁻¹∇p,
+
+B = J_pixᵀJ_g and C = J_gᵀJ_g from G JVPs once per LM step, A⁻¹B by G more CG solves batched
+with the pixel step's own.  Shape and lights are coupled (a fit bends the shape to absorb a
+light error), so solving them apart converges slowly along that valley.
+
 :class:`StructuredDescent` is an optimistix descent, so :class:`StructuredLevenbergMarquardt`
 is optimistix's Gauss–Newton loop (its trust-region search and termination) with this step.
 """
