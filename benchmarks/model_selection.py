@@ -165,13 +165,14 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="3 scenes at 32²")
     ap.add_argument("--cases", nargs="*", choices=list(CASES) + list(MITSUBA), help="run only these")
     ap.add_argument("--size", type=int, default=None)
+    ap.add_argument("--out", type=Path, default=None, help="result file (default benchmarks/results/model_selection.json)")
     args = ap.parse_args(argv)
     common.setup_jax(cache=True)
     names = args.cases or (QUICK if args.quick else tuple(CASES) + (tuple(MITSUBA) if MITSUBA_ROOT.is_dir() else ()))
     if not args.quick and not args.cases and not MITSUBA_ROOT.is_dir():
         print(f"model_selection: {MITSUBA_ROOT} not found: the Mitsuba cases are skipped", flush=True)
     size = args.size or (32 if args.quick else 48)
-    res = common.Results("model_selection", "quick" if args.quick else "full")
+    res = common.Results("model_selection", "quick" if args.quick else "full", path=args.out)
     for name in names:
         if name in MITSUBA:
             folder, gen = MITSUBA[name]

@@ -20,9 +20,13 @@ image (from image 1) is held out of the *probes* and scored on:
    lowers the held-out error by more than ``model.min_improvement`` (relative, against the kept
    model measured the same way) without raising the BIC; then the rung is fitted in full
    (shape, albedo and its parameters together) as a plain fit of that model would be, from the
-   configured start with its new parameters at their starting values.
+   configured start with its new parameters at their starting values, and kept when the full
+   fit pays in turn against the kept fit (the same test on full fits).
    Otherwise the climb of that family stops;
-4. the last kept fit is the result (when nothing richer pays, auto costs the plain fit plus
+4. lights first, then reflectance; when the lobe is kept and the lights are still point
+   lights, the light rungs are probed once more from the Blinn–Phong fit (highlights a
+   Lambertian fit misfits can hide what the lights need);
+5. the last kept fit is the result (when nothing richer pays, auto costs the plain fit plus
    the probes).
 
 Held-out error: the mean of the data term's per-residual cost over the held-out images
@@ -31,9 +35,9 @@ minimises, evaluated on images it did not see (a probe fits one radius or fallof
 shared by all lights, so the held-out images' lights have it too).
 BIC = n ln(E/n) + p ln n on the training residuals (n residuals, p free parameters).
 
-Known weakness: an area-light model with the radius free has a shallow valley along (depth
-scale, radius); a fit that starts at a wrong radius can settle at a wrong scale (the choice is
-still right; the shape then carries the error).
+The full fits solve shape and light radius (or falloff) in one structured step
+(:mod:`sfs_jax.solvers.structured`, its Schur block): alternating them had left a sphere-light
+fit started at a small radius along the shallow (depth scale, radius) valley.
 """
 
 from __future__ import annotations
@@ -479,6 +483,12 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
                 lad.rungs.append(full)
                 say(_rung_line(rung) + "\n" + _rung_line(full))
                 return False
+            if not lad.pays(full):
+                # the probe's gain did not survive the full fit (measured like the kept fit)
+                full.note = "fitted in full: does not pay against the kept fit"
+                lad.rungs.append(full)
+                say(_rung_line(rung) + "\n" + _rung_line(full))
+                return False
             lad.keep(cand, params, full)
             say(_rung_line(rung) + "\n" + _rung_line(full))
             return True
@@ -488,15 +498,19 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         say(_rung_line(rung))
         return False
 
-    if light_auto and model["light"] == "point":
+    def climb_lights(note=""):
         centre = _centre(sc.camera, lad.params.depth, sc.mask)
         for step in ("spot", "sphere"):
             cand = dict(lad.model, light=step, spot=lad.model["light"] == "spot" or lad.model.get("spot", False))
             lts = richer_lights(lad.params.lights, step, centre, cfg.model.light_radius_init)
             tmpl = eqx.tree_at(lambda p: p.lights, lad.params, lts)
             ref = lad.reference(lad.model, lad.params)
-            probed, rung = lad.probe(cand, tmpl, PROBE_VARIABLES[step], note="probe: shape held, albedo projected")
+            probed, rung = lad.probe(cand, tmpl, PROBE_VARIABLES[step], note="probe: shape held, albedo projected" + note)
             consider(cand, probed, rung, ref, lts)
+
+    if light_auto and model["light"] == "point":
+        climb_lights()
+    lights_climbed = lad.model["light"]
 
     if refl_auto:
         cand = dict(lad.model, reflectance="blinn_phong", specular="global")
@@ -515,6 +529,11 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
                 rung.note += "; does not pay"
                 lad.rungs.append(rung)
             say(_rung_line(rung))
+
+        # highlights the Lambertian rungs misfit can hide what the lights need: with the lobe
+        # kept and the lights still point lights, their rungs are probed once more
+        if lad.model["reflectance"] != "lambert" and light_auto and lights_climbed == "point":
+            climb_lights(note=" (again, with the lobe)")
 
     # every full fit was on all images: the last kept one is the result
     chosen = lad.model
