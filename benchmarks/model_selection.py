@@ -100,11 +100,11 @@ def _radius_unknown(scene):
     import dataclasses
 
     import sfs_jax.lights as L
+    from sfs_jax.fit import model_lights
 
-    lt = scene.lights
-    if not isinstance(lt, L.SphereLight):
+    if not isinstance(scene.lights, L.SphereLight):
         return scene
-    return dataclasses.replace(scene, lights=L.PointLight(lt.position, lt.intensity, lt.attenuation, lt.falloff))
+    return dataclasses.replace(scene, lights=model_lights(scene.lights, "point"))
 
 
 def run_case(name, data_kw, gen, size, base_fit, loss_data):

@@ -297,7 +297,6 @@ def _dense_damped_step(problem, y, layout, lam):
     for n in y:
         ids = np.asarray(idx[n]).astype(int)
         if n in layout.names:
-            m = mask if ids.ndim == 2 else np.broadcast_to(mask[..., None], ids.shape)
             chans = ids[..., None] if ids.ndim == 2 else ids
             for c in range(chans.shape[-1]):
                 sel = chans[..., c][mask]
