@@ -307,9 +307,11 @@ def _dense_damped_step(problem, y, layout, lam):
             sel = ids.ravel()
             keep.append(sel)
             floors.append(None)
-    shared_sel = np.concatenate([k for k, f in zip(keep, floors) if f is None])
-    dd = np.asarray(d)[shared_sel]
-    shared_floor = 1e-4 * dd.mean() + np.finfo(np.float64).tiny ** 0.5
+    shared = [k for k, f in zip(keep, floors) if f is None]
+    shared_floor = 0.0
+    if shared:
+        dd = np.asarray(d)[np.concatenate(shared)]
+        shared_floor = 1e-4 * dd.mean() + np.finfo(np.float64).tiny ** 0.5
     floors = [np.full(k.size, shared_floor) if f is None else f for k, f in zip(keep, floors)]
     keep, floors = np.concatenate(keep), np.concatenate(floors)
     Mk = np.asarray(M)[np.ix_(keep, keep)]
@@ -319,22 +321,42 @@ def _dense_damped_step(problem, y, layout, lam):
     return unravel(jnp.asarray(step))
 
 
-@pytest.mark.parametrize("case", ["blinn_phong", "sphere_light"])
+@pytest.mark.parametrize("case", ["blinn_phong", "sphere_light", "sphere_light_no_prior", "rgb_specular_map_no_prior",
+                                  "orthographic_no_prior"])
 def test_structured_step_with_shared_variables_equals_dense_solve(case):
     """With shared variables (global specular and shininess; light radii) the structured step
     (pixel fields by CG, the shared block by its Schur complement) is the damped Gauss–Newton
-    step of the dense Jacobian."""
+    step of the dense Jacobian; without a smoothness prior the albedo and specular maps are
+    eliminated per pixel first (:class:`Elimination`), and the step is still the dense one."""
+    from sfs_jax.solvers.structured import local_fields
+
     with jax.enable_x64(True):
+        lam_albedo = 0.0 if case.endswith("no_prior") else 0.1
+        layout = PixelLayout(("depth", "albedo"), 1)
         if case == "blinn_phong":
             scene = _scene("pinhole", reflectance="blinn_phong")
             names = ("depth", "albedo", "specular", "shininess")
-            problem = _problem(scene, names, 0.1, reflectance="blinn_phong")
+            problem = _problem(scene, names, lam_albedo, reflectance="blinn_phong")
+        elif case == "rgb_specular_map_no_prior":
+            scene = _scene("pinhole", channels=3, reflectance="blinn_phong")
+            names = ("depth", "albedo", "specular")
+            problem = _problem(scene, names, lam_albedo, reflectance="blinn_phong")
+            problem = eqx.tree_at(lambda p: p.template.material.specular, problem,
+                                  jnp.full(scene.shape, 0.3, jnp.float64))
+            problem = dataclasses.replace(problem, specular_per_pixel=True)
+            problem = eqx.tree_at(lambda p: p.init_raw, problem,
+                                  {**problem.init_raw, "specular": jnp.full(scene.shape, -1.0, jnp.float64)})
+            layout = PixelLayout(("depth", "albedo", "specular"), 3)
+        elif case == "orthographic_no_prior":  # directional lights: the depth gauge's global row
+            scene = _scene("orthographic")
+            names = ("depth", "albedo")
+            problem = _problem(scene, names, lam_albedo)
         else:
             scene = make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", light="sphere", light_radius=1.0)
             names = ("depth", "albedo", "light_radius")
-            problem = _problem(scene, names, 0.1)
+            problem = _problem(scene, names, lam_albedo)
+        assert (local_fields(layout, problem) is None) == (lam_albedo > 0)
         y = _perturbed(problem, names)
-        layout = PixelLayout(("depth", "albedo"), 1)
         lam = 0.1
         descent = StructuredDescent(problem, layout, lambda0=lam, cg_steps=400, cg_rtol=1e-13, multigrid=0)
         state = descent.query(y, None, descent.init(y, None))

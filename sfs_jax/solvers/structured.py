@@ -319,6 +319,82 @@ def pcg(matvec: Callable, b, precond: Callable, max_steps: int, rtol: float):
     return x, k
 
 
+# --------------------------------------------------------------------------- per-pixel elimination
+
+#: the offsets through which a pixel's own fields (albedo, specular) couple to the depth: a
+#: pixel's local quantities read the depth at the pixel and its four neighbours
+CROSS = [k for k, (du, dv) in enumerate(OFFSETS) if abs(du) + abs(dv) <= 1]
+
+
+def local_fields(layout: PixelLayout, problem: Problem):
+    """(Z, E): the stacked field indices of the depth and of the fields that couple to each other
+    only within their pixel — albedo and specular maps without a smoothness prior, which the
+    step eliminates per pixel — or None when there is nothing to eliminate."""
+    if "depth" not in layout.names or len(layout.names) == 1:
+        return None
+    terms = problem.loss.terms
+    E, i = [], 0
+    for n in layout.names:
+        c = layout.channels(n)
+        if n != "depth":
+            if n in terms:  # a smoothness prior couples neighbouring pixels of this field
+                return None
+            E += list(range(i, i + c))
+        i += c
+    Z = [j for j in range(layout.num_fields) if j not in E]
+    return tuple(Z), tuple(E)
+
+
+class Elimination(eqx.Module):
+    """The damped pixel block A with the per-pixel fields E eliminated (a Schur complement):
+
+        A = [A_ZZ A_ZE; A_EZ A_EE],  A_EE block-diagonal over pixels,
+        S = A_ZZ − A_ZE A_EE⁻¹ A_EZ  — again a 5 × 5 stencil, on the depth alone;
+
+    A x = r is solved by S x_Z = r_Z − A_ZE A_EE⁻¹ r_E and x_E = A_EE⁻¹ (r_E − A_EZ x_Z).
+    The depth's solve then has one field instead of 1 + C (+1), and CG and the multigrid see the
+    depth's own conditioning: the albedo's coupling to it is solved exactly at every step."""
+
+    stencil: Array  # S (25, |Z|, |Z|, H, W)
+    A_ze: Array  # (25, |Z|, |E|, H, W)
+    A_ez: Array  # (25, |E|, |Z|, H, W)
+    inv_ee: Array  # A_EE⁻¹ (|E|, |E|, H, W)
+    Z: tuple = eqx.field(static=True)
+    E: tuple = eqx.field(static=True)
+
+    def __init__(self, A, fields, mask):
+        Z, E = fields
+        self.Z, self.E = Z, E
+        zi, ei = np.asarray(Z), np.asarray(E)
+        self.A_ze = A[:, zi][:, :, ei]
+        self.A_ez = A[:, ei][:, :, zi]
+        self.inv_ee = block_inverse(A[12][ei][:, ei], mask)
+        S = A[:, zi][:, :, zi]
+        for k1 in CROSS:  # row i, eliminated pixel m = i + o1, column j = m + o2
+            o1 = OFFSETS[k1]
+            inv_m = shift_plane(self.inv_ee, *o1)
+            left = jnp.einsum("zehw,efhw->zfhw", self.A_ze[k1], inv_m)
+            for k2 in CROSS:
+                o2 = OFFSETS[k2]
+                k = OFFSETS.index((o1[0] + o2[0], o1[1] + o2[1]))
+                S = S.at[k].add(-jnp.einsum("zfhw,fyhw->zyhw", left, shift_plane(self.A_ez[k2], *o1)))
+        self.stencil = S
+
+    def reduce(self, r):
+        """r_Z − A_ZE A_EE⁻¹ r_E for a full right-hand side r (F, H, W)."""
+        rz, re = r[np.asarray(self.Z)], r[np.asarray(self.E)]
+        y = apply_blocks(self.inv_ee, re)
+        return rz - sum(apply_blocks(self.A_ze[k], shift_plane(y, *OFFSETS[k])) for k in CROSS)
+
+    def back(self, r, xz):
+        """The full solution (F, H, W) from the depth's x_Z."""
+        re = r[np.asarray(self.E)]
+        coupled = sum(apply_blocks(self.A_ez[k], shift_plane(xz, *OFFSETS[k])) for k in CROSS)
+        xe = apply_blocks(self.inv_ee, re - coupled)
+        x = jnp.zeros((len(self.Z) + len(self.E),) + xz.shape[1:], xz.dtype)
+        return x.at[np.asarray(self.Z)].set(xz).at[np.asarray(self.E)].set(xe)
+
+
 # --------------------------------------------------------------------------- descent
 
 
@@ -426,7 +502,11 @@ class StructuredDescent(optx.AbstractDescent):
         if not self.multigrid:
             return None
         levels = num_coarse_levels(self.problem.mask.shape, self.multigrid)
-        return build_hierarchy(self._damped(S, self.lambda0), self.problem.mask, levels)
+        Sd = self._damped(S, self.lambda0)
+        fields = local_fields(self.layout, self.problem)
+        if fields is not None:  # the depth's operator once the per-pixel fields are eliminated
+            Sd = Elimination(Sd, fields, self.problem.mask).stencil
+        return build_hierarchy(Sd, self.problem.mask, levels)
 
     def _num_global(self, y):
         y = {n: y[n] for n in self.layout.names}
@@ -495,6 +575,13 @@ class StructuredDescent(optx.AbstractDescent):
         fmask = mask.astype(dt)
         Sd = self._damped(S, lam)
         rows = state.global_rows
+        fields = local_fields(layout, problem)
+        elim = None
+        if fields is not None:
+            # the albedo (and specular map) eliminated per pixel; the global prior rows (the
+            # depth gauge) touch the depth alone
+            elim = Elimination(Sd, fields, mask)
+            Sd, rows = elim.stencil, rows[:, np.asarray(fields[0])]
 
         def matvec(x):
             out = apply_stencil(Sd, x * fmask)
@@ -512,17 +599,22 @@ class StructuredDescent(optx.AbstractDescent):
             def precond(r):
                 return apply_blocks(inv_center, r) * fmask
 
+        def solve(b):
+            """A⁻¹ b for the damped pixel block (truncated CG on the depth's reduced system)."""
+            if elim is None:
+                return pcg(matvec, b, precond, self.cg_steps, self.cg_rtol)[0]
+            xz, _ = pcg(matvec, elim.reduce(b) * fmask, precond, self.cg_steps, self.cg_rtol)
+            return elim.back(b, xz) * fmask
+
         rhs = -layout.stack(state.grad) * fmask
         G = state.shared_block.shape[0]
         if not G:
-            delta, k = pcg(matvec, rhs, precond, self.cg_steps, self.cg_rtol)
-            return layout.unstack(delta, y), optx.RESULTS.successful
+            return layout.unstack(solve(rhs), y), optx.RESULTS.successful
         # shared variables g by the Schur complement of the pixel block A:
         #   [A B; Bᵀ C] [δp; δg] = -[∇p; ∇g],  (C − BᵀA⁻¹B) δg = −∇g − Bᵀδ0,  δp = δ0 − A⁻¹B δg
         # with δ0 = −A⁻¹∇p; the G + 1 solves by one batched CG
         B = state.coupling
-        solve = jax.vmap(lambda b: pcg(matvec, b, precond, self.cg_steps, self.cg_rtol)[0])
-        sol = solve(jnp.concatenate([rhs[None], B * fmask], axis=0))
+        sol = jax.vmap(solve)(jnp.concatenate([rhs[None], B * fmask], axis=0))
         delta0, X = sol[0], sol[1:]
         Cd = _damped_dense(state.shared_block, lam)
         schur = Cd - jnp.tensordot(B, X, axes=((1, 2, 3), (1, 2, 3)))
