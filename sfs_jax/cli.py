@@ -78,7 +78,9 @@ def cmd_fit(args) -> int:
 
         print("model ladder (held-out error: mean data cost per residual on the held-out images):")
         print(ladder_table(result.model["ladder"]))
+    amb = result.model.get("ambient")
     print(f"model fitted: light={result.model['light']} reflectance={result.model['reflectance']}"
+          f" albedo={result.model.get('albedo')}" + (f" ambient={amb:.4g}" if amb else "")
           + (" (chosen by model: auto)" if result.model.get("selected") else ""))
     print(f"outputs in {path}")
     return 0

@@ -48,6 +48,7 @@ class DataConfig(_Strict):
     reflectance: Literal["lambert", "blinn_phong", "phong"] = "lambert"
     specular: float = Field(0.5, ge=0.0)
     shininess: float = Field(30.0, gt=0.0)
+    ambient: float = Field(0.0, ge=0.0)
     albedo: Literal["uniform", "blobs", "checker"] = "uniform"
     noise: float = Field(0.0, ge=0.0)
     noise_kind: Literal["gaussian", "shot"] = "gaussian"
@@ -123,7 +124,8 @@ class ModelConfig(_Strict):
     held_out_every: int = Field(4, ge=2)
     #: auto: the light's direction may vary this much over the object before a point model is needed
     directional_tolerance_deg: float = Field(1.0, gt=0.0)
-    albedo: Literal["per_pixel", "uniform"] = "per_pixel"
+    #: uniform: one albedo (per channel) for the whole object; auto: chosen (uniform ⊂ per pixel)
+    albedo: Literal["per_pixel", "uniform", "auto"] = "per_pixel"
     specular: Literal["global", "per_pixel"] = "global"
     light_radius_init: float = Field(0.1, gt=0.0)
     shininess_init: float = Field(20.0, gt=0.0)
@@ -267,9 +269,9 @@ class Config(_Strict):
 
     @model_validator(mode="after")
     def _auto_builds_its_stages(self):
-        auto = self.model.light == "auto" or self.model.reflectance == "auto"
+        auto = "auto" in (self.model.light, self.model.reflectance, self.model.albedo)
         if auto and self.fit.stages:
-            raise ValueError("model.light/reflectance 'auto' builds its own stages for each candidate model: "
+            raise ValueError("model.light/reflectance/albedo 'auto' builds its own stages for each candidate model: "
                              "remove fit.stages, or name the model (e.g. model.light: point)")
         if self.loss.anneal_lambda and self.fit.stages:
             raise ValueError("loss.anneal_lambda generates the stages, but fit.stages declares them: remove "

@@ -32,6 +32,7 @@ __all__ = [
     "ALL_VARS",
     "LossWeights",
     "Problem",
+    "uniform_albedo_raw",
     "to_raw",
     "gauge_anchors",
     "to_physical",
@@ -121,6 +122,8 @@ class Problem(eqx.Module):
     loss: LossWeights
     log_depth: bool = eqx.field(static=True, default=False)
     specular_per_pixel: bool = eqx.field(static=True, default=False)
+    #: False: one albedo (per channel) for the whole object, its raw variable () or (C,)
+    albedo_per_pixel: bool = eqx.field(static=True, default=True)
     gauge_depth: bool = eqx.field(static=True, default=False)
     anchors: tuple = eqx.field(static=True, default=())
 
@@ -166,6 +169,13 @@ def _gauge_mask(n, anchored: bool, dtype):
     return jnp.ones(n, dtype).at[0].set(0.0) if anchored else jnp.ones(n, dtype)
 
 
+def uniform_albedo_raw(albedo, mask):
+    """The raw variable of a uniform albedo: log of the albedo's mean over ``mask`` (per channel)."""
+    m = jnp.asarray(mask, albedo.dtype)
+    m = m if albedo.ndim == 2 else m[..., None]
+    return jnp.log(jnp.maximum(jnp.sum(albedo * m, (0, 1)) / jnp.maximum(jnp.sum(m, (0, 1)), 1.0), 1e-6))
+
+
 def gauge_anchors(names) -> tuple[str, ...]:
     """Variables whose element 0 is held at its initial value to fix the unobservable scale.
 
@@ -190,7 +200,10 @@ def to_physical(raw: dict, problem: Problem) -> SceneParams:
         depth = jnp.exp(raw["depth"]) if problem.log_depth else raw["depth"]
         depth = jnp.where(problem.mask, depth, p.depth)
     if "albedo" in raw:
-        mat = eqx.tree_at(lambda m: m.albedo, mat, jnp.exp(raw["albedo"]))
+        a = jnp.exp(raw["albedo"])
+        if not problem.albedo_per_pixel:  # a uniform albedo: one value (per channel) everywhere
+            a = jnp.broadcast_to(a, jnp.shape(mat.albedo)).astype(mat.albedo.dtype)
+        mat = eqx.tree_at(lambda m: m.albedo, mat, a)
     if "specular" in raw:
         mat = eqx.tree_at(lambda m: m.specular, mat, jax.nn.softplus(raw["specular"]))
     if "shininess" in raw:
@@ -273,7 +286,7 @@ def prior_terms(params: SceneParams, problem: Problem, free_names):
         r, d = smoothness_residuals(field, problem.mask, dists, lam, eta)
         return [("right", r), ("down", d)]
 
-    if "albedo" in lw.terms and "albedo" in free_names:
+    if "albedo" in lw.terms and "albedo" in free_names and problem.albedo_per_pixel:
         out += edges(params.material.albedo, lw.lambda_albedo, lw.eta_albedo)
     if "specular" in lw.terms and "specular" in free_names and problem.specular_per_pixel:
         out += edges(params.material.specular, lw.lambda_specular, lw.eta_specular)

@@ -39,6 +39,7 @@ from .energy import (
     residuals,
     to_physical,
     to_raw,
+    uniform_albedo_raw,
 )
 from .geometry import normals_from_depth
 from .reflectance import Material
@@ -505,7 +506,10 @@ def _result_name(res) -> str:
 
 
 def _is_pixel_field(name: str, problem) -> bool:
-    """Whether a variable lives on the pixel grid: a global specular strength is one scalar."""
+    """Whether a variable lives on the pixel grid: a global specular strength and a uniform
+    albedo are one value."""
+    if name == "albedo":
+        return problem.albedo_per_pixel
     return name in PIXEL_FIELDS and (name != "specular" or problem.specular_per_pixel)
 
 
@@ -709,19 +713,24 @@ def build_problem(scene: Scene, cfg: Config, template: SceneParams, names) -> Pr
         # 0 (not NaN) where unknown: the residual w·(z − ẑ) must be 0 there, not NaN
         known_depth = jnp.asarray(np.where(kw > 0, np.nan_to_num(np.asarray(scene.known_depth, np.float64)), 0.0), dtype)
         known_weight = jnp.asarray(kw, dtype)
+    albedo_per_pixel = cfg.model.albedo != "uniform"
+    init_raw = to_raw(template, names, cfg.fit.log_depth)
+    if "albedo" in init_raw and not albedo_per_pixel:
+        init_raw["albedo"] = uniform_albedo_raw(template.material.albedo, jnp.asarray(scene.mask))
     return Problem(
         images=jnp.asarray(scene.images, dtype),
         mask=jnp.asarray(scene.mask),
         weights=weights,
         camera=_as_dtype(scene.camera, dtype),
         template=template,
-        init_raw=to_raw(template, names, cfg.fit.log_depth),
+        init_raw=init_raw,
         visibility=None,
         known_depth=known_depth,
         known_weight=known_weight,
         loss=LossWeights(),
         log_depth=cfg.fit.log_depth,
         specular_per_pixel=cfg.model.specular == "per_pixel",
+        albedo_per_pixel=albedo_per_pixel,
         # known depths fix the depth offset the images do not observe; no gauge residual then
         gauge_depth=ortho_directional and known_depth is None,
         anchors=gauge_anchors(names),
@@ -983,7 +992,7 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
     started from the one below (:func:`pyramid`, :func:`upsample_field`).  ``init_params``
     (whole-grid parameters, e.g. an earlier fit's) replaces the configured start."""
     scene = attach_depth_prior(scene, cfg)
-    if init_params is None and "auto" in (cfg.model.light, cfg.model.reflectance):
+    if init_params is None and "auto" in (cfg.model.light, cfg.model.reflectance, cfg.model.albedo):
         from .selection import select_model
 
         return select_model(scene, cfg, log=log)
@@ -1050,6 +1059,8 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
     model = {"light": light_model_name(params.lights),
              "reflectance": "lambert" if lobe == "none" else lobe,
              "albedo": cfg.model.albedo, "specular": cfg.model.specular if lobe != "none" else None}
+    if any("ambient" in st.free for st in stage_cfgs):  # an ambient offset was fitted
+        model["ambient"] = float(params.material.ambient)
     scores = metrics(scene, depth, normals, albedo, pred)
     prior = depth_prior_report(scene, depth, start_depth)
     if prior is not None and log:

@@ -3,8 +3,9 @@
 Families, simplest first (each member contains the one before it):
     lights       directional ⊂ point ⊂ spot (power falloff, axis and exponent free)
                  ⊂ sphere (radius free; with the spot falloff when that was kept)
-    reflectance  lambert ⊂ blinn_phong with one global specular strength and shininess
-                 ⊂ blinn_phong with a specular map
+    reflectance  lambert ⊂ + ambient (one offset b for every image) ⊂ blinn_phong with one
+                 global specular strength and shininess ⊂ blinn_phong with a specular map
+    albedo       uniform (one value per channel) ⊂ per pixel (``model.albedo: auto``)
 
 The choice climbs the ladder.  Every full fit uses all images; every ``model.held_out_every``-th
 image (from image 1) is held out of the *probes* and scored on:
@@ -13,7 +14,11 @@ image (from image 1) is held out of the *probes* and scored on:
    model is kept when, over the object at its starting depth, every light's direction varies
    by less than ``model.directional_tolerance_deg`` and its irradiance factor f(l)/att(r) by
    less than 2 % (:func:`directional_deviation`);
-2. the simplest model is fitted (the configured stages: L2, then the robust loss);
+2. the simplest model is fitted (the configured stages: L2, then the robust loss); with
+   ``model.albedo: auto`` its albedo is chosen first at the least-squares start (a uniform and
+   a per-pixel albedo projected onto that shape and scored like a probe), so a textured object
+   is not fitted with a uniform albedo first; a uniform albedo kept is probed per pixel again
+   at the fitted shape (projection alone);
 3. each richer rung is first *probed*: from the last kept fit, its new parameters alone are
    fitted on the training images with the shape held and the albedo eliminated in closed form
    (variable projection, :func:`projected_residuals`; a small dense LM).  It is kept when that
@@ -23,7 +28,8 @@ image (from image 1) is held out of the *probes* and scored on:
    configured start with its new parameters at their starting values, and kept when the full
    fit pays in turn against the kept fit (the same test on full fits).
    Otherwise the climb of that family stops;
-4. lights first, then reflectance; when the lobe is kept and the lights are still point
+4. lights first, then reflectance (the ambient offset, then the lobe, which is tried whether
+   or not the offset paid: the two are independent additions); when the lobe is kept and the lights are still point
    lights, the light rungs are probed once more from the Blinn–Phong fit (highlights a
    Lambertian fit misfits can hide what the lights need);
 5. the last kept fit is the result (when nothing richer pays, auto costs the plain fit plus
@@ -174,13 +180,16 @@ def _specular_material(mat: Material, cfg: Config, per_pixel: bool, shape) -> Ma
 
 
 def count_parameters(model: dict, params: SceneParams, mask) -> int:
-    """Free parameters of a candidate model: depth and albedo (× channels) over the mask, the
-    specular map or the global specular strength and shininess, and the light parameters its
+    """Free parameters of a candidate model: depth over the mask and the albedo (× channels)
+    per pixel or one value, the ambient offset, the specular map or the global specular strength and shininess, and the light parameters its
     rung frees (spot: axis and exponent, sphere: radius, per light)."""
     m = int(np.sum(np.asarray(mask)))
     a = jnp.asarray(params.material.albedo)
-    n = m + m * (a.shape[-1] if a.ndim == 3 else 1)
+    channels = a.shape[-1] if a.ndim == 3 else 1
+    n = m + (channels if model.get("albedo") == "uniform" else m * channels)
     k = int(params.lights.intensity.shape[0])
+    if model.get("ambient"):
+        n += 1
     if model["reflectance"] != "lambert":
         n += (m if model.get("specular") == "per_pixel" else 1) + 1
     if model["light"] in ("spot",) or isinstance(getattr(params.lights, "falloff", None), L.PowerFalloff):
@@ -209,15 +218,18 @@ def project_albedo(params: SceneParams, problem) -> tuple:
 
         a* = Σ_k w_k A_k (I_k − B_k) / Σ_k w_k A_k²
 
-    over the images that carry a residual (weights w).  Returns (a*, A, B)."""
+    over the images that carry a residual (weights w); a uniform albedo (the problem's
+    ``albedo_per_pixel`` False) sums over the pixels too.  Returns (a*, A, B)."""
     mat = params.material
     at = lambda v: eqx.tree_at(lambda p: p.material.albedo, params, jnp.broadcast_to(v, jnp.shape(mat.albedo)).astype(mat.albedo.dtype))
     B = render(at(0.0), problem.camera, problem.mask, problem.visibility)
     A = render(at(1.0), problem.camera, problem.mask, problem.visibility) - B
     w = problem.weights if A.ndim == 3 else problem.weights[..., None]
     I = problem.images
-    a = jnp.sum(w * A * (I - B), 0) / jnp.maximum(jnp.sum(w * A * A, 0), 1e-20)
-    a = jnp.where(jnp.sum(w * A * A, 0) > 0, jnp.clip(a, 1e-4, None), jnp.asarray(mat.albedo) * jnp.ones_like(a))
+    axes = 0 if problem.albedo_per_pixel else (0, 1, 2)  # a uniform albedo: summed over the pixels too
+    num, den = jnp.sum(w * A * (I - B), axes), jnp.sum(w * A * A, axes)
+    a = jnp.broadcast_to(num / jnp.maximum(den, 1e-20), A.shape[1:])
+    a = jnp.where(jnp.broadcast_to(den, A.shape[1:]) > 0, jnp.clip(a, 1e-4, None), jnp.asarray(mat.albedo) * jnp.ones_like(a))
     if jnp.ndim(mat.albedo) == 2 and a.ndim == 3:  # a grey albedo of colour images: the channels' mean
         a = jnp.mean(a, -1)
     return a, A, B
@@ -225,6 +237,8 @@ def project_albedo(params: SceneParams, problem) -> tuple:
 
 #: most LM steps of a probe
 PROBE_STEPS = 20
+#: most LM steps of the ambient rung's probe (a short fit of everything, warm-started)
+AMBIENT_PROBE_STEPS = 8
 
 # compiled once per shape: scoring a rung op by op cost as much as a probe's solve
 _render = eqx.filter_jit(render)
@@ -287,13 +301,15 @@ class _Ladder:
         rel = self.scale if cfg.loss.relative_eta else 1.0
         self.eta = cfg.loss.eta * rel if cfg.loss.data == "geman_mcclure" else None
         self.rungs: list[Rung] = []
+        self.kept_count = 0  # fits kept so far: probes made from the kept fit are reused until it changes
         self.model: dict | None = None
         self.params: SceneParams | None = None
 
-    def _score(self, model, params, problem, free, extra_parameters: int | None = None):
+    def _score(self, model, params, problem, free, extra_parameters: int | None = None, l2: bool = False):
         from .fit import _loss_weights
 
-        last = StageConfig(name="score", free=["depth"], loss=self.cfg.loss.data)  # its loss weights
+        # the last stage's loss weights (or the squared residuals, ``l2``)
+        last = StageConfig(name="score", free=["depth"], loss="l2" if l2 else self.cfg.loss.data)
         problem = eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale))
         cost = float(_total_cost(free, problem))
         n = int(np.sum(np.asarray(problem.weights) > 0))
@@ -301,7 +317,8 @@ class _Ladder:
         # a probe's BIC counts what it fitted: the kept model's parameters plus its shared values
         p_fit = p if extra_parameters is None else count_parameters(self.model, params, problem.mask) + extra_parameters
         bic = n * np.log(max(cost, 1e-300) / max(n, 1)) + p_fit * np.log(max(n, 2))
-        held = held_out_error(params, self.scene, self.weights, self.held, self.eta) if self.held.any() else None
+        eta = None if l2 else self.eta
+        held = held_out_error(params, self.scene, self.weights, self.held, eta) if self.held.any() else None
         return cost, held, float(bic), p
 
     def fit(self, model: dict, template: SceneParams, stages, note: str = "") -> tuple[SceneParams, Rung]:
@@ -328,15 +345,23 @@ class _Ladder:
         last = StageConfig(name="probe", free=list(names), loss=self.cfg.loss.data)
         return eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale))
 
-    def reference(self, model: dict, params: SceneParams) -> tuple:
-        """The kept model's held-out error measured as a probe measures it (shape held, albedo
-        projected): the (held-out error, BIC) a probe's are compared with."""
+    def projected(self, model: dict, params: SceneParams, note: str = "", l2: bool = False) -> Rung:
+        """``model`` scored at ``params`` with the albedo projected (per pixel or uniform, as the
+        model has it) and nothing else fitted; ``l2``: by squared residuals (the albedo's choice:
+        a robust cost saturates where a wrong shape and a texture both leave large residuals)."""
+        t0 = time.perf_counter()
         problem = self._problem(model, params, ("depth",))
         a, _, _ = _project_albedo(params, problem)
         params = _with_albedo(params, a)
         problem = eqx.tree_at(lambda p: p.template, problem, params)
-        _, held, bic, _ = self._score(model, params, problem, {})
-        return held, bic
+        cost, held, bic, p = self._score(model, params, problem, {}, l2=l2)
+        return Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
+
+    def reference(self, model: dict, params: SceneParams) -> tuple:
+        """The kept model's held-out error measured as a probe measures it (shape held, albedo
+        projected): the (held-out error, BIC) a probe's are compared with."""
+        r = self.projected(model, params)
+        return r.held_out_error, r.bic
 
     def probe(self, model: dict, template: SceneParams, free_names, note: str = "") -> tuple[SceneParams, Rung]:
         """Fit only ``free_names`` (the rung's new globals) with the shape held at ``template``
@@ -362,6 +387,7 @@ class _Ladder:
         return params, Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
 
     def keep(self, model, params, rung: Rung):
+        self.kept_count += 1
         self.kept_result = self.last_result
         rung.kept = True
         self.model, self.params = dict(model), params
@@ -371,8 +397,10 @@ class _Ladder:
         """A richer rung pays when it lowers the held-out error (against ``reference``, else
         the last kept rung's) by more than ``model.min_improvement`` without raising the BIC;
         with nothing held out, when it lowers the BIC by that fraction."""
-        last = next(r for r in reversed(self.rungs) if r.kept)
-        ref_held, ref_bic = (last.held_out_error, last.bic) if reference is None else reference
+        if reference is None:
+            last = next(r for r in reversed(self.rungs) if r.kept)
+            reference = (last.held_out_error, last.bic)
+        ref_held, ref_bic = reference
         if rung.held_out_error is not None and ref_held is not None:
             # and the BIC must not get worse: a held-out gain bought with many more parameters
             # (a specular map for a few highlights) is overfitting
@@ -382,14 +410,18 @@ class _Ladder:
 
 def _name(model: dict) -> str:
     refl = model["reflectance"]
+    if model.get("ambient"):
+        refl += "+ambient"
     if refl != "lambert" and model.get("specular") == "per_pixel":
         refl += "+specular_map"
-    return f"{model['light']}/{refl}"
+    albedo = ", uniform albedo" if model.get("albedo") == "uniform" else ""
+    return f"{model['light']}/{refl}{albedo}"
 
 
 def _config_for(cfg: Config, model: dict) -> Config:
     m = cfg.model.model_copy(update={"light": "data", "reflectance": model["reflectance"],
-                                     "specular": model.get("specular", "global")})
+                                     "specular": model.get("specular", "global"),
+                                     "albedo": model.get("albedo", "per_pixel")})
     return cfg.model_copy(update={"model": m})
 
 
@@ -406,7 +438,7 @@ def _stages(cfg: Config, per_pixel_specular: bool, globals_: tuple = ()) -> list
 
 def _rung_globals(model: dict) -> tuple:
     """The global parameters a model frees beyond the shape and albedo."""
-    out = []
+    out = ["ambient"] if model.get("ambient") else []
     if model["light"] == "spot" or model.get("spot"):
         out += RUNG_VARIABLES["spot"]
     if model["light"] == "sphere":
@@ -436,8 +468,10 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     else:
         lights = _as_dtype(model_lights(sc.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
     refl0 = "lambert" if refl_auto else cfg.model.reflectance
+    albedo_auto = cfg.model.albedo == "auto"
     model = {"light": light_model_name(lights), "reflectance": refl0,
-             "specular": cfg.model.specular if refl0 != "lambert" else None}
+             "specular": cfg.model.specular if refl0 != "lambert" else None,
+             "albedo": "per_pixel" if albedo_auto else cfg.model.albedo, "ambient": False}
     cfg0 = _config_for(cfg, model)
     template, _ = initial_params(sc, cfg0, lights)
     template = _as_dtype(template, dtype)
@@ -457,6 +491,19 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
             lights = richer_lights(lights, "directional", centre)
             template = eqx.tree_at(lambda p: p.lights, template, lights)
             model["light"] = "directional"
+
+    if albedo_auto:
+        # uniform ⊂ per pixel, judged before any fit at the least-squares start (both albedos
+        # projected there): a textured object skips the uniform fit it would not keep
+        uni = lad.projected(dict(model, albedo="uniform"), template, l2=True,
+                            note="at the start: albedo projected, uniform (L2 scores)")
+        per = lad.projected(dict(model, albedo="per_pixel"), template, l2=True,
+                            note="at the start: albedo projected per pixel (L2 scores)")
+        per_pays = lad.pays(per, (uni.held_out_error, uni.bic))
+        (per if per_pays else uni).note += "; chosen for the first fit"
+        model["albedo"] = "per_pixel" if per_pays else "uniform"
+        lad.rungs += [uni, per]
+        say(_rung_line(uni) + "\n" + _rung_line(per))
 
     def stages_for(m):
         return _stages(cfg, m.get("specular") == "per_pixel", _rung_globals(m))
@@ -498,21 +545,72 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         say(_rung_line(rung))
         return False
 
-    def climb_lights(note=""):
-        centre = _centre(sc.camera, lad.params.depth, sc.mask)
-        for step in ("spot", "sphere"):
-            cand = dict(lad.model, light=step, spot=lad.model["light"] == "spot" or lad.model.get("spot", False))
+    probes = {}  # a probe made from the kept fit, reused while that fit is still the kept one
+
+    def probe_light(step, note=""):
+        key = (lad.kept_count, step, lad.model["light"] == "spot" or lad.model.get("spot", False))
+        if key not in probes:
+            centre = _centre(sc.camera, lad.params.depth, sc.mask)
+            cand = dict(lad.model, light=step, spot=key[2])
             lts = richer_lights(lad.params.lights, step, centre, cfg.model.light_radius_init)
             tmpl = eqx.tree_at(lambda p: p.lights, lad.params, lts)
             ref = lad.reference(lad.model, lad.params)
             probed, rung = lad.probe(cand, tmpl, PROBE_VARIABLES[step], note="probe: shape held, albedo projected" + note)
-            consider(cand, probed, rung, ref, lts)
+            probes[key] = (cand, probed, rung, ref, lts)
+        return probes[key]
 
-    if light_auto and model["light"] == "point":
+    def probe_ambient():
+        key = (lad.kept_count, "ambient")
+        if key not in probes:
+            # a Lambertian fit absorbs an offset into its shape (a ring of lights sees b much as
+            # normals flattened towards the camera), so with the shape held no offset pays; the
+            # probe is a short fit of everything from the kept one, compared as full fits are
+            cand = dict(lad.model, ambient=True)
+            last = stages_for(cand)[-1].model_copy(update={"name": "ambient_probe", "max_steps": AMBIENT_PROBE_STEPS})
+            probed, rung = lad.fit(cand, lad.params, [last],
+                                   note=f"probe: {AMBIENT_PROBE_STEPS} steps of the whole fit from the kept one")
+            probes[key] = (cand, probed, rung, None, lad.params.lights)
+        return probes[key]
+
+    def climb_lights(note=""):
+        for step in ("spot", "sphere"):
+            consider(*probe_light(step, note))
+
+    def climb_ambient():
+        consider(*probe_ambient())
+
+    if albedo_auto and lad.model["albedo"] == "uniform":
+        # the uniform albedo fitted: the per-pixel one probed at its shape (projection alone)
+        cand = dict(lad.model, albedo="per_pixel")
+        base = lad.projected(lad.model, lad.params, l2=True)
+        rung = lad.projected(cand, lad.params, l2=True, note="probe: shape held, albedo projected per pixel (L2 scores)")
+        ref = (base.held_out_error, base.bic)
+        consider(cand, None, rung, ref, lad.params.lights)
+
+    # an ambient offset and an area light's wrap past the terminator both brighten the dim
+    # side: whichever probe explains more of the held-out images is climbed first, and the other
+    # is probed again from it
+    climb_point = light_auto and model["light"] == "point"
+    ambient_first = False
+    if refl_auto and climb_point:
+        def gain(probe):  # held-out error relative to the kept model measured as the probe was
+            _, _, rung, ref, _ = probe
+            kept = next(r for r in reversed(lad.rungs) if r.kept)
+            base = ref[0] if ref is not None else kept.held_out_error
+            if rung.held_out_error is None or base is None:
+                return 1.0
+            return rung.held_out_error / base
+        ambient_first = gain(probe_ambient()) < gain(probe_light("sphere"))
+    if refl_auto and ambient_first:
+        climb_ambient()
+    if climb_point:
         climb_lights()
     lights_climbed = lad.model["light"]
 
     if refl_auto:
+        # the lobe is tried whether or not the offset paid: the two are independent additions
+        if not ambient_first:
+            climb_ambient()
         cand = dict(lad.model, reflectance="blinn_phong", specular="global")
         tmpl = eqx.tree_at(lambda p: p.material, lad.params,
                            _specular_material(lad.params.material, cfg, False, sc.shape))
@@ -540,6 +638,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     say(f"model auto: chose {_name(chosen)}")
     t_sel = time.perf_counter() - t_start
     result = lad.kept_result
+    result.model.setdefault("ambient", False)  # the fitted offset when the chosen model has one
     result.model.update({"selected": True, "ladder": [dataclasses.asdict(r) for r in lad.rungs],
                          "held_out_images": [int(i) for i in np.nonzero(lad.held)[0]],
                          "selection_s": t_sel})

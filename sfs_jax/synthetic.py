@@ -523,6 +523,7 @@ def make_scene(
     reflectance: str = "lambert",
     specular: float = 0.5,
     shininess: float = 30.0,
+    ambient: float = 0.0,
     albedo: str = "uniform",
     noise: float = 0.0,
     noise_kind: str = "gaussian",
@@ -535,7 +536,8 @@ def make_scene(
     """A synthetic scene: geometry ``scene`` (:data:`GEOMETRIES`) seen by ``camera`` (default
     :func:`default_camera`) at ``size`` × ``size``, lit by a :func:`ring_rig` of ``num_lights``
     lights of kind ``light`` aimed at the object centre, with ``reflectance`` ``'lambert'``,
-    ``'blinn_phong'`` or ``'phong'`` (global ``specular`` strength and ``shininess``), an
+    ``'blinn_phong'`` or ``'phong'`` (global ``specular`` strength and ``shininess``; an
+    ``ambient`` offset b added to every pixel of the object, shadowed or not), an
     ``albedo`` map (:data:`ALBEDOS`; ``channels`` C gives colour), optional cast ``shadows``
     (:func:`cast_shadows`, stored in ``Scene.visibility``) and ``noise`` (:func:`add_noise`).
 
@@ -565,7 +567,7 @@ def make_scene(
         raise ValueError(f"the {scene!r} object is not in view of the camera; use the default camera or move it")
     a_map = ALBEDOS[albedo](h, w, channels=channels, rng=np.random.default_rng(seeds[1]))
     lobe = REFLECTANCES[reflectance]
-    material = Material(a_map, specular if lobe != "none" else 0.0, shininess, lobe=lobe)
+    material = Material(a_map, specular if lobe != "none" else 0.0, shininess, ambient=ambient, lobe=lobe)
     target = (0.0, 0.0, OBJECT_DEPTH)
     lights = ring_rig(num_lights, light_distance, light_polar_deg, target, kind=light, radius=light_radius)
     visibility = cast_shadows(camera, surf.depth, surf.mask, lights) if shadows else None
@@ -586,6 +588,7 @@ def make_scene(
         "albedo": albedo,
         "specular": float(specular) if lobe != "none" else 0.0,
         "shininess": float(shininess),
+        "ambient": float(ambient),
         "noise": float(noise),
         "noise_kind": noise_kind,
         "shadows": bool(shadows),

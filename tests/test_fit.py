@@ -106,6 +106,34 @@ def test_energy_gradients(robust):
         check_grads(e, (free,), order=2, modes=["fwd", "rev"], eps=1e-6, atol=1e-4, rtol=1e-4)
 
 
+def test_uniform_albedo_energy_gradients_and_fit():
+    """model.albedo: uniform — one raw value broadcast over the object, check_grads of the energy
+    with it and an ambient offset free; a fit of uniform-albedo data recovers the value."""
+    import equinox as eqx
+
+    with jax.enable_x64(True):
+        sc = make_scene(scene="heightfield", size=8, num_lights=4, albedo="uniform", ambient=0.03, dtype=np.float64)
+        cfg = _cfg(data={"size": 8}, model={"albedo": "uniform"}, fit={"dtype": "float64", "init": "truth"})
+        tmpl, _ = initial_params(sc, cfg, sc.lights)
+        tmpl = jax.tree.map(lambda x: x.astype(jnp.float64) if eqx_inexact(x) else x, tmpl)
+        names = ("depth", "albedo", "ambient")
+        prob = build_problem(sc, cfg, tmpl, names)
+        assert prob.init_raw["albedo"].shape == () and not prob.albedo_per_pixel
+        prob = eqx.tree_at(lambda p: p.loss, prob, LossWeights(eta=0.05, lambda_albedo=0.1, eta_albedo=0.1))
+        free = {n: prob.init_raw[n] + 1e-3 for n in names}
+        e = lambda f: sum(jnp.sum(r * r) for r in residuals(f, prob))  # noqa: E731
+        assert np.isfinite(float(e(free)))
+        check_grads(e, (free,), order=2, modes=["fwd", "rev"], eps=1e-6, atol=1e-4, rtol=1e-4)
+    sc = make_scene(scene="sphere", size=32, num_lights=8, albedo="uniform", ambient=0.05)
+    stages = [{"name": "l2", "free": ["depth", "albedo", "ambient"], "loss": "l2"}]
+    res = fit_scene(sc, _cfg(model={"albedo": "uniform"}, fit={"stages": stages}), log=None)
+    a = res.albedo[sc.mask]
+    assert np.ptp(a) == 0.0  # one value over the object
+    assert abs(float(res.params.material.ambient) - 0.05) < 1e-3
+    assert res.metrics["albedo_rel_error"] < 1e-3 and res.metrics["model_mean_angular_error_deg"] < 0.05
+    assert res.model["albedo"] == "uniform"
+
+
 def eqx_inexact(x):
     return hasattr(x, "dtype") and jnp.issubdtype(x.dtype, jnp.inexact)
 

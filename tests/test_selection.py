@@ -91,11 +91,41 @@ def test_count_parameters_counts_pixels_and_rung_globals():
     assert count_parameters({"light": "point", "reflectance": "blinn_phong", "specular": "per_pixel"}, p, mask) == 28
     prgb = SceneParams(jnp.ones((6, 5)), Material(jnp.ones((6, 5, 3))), pt, jnp.ones(3))
     assert count_parameters({"light": "point", "reflectance": "lambert"}, prgb, mask) == 36
+    # a uniform albedo is one value per channel; an ambient offset one more
+    assert count_parameters({"light": "point", "reflectance": "lambert", "albedo": "uniform"}, p, mask) == 10
+    assert count_parameters({"light": "point", "reflectance": "lambert", "albedo": "uniform"}, prgb, mask) == 12
+    assert count_parameters({"light": "point", "reflectance": "lambert", "ambient": True}, p, mask) == 19
+
+
+def test_projected_albedo_is_the_least_squares_value_per_pixel_or_for_the_object():
+    import equinox as eqx
+
+    from sfs_jax.fit import build_problem, initial_params
+    from sfs_jax.selection import project_albedo
+
+    sc = make_scene(scene="sphere", size=16, num_lights=6, albedo="blobs", ambient=0.02, noise=0.01, seed=3)
+    for kind in ("per_pixel", "uniform"):
+        cfg = config_from_dict({"data": {"size": 16}, "model": {"albedo": kind}, "fit": {"init": "truth"}})
+        tmpl, _ = initial_params(sc, cfg, sc.lights)
+        tmpl = eqx.tree_at(lambda p: p.material.ambient, tmpl, jnp.asarray(0.02, jnp.float32))
+        prob = build_problem(sc, cfg, tmpl, ("depth",))
+        a, A, B = project_albedo(tmpl, prob)
+        w, I = np.asarray(prob.weights, np.float64), np.asarray(sc.images, np.float64)
+        A, B = np.asarray(A, np.float64), np.asarray(B, np.float64)
+        axes = 0 if kind == "per_pixel" else None
+        want = np.sum(w * A * (I - B), axes) / np.sum(w * A * A, axes)
+        m = sc.mask
+        np.testing.assert_allclose(np.asarray(a)[m], np.broadcast_to(want, m.shape)[m], rtol=2e-4)
+        # the least-squares value: perturbing it raises the weighted squared error
+        err = lambda x: float(np.sum(w * (x * A + B - I) ** 2))  # noqa: E731
+        assert err(np.asarray(a, np.float64)) < err(np.asarray(a, np.float64) * 1.01)
 
 
 def test_auto_with_explicit_stages_is_a_config_error():
     with pytest.raises(ConfigError, match="auto"):
         config_from_dict({"model": {"light": "auto"}, "fit": {"stages": [{"free": ["depth"]}]}})
+    with pytest.raises(ConfigError, match="auto"):
+        config_from_dict({"model": {"albedo": "auto"}, "fit": {"stages": [{"free": ["depth"]}]}})
     with pytest.raises(ConfigError, match="min_improvement"):
         config_from_dict({"model": {"reflectance": "auto", "min_improvement": 1.5}})
 
@@ -109,7 +139,7 @@ def _select(**scene_kw):
     kw = dict(scene="sphere", size=SIZE, num_lights=8, albedo="blobs", seed=0, noise=0.002)
     kw.update(scene_kw)
     sc = make_scene(**kw)
-    cfg = config_from_dict({"model": {"light": "auto", "reflectance": "auto"}, "fit": {"max_steps": 30}})
+    cfg = config_from_dict({"model": {"light": "auto", "reflectance": "auto", "albedo": "auto"}, "fit": {"max_steps": 30}})
     return fit_scene(sc, cfg, log=None)
 
 
@@ -121,14 +151,31 @@ def _kept(ladder):
 def test_auto_keeps_point_lambert_for_a_point_lit_lambertian_scene():
     res = _select()
     assert (res.model["light"], res.model["reflectance"]) == ("point", "lambert")
+    # a textured object: the per-pixel albedo chosen at the start, no ambient offset
+    assert res.model["albedo"] == "per_pixel" and res.model["ambient"] is False
     ladder = res.model["ladder"]
     names = [r["name"] for r in ladder]
     # the ladder tried the richer models and recorded why each was dropped
-    assert {"spot/lambert", "sphere/lambert", "point/blinn_phong"} <= set(names)
+    assert {"point/lambert, uniform albedo", "point/lambert+ambient", "spot/lambert", "sphere/lambert",
+            "point/blinn_phong"} <= set(names)
     assert _kept(ladder)[-1] == "point/lambert"
     assert all(r["held_out_error"] is not None for r in ladder if r["train_cost"] is not None)
     assert res.metrics["model_mean_angular_error_deg"] < 0.5
     assert "point/lambert" in ladder_table(ladder)
+
+
+@pytest.mark.slow
+def test_auto_picks_a_uniform_albedo_and_an_ambient_offset_where_the_scene_has_them():
+    res = _select(albedo="uniform", ambient=0.05)
+    table = ladder_table(res.model["ladder"])
+    assert (res.model["light"], res.model["reflectance"]) == ("point", "lambert"), table
+    assert res.model["albedo"] == "uniform", table
+    assert abs(res.model["ambient"] - 0.05) < 5e-3, table  # the fitted offset, reported
+    assert float(res.params.material.ambient) == pytest.approx(res.model["ambient"])
+    mask = make_scene(scene="sphere", size=SIZE, num_lights=1).mask
+    assert np.ptp(res.albedo[mask]) == 0.0
+    # the per-pixel albedo was probed from the uniform fit and did not pay
+    assert any(r["name"] == "point/lambert" and not r["kept"] for r in res.model["ladder"]), table
 
 
 @pytest.mark.slow

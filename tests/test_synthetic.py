@@ -370,3 +370,11 @@ def test_shot_noise_is_signal_dependent():
 def test_bad_arguments_raise_value_error(kw, word):
     with pytest.raises(ValueError, match=word):
         make_scene(**{"size": 16, "num_lights": 2, **kw})
+
+
+def test_ambient_offset_adds_to_every_object_pixel_shadowed_or_not():
+    plain = make_scene(scene="sphere", size=16, num_lights=4, shadows=True)
+    lit = make_scene(scene="sphere", size=16, num_lights=4, shadows=True, ambient=0.05)
+    m = plain.mask
+    np.testing.assert_allclose(lit.images[:, m] - plain.images[:, m], 0.05, atol=1e-6)
+    assert lit.meta["ambient"] == 0.05

@@ -50,7 +50,7 @@ def load_scene(cfg) -> Scene:
         scene = make_scene(scene=d.scene, size=d.size, num_lights=d.num_lights, light=d.light,
                            light_radius=d.light_radius, light_distance=d.light_distance,
                            light_polar_deg=d.light_polar_deg, reflectance=d.reflectance, specular=d.specular,
-                           shininess=d.shininess, albedo=d.albedo, noise=d.noise, noise_kind=d.noise_kind,
+                           shininess=d.shininess, ambient=d.ambient, albedo=d.albedo, noise=d.noise, noise_kind=d.noise_kind,
                            shadows=d.shadows, seed=d.seed, camera=camera, channels=d.channels)
     else:
         path = Path(d.path)
