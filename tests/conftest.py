@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import jax
@@ -12,8 +13,11 @@ import sfs_jax  # noqa: F401  (sets the XLA:CPU workaround before any computatio
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 
-# Compiled XLA programs are reused between test runs (``.jax_cache/`` is git-ignored).
-jax.config.update("jax_compilation_cache_dir", str(REPO / ".jax_cache"))
+# Compiled XLA programs are reused between test runs (``.jax_cache/`` is git-ignored).  Under
+# pytest-xdist (``-n 2``) each worker keeps its own folder: JAX writes a cache entry in place,
+# without a lock, so one worker could read another's half-written program.
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+jax.config.update("jax_compilation_cache_dir", str(REPO / ".jax_cache" / (_WORKER or "main")))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
