@@ -5,7 +5,8 @@
     python benchmarks/fit_speed.py --sizes 64 128 256 --tol 1e-4 1e-5   # both solvers stop at 1e-4
 
 Scene: the synthetic sphere with a blob albedo, 8 near point lights, Lambert, noise-free; the
-fit starts from the least-squares + integration baseline.  Problems: depth + albedo free, and
+fit starts from the least-squares + integration baseline, on the mask's bounding box (+2 pixels)
+as ``fit_scene`` fits it (the 256² sphere: 214²).  Problems: depth + albedo free, and
 depth only (albedo held at the truth).  Rows (JSON, ``benchmarks/results/fit_speed.json``) carry
 the machine, versions, config and seed; times are after compilation (compile time apart).
 """
@@ -29,7 +30,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from sfs_jax.config import config_from_dict  # noqa: E402
-from sfs_jax.fit import build_problem, initial_params, metrics, run_stage, _image_scale  # noqa: E402
+from sfs_jax.fit import build_problem, crop_to_mask, initial_params, metrics, run_stage, _image_scale  # noqa: E402
 from sfs_jax.energy import to_physical  # noqa: E402
 from sfs_jax.geometry import normals_from_depth  # noqa: E402
 from sfs_jax.synthetic import make_scene  # noqa: E402
@@ -46,6 +47,7 @@ def machine():
 
 def one(size, solver, problem_kind, max_steps=40, seed=0, tol=None, repeats=1):
     sc = make_scene(scene="sphere", size=size, num_lights=8, albedo="blobs", seed=seed)
+    sc, _ = crop_to_mask(sc)  # the mask's bounding box, as fit_scene fits it
     fit = {"solver": solver, "max_steps": max_steps}
     if tol:
         fit.update(rtol=tol[0], atol=tol[1])

@@ -72,6 +72,8 @@ def _fit(scene, cfg_raw, label):
     from sfs_jax.config import config_from_dict
     from sfs_jax.fit import fit_scene
 
+    import jax
+
     import sfs_jax.fit as F
 
     cfg = config_from_dict(cfg_raw)
@@ -80,6 +82,9 @@ def _fit(scene, cfg_raw, label):
         # as a new process with the persistent compile cache warm: the first run compiles (or
         # loads) its programs, the second is the one reported, so the three fits are charged alike
         F._COMPILED.clear()
+        # JAX's in-process caches too: one process holding every case's executables ran out of
+        # memory maps (LLVM "Cannot allocate memory", then a segfault) in the full preset
+        jax.clear_caches()
         t0 = time.perf_counter()
         try:
             res = fit_scene(scene, cfg, log=None)

@@ -46,7 +46,7 @@ from jax.flatten_util import ravel_pytree
 
 from ..energy import Problem, data_residuals_local, local_quantities, prior_terms, residuals, to_physical
 from ..geometry import depth_gradients
-from .multigrid import (OFFSETS, Hierarchy, apply_blocks, apply_stencil, block_inverse, build_hierarchy, shift_plane,
+from .multigrid import (OFFSETS, apply_blocks, apply_stencil, block_inverse, build_hierarchy, shift_plane,
                         stencil_mask, v_cycle)
 
 
@@ -403,7 +403,6 @@ class _StructuredState(eqx.Module):
     grad: dict
     stencil: Array  # undamped JᵀJ without global terms, (25, F, F, H, W)
     global_rows: Array  # Jacobian rows of global residuals, (M, F, H, W)
-    hierarchy: Hierarchy | None  # multigrid levels, built once per accepted step
     # the shared variables' block of JᵀJ (G = how many scalars are shared by all pixels):
     coupling: Array  # J_pixᵀ J_g, (G, F, H, W)
     shared_block: Array  # J_gᵀ J_g, (G, G)
@@ -476,7 +475,6 @@ class StructuredDescent(optx.AbstractDescent):
             grad=jax.tree.map(jnp.zeros_like, y),
             stencil=jnp.zeros((25, F, F) + hw, dt),
             global_rows=jnp.zeros((m, F) + hw, dt),
-            hierarchy=self._hierarchy(jnp.zeros((25, F, F) + hw, dt)),
             coupling=jnp.zeros((G, F) + hw, dt),
             shared_block=jnp.zeros((G, G), dt),
             shared_grad=jnp.zeros((G,), dt),
@@ -495,18 +493,6 @@ class StructuredDescent(optx.AbstractDescent):
         dfloor = jnp.maximum(diag, 1e-4 * scale[:, None, None] + jnp.finfo(dt).tiny ** 0.5)
         damp = (lam + 1e-7) * dfloor * mask.astype(dt)
         return S.at[12].add(jnp.eye(F, dtype=dt)[:, :, None, None] * damp[None])
-
-    def _hierarchy(self, S):
-        """Coarse grids for the V-cycle, from the stencil damped with λ = lambda0 (reused by
-        every trial step of this LM step: any SPD preconditioner keeps CG correct)."""
-        if not self.multigrid:
-            return None
-        levels = num_coarse_levels(self.problem.mask.shape, self.multigrid)
-        Sd = self._damped(S, self.lambda0)
-        fields = local_fields(self.layout, self.problem)
-        if fields is not None:  # the depth's operator once the per-pixel fields are eliminated
-            Sd = Elimination(Sd, fields, self.problem.mask).stencil
-        return build_hierarchy(Sd, self.problem.mask, levels)
 
     def _num_global(self, y):
         y = {n: y[n] for n in self.layout.names}
@@ -528,7 +514,7 @@ class StructuredDescent(optx.AbstractDescent):
             st = eqx.tree_at(lambda d: d.problem, self, problem).query(pix, f_info, state)
             _, unravel = ravel_pytree(shared)
             return _StructuredState(y=y, grad={**st.grad, **unravel(gg)}, stencil=st.stencil, global_rows=st.global_rows,
-                                    hierarchy=st.hierarchy, coupling=coupling, shared_block=C, shared_grad=gg)
+                                    coupling=coupling, shared_block=C, shared_grad=gg)
         mask = problem.mask
         tprime = self._tprime(y)
         dg_dz = differenced_derivative(y, problem)
@@ -559,7 +545,7 @@ class StructuredDescent(optx.AbstractDescent):
             S = S + prior_stencil(layout, lin_l, local_kinds, y, mask.shape, H.dtype)
         S = S * stencil_mask(mask.astype(H.dtype))
         grad = {n: jnp.where(mask if grad[n].ndim == 2 else mask[..., None], grad[n], 0.0) for n in grad}
-        return _StructuredState(y=y, grad=grad, stencil=S, global_rows=rows, hierarchy=self._hierarchy(S),
+        return _StructuredState(y=y, grad=grad, stencil=S, global_rows=rows,
                                 coupling=state.coupling, shared_block=state.shared_block,
                                 shared_grad=state.shared_grad)
 
@@ -591,13 +577,17 @@ class StructuredDescent(optx.AbstractDescent):
 
         inv_center = block_inverse(Sd[12], mask)
         if self.multigrid:
+            # coarse grids of this trial's own damped operator: a hierarchy built at another
+            # (larger) λ over-damps the least observed modes, which CG then leaves unconverged
+            hierarchy = build_hierarchy(Sd, mask, num_coarse_levels(mask.shape, self.multigrid))
 
             def precond(r):
-                return v_cycle(state.hierarchy, Sd, inv_center, mask, r) * fmask
+                return v_cycle(hierarchy, Sd, inv_center, mask, r) * fmask
         else:
 
             def precond(r):
                 return apply_blocks(inv_center, r) * fmask
+
 
         def solve(b):
             """A⁻¹ b for the damped pixel block (truncated CG on the depth's reduced system)."""
