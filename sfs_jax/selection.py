@@ -16,7 +16,9 @@ image (from image 1) is held out of the *probes* and scored on:
    less than 2 % (:func:`directional_deviation`);
 2. the simplest model is fitted (the configured stages: L2, then the robust loss); with
    ``model.albedo: auto`` its albedo is chosen first at the least-squares start (a uniform and
-   a per-pixel albedo projected onto that shape and scored like a probe), so a textured object
+   a per-pixel albedo projected onto that shape and scored like a probe, but by squared
+   residuals: where a poor start and a texture both leave large residuals a robust cost
+   saturates for both and cannot tell them apart), so a textured object
    is not fitted with a uniform albedo first; a uniform albedo kept is probed per pixel again
    at the fitted shape (projection alone);
 3. each richer rung is first *probed*: from the last kept fit, its new parameters alone are
@@ -632,6 +634,31 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         # kept and the lights still point lights, their rungs are probed once more
         if lad.model["reflectance"] != "lambert" and light_auto and lights_climbed == "point":
             climb_lights(note=" (again, with the lobe)")
+
+    if albedo_auto and lad.model["albedo"] == "per_pixel":
+        # the start can favour a per-pixel albedo that only absorbed the start's shape error (an
+        # unmodelled offset, near lights): at the final shape the uniform albedo is probed again
+        # and, when the per-pixel one does not pay against it, fitted in full and kept unless
+        # the per-pixel fit then pays against that
+        cand = dict(lad.model, albedo="uniform")
+        uni = lad.projected(cand, lad.params, l2=True, note="probe at the chosen fit: albedo projected, uniform (L2 scores)")
+        per = lad.projected(lad.model, lad.params, l2=True)
+        if lad.pays(per, (uni.held_out_error, uni.bic)):
+            uni.note += "; the per-pixel albedo pays against it"
+            lad.rungs.append(uni)
+            say(_rung_line(uni))
+        else:
+            lad.rungs.append(uni)
+            kept = next(r for r in reversed(lad.rungs) if r.kept)
+            restart = _as_dtype(initial_params(sc, _config_for(cfg, cand), lad.params.lights)[0], dtype)
+            params, full = lad.fit(cand, restart, stages_for(cand), note="fitted in full from the start")
+            ok = full.held_out_error is None or np.isfinite(full.held_out_error)
+            if ok and not lad.pays(kept, (full.held_out_error, full.bic)):
+                lad.keep(cand, params, full)
+            else:
+                full.note += "; the per-pixel fit pays against it" if ok else "; diverged"
+                lad.rungs.append(full)  # the per-pixel fit stays the result (lad.kept_result)
+            say(_rung_line(uni) + "\n" + _rung_line(full))
 
     # every full fit was on all images: the last kept one is the result
     chosen = lad.model

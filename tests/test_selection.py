@@ -174,8 +174,9 @@ def test_auto_picks_a_uniform_albedo_and_an_ambient_offset_where_the_scene_has_t
     assert float(res.params.material.ambient) == pytest.approx(res.model["ambient"])
     mask = make_scene(scene="sphere", size=SIZE, num_lights=1).mask
     assert np.ptp(res.albedo[mask]) == 0.0
-    # the per-pixel albedo was probed from the uniform fit and did not pay
-    assert any(r["name"] == "point/lambert" and not r["kept"] for r in res.model["ladder"]), table
+    # a per-pixel albedo was scored and is not what was kept: the last kept rung is uniform
+    assert any(r["name"].startswith("point/lambert") and "uniform" not in r["name"] for r in res.model["ladder"]), table
+    assert _kept(res.model["ladder"])[-1] == "point/lambert+ambient, uniform albedo", table
 
 
 @pytest.mark.slow
