@@ -388,6 +388,9 @@ class _Ladder:
                                          extra_parameters=len(free_names))
         return params, Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
 
+    def last_kept(self) -> Rung:
+        return next(r for r in reversed(self.rungs) if r.kept)
+
     def keep(self, model, params, rung: Rung):
         self.kept_count += 1
         self.kept_result = self.last_result
@@ -400,7 +403,7 @@ class _Ladder:
         the last kept rung's) by more than ``model.min_improvement`` without raising the BIC;
         with nothing held out, when it lowers the BIC by that fraction."""
         if reference is None:
-            last = next(r for r in reversed(self.rungs) if r.kept)
+            last = self.last_kept()
             reference = (last.held_out_error, last.bic)
         ref_held, ref_bic = reference
         if rung.held_out_error is not None and ref_held is not None:
@@ -597,8 +600,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     if refl_auto and climb_point:
         def gain(probe):  # held-out error relative to the kept model measured as the probe was
             _, _, rung, ref, _ = probe
-            kept = next(r for r in reversed(lad.rungs) if r.kept)
-            base = ref[0] if ref is not None else kept.held_out_error
+            base = ref[0] if ref is not None else lad.last_kept().held_out_error
             if rung.held_out_error is None or base is None:
                 return 1.0
             return rung.held_out_error / base
@@ -649,7 +651,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
             say(_rung_line(uni))
         else:
             lad.rungs.append(uni)
-            kept = next(r for r in reversed(lad.rungs) if r.kept)
+            kept = lad.last_kept()
             restart = _as_dtype(initial_params(sc, _config_for(cfg, cand), lad.params.lights)[0], dtype)
             params, full = lad.fit(cand, restart, stages_for(cand), note="fitted in full from the start")
             ok = full.held_out_error is None or np.isfinite(full.held_out_error)
