@@ -156,7 +156,8 @@ def _near_light_iterations(images, lights, camera, mask, valid, depth0, median_d
         rows = _near_light_rows(lights, backproject(camera, z))
         n, a = woodham(images, rows, mask, valid)
         z = integrate_normals(n, mask, camera, method=method, median_depth=median_depth, solver="cg")
-        return z, n, a
+        dt = depth0.dtype  # the rig or camera may be wider (float64) than the images
+        return z.astype(dt), n.astype(dt), a.astype(dt)
 
     h, w = mask.shape
     n0 = jnp.zeros((h, w, 3), depth0.dtype)

@@ -37,6 +37,15 @@ def test_noise_free_point_light_fit_is_exact(sphere32):
     assert np.all(np.isfinite(res.depth[sphere32.mask]))
 
 
+def test_float64_fit_starts_from_the_near_light_baseline(sphere32):
+    """fit.dtype float64 on float32 images: the near-light least-squares start runs in the rig's
+    float64 (its loop once mixed the two) and the fit is as exact as the float32 one."""
+    with jax.enable_x64(True):
+        res = fit_scene(sphere32, _cfg(fit={"dtype": "float64"}), log=None)
+    assert res.metrics["model_mean_angular_error_deg"] < 0.05
+    assert res.metrics["depth_rel_rmse"] < 1e-3
+
+
 def test_fit_improves_on_baseline_and_is_deterministic(sphere32):
     base = fit_scene(sphere32, _cfg(fit={"method": "baseline"}), log=None)
     fit1 = fit_scene(sphere32, _cfg(), log=None)

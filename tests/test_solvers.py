@@ -19,7 +19,7 @@ from sfs_jax.config import SOLVERS, config_from_dict
 from sfs_jax.energy import LossWeights
 from sfs_jax.geometry import normals_from_depth, shift
 from sfs_jax.solvers import sparse_jacobian as SJ
-from sfs_jax.solvers.multigrid import apply_stencil
+from sfs_jax.solvers.multigrid import OFFSETS, apply_stencil, block_inverse, shift_plane
 from sfs_jax.solvers.structured import PixelLayout, StructuredDescent
 from sfs_jax.synthetic import make_scene
 
@@ -277,6 +277,31 @@ def test_galerkin_stencil_equals_probed_galerkin_product(shape):
         ref = extract_stencil(galerkin, cs, F_, jnp.float64)
         got = galerkin_stencil(S, jnp.asarray(cmask))
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", [(16, 16), (15, 18)], ids=["even", "mixed"])
+def test_v_cycle_corrects_the_constant_mode_of_a_mask_reaching_the_border(shape):
+    """A Laplacian + ε·I on a mask that covers the whole grid: the constant is its softest mode
+    (eigenvalue ε), which only the coarse grids can correct.  The coarse spaces must reproduce
+    constants up to the border (an even grid's last row once got half a coarse node, and the
+    V-cycle then returned a quarter of the constant); the preconditioned constant comes back."""
+    from sfs_jax.solvers.multigrid import build_hierarchy, coarse_shape, prolong, v_cycle
+
+    with jax.enable_x64(True):
+        mask = jnp.ones(shape, bool)
+        m = mask.astype(jnp.float64)
+        S = jnp.zeros((25, 1, 1) + shape, jnp.float64)
+        centre, eps = OFFSETS.index((0, 0)), 1e-6
+        for off in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            S = S.at[OFFSETS.index(off)].set(-1.0 * shift_plane(m, *off))  # Neumann: no neighbour off the mask
+            S = S.at[centre].add(shift_plane(m, *off))
+        S = S.at[centre].add(eps)
+        one = m[None]
+        assert float(jnp.max(jnp.abs(prolong(jnp.ones((1,) + coarse_shape(shape)), shape) - one))) == 0.0
+        h = build_hierarchy(S, mask, 3)
+        inv = block_inverse(S[centre], mask)
+        back = v_cycle(h, S, inv, mask, apply_stencil(S, one))
+        assert float(jnp.linalg.norm(back - one) / jnp.linalg.norm(one)) < 0.05
 
 
 # --------------------------------------------------------------------------- shared variables

@@ -47,7 +47,14 @@ OFFSETS = [(du, dv) for dv in range(-2, 3) for du in range(-2, 3)]
 
 
 def coarse_shape(shape):
-    return ((shape[0] + 1) // 2, (shape[1] + 1) // 2)
+    """Coarse node I sits on fine node 2I; a fine grid of even size gets one coarse node past its
+    end, so that every fine node lies between two coarse ones and bilinear prolongation
+    reproduces constants up to the border.  (With (n + 1) // 2 nodes the last fine row of an
+    even grid got half a node: a mask reaching it — as every cropped mask does on some coarse
+    level — left the coarse spaces without the constant, so the V-cycle did not correct the
+    depth scale, the least observed mode of a near-light fit with albedo free, and LM crawled
+    along it: a 128² fit stalled at depth error 8e-4 after 100 steps, now 4e-5 after 60.)"""
+    return (shape[0] // 2 + 1, shape[1] // 2 + 1)
 
 
 def shift_plane(x, du: int, dv: int):
@@ -170,9 +177,11 @@ def galerkin_stencil(S, coarse_mask):
     matrix product (XLA:CPU runs those far faster than hundreds of strided plane additions).
     Rows and columns outside ``coarse_mask`` are zero."""
     cshape = coarse_mask.shape
+    h, w = S.shape[-2:]
+    S = jnp.pad(S, [(0, 0)] * (S.ndim - 2) + [(0, 2 * cshape[0] - h), (0, 2 * cshape[1] - w)])
     out = 0.0
     for i, t in enumerate(_PROLONG_OFFSETS):
-        sub = shift_plane(S, t[0], t[1])[..., ::2, ::2][..., : cshape[0], : cshape[1]]
+        sub = shift_plane(S, t[0], t[1])[..., ::2, ::2]
         out = out + jnp.tensordot(jnp.asarray(_GALERKIN_WEIGHTS[i], S.dtype), sub, axes=1)
     return out * stencil_mask(coarse_mask.astype(S.dtype))
 
@@ -218,8 +227,10 @@ def build_hierarchy(fine_stencil, fine_mask, num_levels: int, omega=0.6):
     A = jnp.where(mflat[:, None] & mflat[None, :], A, jnp.eye(n, dtype=dtype))
     A = 0.5 * (A + A.T)
     # SPD (a Galerkin product of the damped normal operator); a jitter keeps the factor
-    # defined when the coarsest operator is only semi-definite
-    jitter = 1e-6 * jnp.mean(jnp.diagonal(A)) + jnp.finfo(dtype).tiny
+    # defined when the coarsest operator is only semi-definite — relative to the precision:
+    # float32's 1e-6 in float64 damps the coarse correction of the depth scale (~1e-7 of the
+    # diagonal in a near-light fit with albedo free)
+    jitter = max(8 * float(jnp.finfo(dtype).eps), 1e-12) * jnp.mean(jnp.diagonal(A)) + jnp.finfo(dtype).tiny
     chol = jnp.linalg.cholesky(A + jitter * jnp.eye(n, dtype=dtype))
     return Hierarchy(tuple(levels), jnp.where(jnp.isfinite(chol), chol, 0.0), mflat.astype(dtype), omega)
 
