@@ -111,6 +111,7 @@ def test_uw_gray_shipped_config_beats_least_squares():
     (benchmarks/real_data.py measures 512x340 and 256x170; the target there is 4°)."""
     from sfs_jax.config import load_config
 
+    shared_data_dir("uw_psm")
     cfg = load_config(REPO / "configs" / "uw_gray.yaml", ["data.downsample=4"])
     scene = load_scene(cfg)
     base = fit_scene(scene, load_config(REPO / "configs" / "uw_gray.yaml", ["data.downsample=4", "fit.method=baseline"]),
