@@ -156,8 +156,7 @@ def _near_light_iterations(images, lights, camera, mask, valid, depth0, median_d
         rows = _near_light_rows(lights, backproject(camera, z))
         n, a = woodham(images, rows, mask, valid)
         z = integrate_normals(n, mask, camera, method=method, median_depth=median_depth, solver="cg")
-        dt = depth0.dtype  # the rig or camera may be wider (float64) than the images
-        return z.astype(dt), n.astype(dt), a.astype(dt)
+        return z, n, a
 
     h, w = mask.shape
     n0 = jnp.zeros((h, w, 3), depth0.dtype)
@@ -201,7 +200,8 @@ def near_light_ps(images, lights, camera, mask, depth_init, iterations: int = 5,
         raise ValueError(f"mask must be (H, W) = {images.shape[1:3]}, got shape {mask.shape}")
     if iterations < 1:
         raise ValueError(f"iterations must be ≥ 1, got {iterations}")
-    dtype = jnp.result_type(images.dtype, float)
+    # the widest of the images, the rig and the camera (a float64 fit of float32 images)
+    dtype = jnp.result_type(images.dtype, float, *jax.tree.leaves(eqx.filter((lights, camera), eqx.is_inexact_array)))
     depth0 = jnp.broadcast_to(jnp.asarray(depth_init, dtype), mask.shape)
     if not camera.orthographic and not bool(jnp.all(depth0[mask] > 0)):
         raise ValueError("depth_init must be > 0 inside the mask for a pinhole camera (depth along the optical axis)")
