@@ -20,6 +20,8 @@ __all__ = [
     "safe_pow",
     "smoothstep",
     "eps_for",
+    "small_inverse",
+    "det3",
 ]
 
 
@@ -82,3 +84,43 @@ def smoothstep(edge0, edge1, x):
     """Hermite smoothstep: 0 below edge0, 1 above edge1, C1 in between."""
     t = jnp.clip((x - edge0) / (edge1 - edge0), 0.0, 1.0)
     return t * t * (3.0 - 2.0 * t)
+
+
+# --------------------------------------------------------------------------- small matrices
+#
+# Batches of tiny matrices (a 3 × 3 per pixel, an F × F block per pixel) are inverted by
+# unrolled elementwise arithmetic, not by ``jnp.linalg``: XLA:CPU runs a batched LAPACK LU
+# (``jnp.linalg.inv``/``solve``/``det``) as a custom call that splits its batch over the
+# intra-op thread pool and blocks until the pieces finish.  Two such calls running at once
+# occupy every worker of a 2-core machine's pool, each waiting on pieces that no free worker
+# will run: the program deadlocks (all threads asleep, no error).  Measured: the UW grey
+# sphere's full-resolution Blinn–Phong stage hung at a random LM step once the multigrid
+# hierarchy's per-level block inverses became independent of each other.
+
+
+def small_inverse(M):
+    """Inverse of each symmetric positive definite matrix in ``M`` (..., F, F), F small and
+    static: Gauss–Jordan elimination without pivoting, unrolled (stable for SPD matrices and
+    unchanged by a diagonal rescaling of the unknowns)."""
+    F = M.shape[-1]
+    a = [[M[..., i, j] for j in range(F)] for i in range(F)]
+    one, zero = jnp.ones_like(a[0][0]), jnp.zeros_like(a[0][0])
+    inv = [[one if i == j else zero for j in range(F)] for i in range(F)]
+    for k in range(F):
+        p = 1.0 / a[k][k]
+        a[k] = [x * p for x in a[k]]
+        inv[k] = [x * p for x in inv[k]]
+        for i in range(F):
+            if i != k:
+                f = a[i][k]
+                a[i] = [x - f * y for x, y in zip(a[i], a[k])]
+                inv[i] = [x - f * y for x, y in zip(inv[i], inv[k])]
+    return jnp.stack([jnp.stack(row, axis=-1) for row in inv], axis=-2)
+
+
+def det3(M):
+    """Determinant of each 3 × 3 matrix in ``M`` (..., 3, 3), by cofactors along the first row."""
+    a = lambda i, j: M[..., i, j]  # noqa: E731
+    return (a(0, 0) * (a(1, 1) * a(2, 2) - a(1, 2) * a(2, 1))
+            - a(0, 1) * (a(1, 0) * a(2, 2) - a(1, 2) * a(2, 0))
+            + a(0, 2) * (a(1, 0) * a(2, 1) - a(1, 1) * a(2, 0)))

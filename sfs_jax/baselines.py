@@ -17,7 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._math import dot, safe_normalize
+from ._math import det3, dot, safe_normalize, small_inverse
 from .camera import backproject
 from .integration import integrate_normals
 
@@ -39,7 +39,7 @@ def _normal_equations(rows, intensity, weights):
 def _well_posed(A, count, rcond):
     """At least 3 valid observations whose light rows span 3-D: det A > rcond·(tr A / 3)³."""
     tr = jnp.trace(A, axis1=-2, axis2=-1)
-    return (count >= 3) & (jnp.linalg.det(A) > rcond * (tr / 3.0) ** 3)
+    return (count >= 3) & (det3(A) > rcond * (tr / 3.0) ** 3)
 
 
 def _solve_pixels(A, b, ok):
@@ -47,7 +47,7 @@ def _solve_pixels(A, b, ok):
     eye = jnp.eye(3, dtype=A.dtype)
     A = jnp.where(ok[..., None, None], A, eye)
     b = jnp.where(ok[..., None], b, 0.0)
-    return jnp.linalg.solve(A, b[..., None])[..., 0]
+    return jnp.einsum("...ij,...j->...i", small_inverse(A), b)
 
 
 def _albedo_given_normals(normals, rows, images, weights):

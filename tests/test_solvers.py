@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.test_util import check_grads
 from jax.flatten_util import ravel_pytree
 
 from sfs_jax import fit as F
@@ -277,6 +278,53 @@ def test_galerkin_stencil_equals_probed_galerkin_product(shape):
         ref = extract_stencil(galerkin, cs, F_, jnp.float64)
         got = galerkin_stencil(S, jnp.asarray(cmask))
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- small blocks
+
+
+@pytest.mark.parametrize("F", [1, 2, 3, 5])
+def test_small_inverse_matches_the_dense_inverse_of_badly_scaled_spd_blocks(F):
+    """Per-pixel SPD blocks whose unknowns differ in scale by 1e6 (depth against albedo or
+    specular): the unrolled Gauss–Jordan inverse agrees with LAPACK's."""
+    from sfs_jax._math import small_inverse
+
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(F)
+        G = rng.normal(size=(7, F, F + 2))
+        scale = np.diag(10.0 ** np.linspace(-3, 3, F))
+        spd = G @ np.swapaxes(G, -1, -2) + 0.1 * np.eye(F)
+        M = scale @ spd @ scale
+        got = np.asarray(small_inverse(jnp.asarray(M)))
+        np.testing.assert_allclose(got @ M, np.broadcast_to(np.eye(F), M.shape), atol=1e-8)
+        # finite differences need entries well above check_grads' step: the unscaled blocks
+        check_grads(small_inverse, (jnp.asarray(spd[:2]),), order=1, modes=["rev"], rtol=1e-5)
+
+
+def test_det3_matches_numpy():
+    from sfs_jax._math import det3
+
+    M = np.random.default_rng(0).normal(size=(5, 4, 3, 3))
+    np.testing.assert_allclose(np.asarray(det3(jnp.asarray(M))), np.linalg.det(M), rtol=1e-5, atol=1e-5)
+
+
+def test_per_pixel_blocks_compile_without_batched_lapack_calls():
+    """XLA:CPU runs a batched LAPACK LU by splitting its batch over the intra-op thread pool and
+    waiting; two such calls at once deadlock a 2-core machine (the UW grey sphere's Blinn–Phong
+    stage hung at a random LM step).  The multigrid hierarchy's block inverses and Woodham's
+    per-pixel 3 × 3 solves are unrolled arithmetic instead: no LU in their programs."""
+    from sfs_jax.baselines import woodham
+    from sfs_jax.solvers.multigrid import build_hierarchy
+
+    shape = (12, 12)
+    mask = jnp.ones(shape, bool)
+    S = jnp.zeros((25, 2, 2) + shape).at[12].set(jnp.eye(2)[..., None, None] * jnp.ones(shape))
+    hier = jax.jit(build_hierarchy, static_argnums=2).lower(S, mask, 1).as_text()
+    images = jnp.ones((4,) + shape)
+    dirs = jnp.asarray([[0.3, 0.1, -1.0], [-0.3, 0.1, -1.0], [0.0, 0.3, -1.0], [0.0, -0.3, -1.0]])
+    ps = jax.jit(woodham).lower(images, dirs, mask).as_text()
+    for text in (hier, ps):
+        assert "getrf" not in text
 
 
 # --------------------------------------------------------------------------- shared variables

@@ -27,6 +27,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from .._math import small_inverse
+
 __all__ = [
     "OFFSETS",
     "shift_plane",
@@ -112,7 +114,8 @@ def block_inverse(B, mask):
     d = jnp.diagonal(Bt, axis1=-2, axis2=-1)
     ok = mask & (jnp.min(d, -1) > 0)
     eye = jnp.eye(F, dtype=B.dtype)
-    inv = jnp.where(ok[..., None, None], jnp.linalg.inv(jnp.where(ok[..., None, None], Bt, eye)), 0.0)
+    inv = small_inverse(jnp.where(ok[..., None, None], Bt, eye))
+    inv = jnp.where(ok[..., None, None] & jnp.all(jnp.isfinite(inv), axis=(-2, -1), keepdims=True), inv, 0.0)
     return jnp.moveaxis(inv, (-2, -1), (0, 1))
 
 
