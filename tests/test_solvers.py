@@ -20,7 +20,7 @@ from sfs_jax.config import SOLVERS, config_from_dict
 from sfs_jax.energy import LossWeights
 from sfs_jax.geometry import normals_from_depth, shift
 from sfs_jax.solvers import sparse_jacobian as SJ
-from sfs_jax.solvers.multigrid import apply_stencil
+from sfs_jax.solvers.multigrid import OFFSETS, apply_stencil, block_inverse, shift_plane
 from sfs_jax.solvers.structured import PixelLayout, StructuredDescent
 from sfs_jax.synthetic import make_scene
 
@@ -278,6 +278,58 @@ def test_galerkin_stencil_equals_probed_galerkin_product(shape):
         ref = extract_stencil(galerkin, cs, F_, jnp.float64)
         got = galerkin_stencil(S, jnp.asarray(cmask))
         np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("shape", [(16, 16), (15, 18)], ids=["even", "mixed"])
+def test_v_cycle_corrects_the_constant_mode_of_a_mask_reaching_the_border(shape):
+    """A Laplacian + ε·I on a mask that covers the whole grid: the constant is its softest mode
+    (eigenvalue ε), which only the coarse grids can correct.  The coarse spaces must reproduce
+    constants up to the border (an even grid's last row once got half a coarse node, and the
+    V-cycle then returned a quarter of the constant); the preconditioned constant comes back."""
+    from sfs_jax.solvers.multigrid import build_hierarchy, coarse_shape, prolong, v_cycle
+
+    with jax.enable_x64(True):
+        mask = jnp.ones(shape, bool)
+        m = mask.astype(jnp.float64)
+        S = jnp.zeros((25, 1, 1) + shape, jnp.float64)
+        centre, eps = OFFSETS.index((0, 0)), 1e-6
+        for off in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            S = S.at[OFFSETS.index(off)].set(-1.0 * shift_plane(m, *off))  # Neumann: no neighbour off the mask
+            S = S.at[centre].add(shift_plane(m, *off))
+        S = S.at[centre].add(eps)
+        one = m[None]
+        assert float(jnp.max(jnp.abs(prolong(jnp.ones((1,) + coarse_shape(shape)), shape) - one))) == 0.0
+        h = build_hierarchy(S, mask, 3)
+        inv = block_inverse(S[centre], mask)
+        back = v_cycle(h, S, inv, mask, apply_stencil(S, one))
+        assert float(jnp.linalg.norm(back - one) / jnp.linalg.norm(one)) < 0.05
+
+
+def test_v_cycle_stays_positive_definite_when_jacobi_alone_would_diverge():
+    """A fourth-order stencil (∂⁴/∂u²∂v² + ε: λ_max(D⁻¹A) ≈ 7, like the depth stencil of a
+    near-light fit, ≈ 3.6): damped Jacobi with a fixed ω = 0.6 diverges on its highest modes and
+    the symmetric V-cycle is then indefinite — no CG preconditioner.  The damping of
+    :func:`smoother_damping` keeps ω·λ_max < 2 on every grid, and the cycle SPD."""
+    from sfs_jax.solvers.multigrid import build_hierarchy, smoother_damping, stencil_mask, v_cycle
+
+    with jax.enable_x64(True):
+        shape = (14, 14)
+        mask = jnp.ones(shape, bool)
+        a = {-2: 1.0, -1: -4.0, 0: 6.0, 1: -4.0, 2: 1.0}
+        S = jnp.stack([jnp.full(shape, a[du] * a[dv]) for du, dv in OFFSETS])[:, None, None]
+        S = (S * stencil_mask(mask.astype(jnp.float64))).at[OFFSETS.index((0, 0))].add(1e-3)
+        inv = block_inverse(S[OFFSETS.index((0, 0))], mask)
+        n = shape[0] * shape[1]
+        basis = jnp.eye(n).reshape((n, 1) + shape)
+        A = jax.vmap(lambda e: apply_stencil(S, e).reshape(-1))(basis)
+        lam_max = float(jnp.max(jnp.linalg.eigvals(jnp.diag(1.0 / jnp.diag(A)) @ A).real))
+        assert lam_max > 2 / 0.6  # the case the fixed damping got wrong
+        omega = float(smoother_damping(S, inv, mask))
+        assert omega * lam_max < 2.0
+        h = build_hierarchy(S, mask, 2)
+        M = jax.vmap(lambda e: v_cycle(h, S, inv, mask, e).reshape(-1))(basis)
+        assert float(jnp.max(jnp.abs(M - M.T))) < 1e-9
+        assert float(jnp.min(jnp.linalg.eigvalsh(0.5 * (M + M.T)))) > 0.0
 
 
 # --------------------------------------------------------------------------- small blocks

@@ -13,8 +13,9 @@ a per-pixel preconditioner barely helps; a multigrid cycle removes them on coars
 * Coarse operators are Galerkin products A_{ℓ+1} = R A_ℓ P, assembled as stencils by probing
   with a 5 × 5 colouring (a Galerkin product of a radius-2 stencil with bilinear transfer has
   radius 2 again).
-* Smoother: damped block Jacobi, symmetric pre/post sweeps, so the cycle is a symmetric
-  positive definite preconditioner; coarsest grid: a Cholesky solve.
+* Smoother: damped block Jacobi, symmetric pre/post sweeps, its damping ω on each grid held
+  below 2/λ_max(D⁻¹A) (estimated by power iteration), so the cycle is a symmetric positive
+  definite preconditioner; coarsest grid: a Cholesky solve.
 """
 
 from __future__ import annotations
@@ -49,7 +50,14 @@ OFFSETS = [(du, dv) for dv in range(-2, 3) for du in range(-2, 3)]
 
 
 def coarse_shape(shape):
-    return ((shape[0] + 1) // 2, (shape[1] + 1) // 2)
+    """Coarse node I sits on fine node 2I; a fine grid of even size gets one coarse node past its
+    end, so that every fine node lies between two coarse ones and bilinear prolongation
+    reproduces constants up to the border.  (With (n + 1) // 2 nodes the last fine row of an
+    even grid got half a node: a mask reaching it — as every cropped mask does on some coarse
+    level — left the coarse spaces without the constant, so the V-cycle did not correct the
+    depth scale, the least observed mode of a near-light fit with albedo free, and LM crawled
+    along it: a 128² fit stalled at depth error 8e-4 after 100 steps, now 4e-5 after 60.)"""
+    return (shape[0] // 2 + 1, shape[1] // 2 + 1)
 
 
 def shift_plane(x, du: int, dv: int):
@@ -173,9 +181,11 @@ def galerkin_stencil(S, coarse_mask):
     matrix product (XLA:CPU runs those far faster than hundreds of strided plane additions).
     Rows and columns outside ``coarse_mask`` are zero."""
     cshape = coarse_mask.shape
+    h, w = S.shape[-2:]
+    S = jnp.pad(S, [(0, 0)] * (S.ndim - 2) + [(0, 2 * cshape[0] - h), (0, 2 * cshape[1] - w)])
     out = 0.0
     for i, t in enumerate(_PROLONG_OFFSETS):
-        sub = shift_plane(S, t[0], t[1])[..., ::2, ::2][..., : cshape[0], : cshape[1]]
+        sub = shift_plane(S, t[0], t[1])[..., ::2, ::2]
         out = out + jnp.tensordot(jnp.asarray(_GALERKIN_WEIGHTS[i], S.dtype), sub, axes=1)
     return out * stencil_mask(coarse_mask.astype(S.dtype))
 
@@ -193,16 +203,52 @@ class Hierarchy(eqx.Module):
     levels: tuple
     coarsest_chol: Array
     coarsest_mask: Array
-    omega: float = 0.6
+    #: the smoother's damping on the fine grid and each coarse one (:func:`smoother_damping`)
+    omegas: Array
+
+
+def jacobi_spectral_radius(S, inv, mask, iterations: int = 10):
+    """An estimate of λ_max(D⁻¹A), D the block diagonal of the stencil A, by power iteration
+    from a fixed rough start (a slight underestimate, as power iteration gives)."""
+    m = mask.astype(S.dtype)[None]
+    h, w = mask.shape
+    v, u = jnp.meshgrid(jnp.arange(h, dtype=S.dtype), jnp.arange(w, dtype=S.dtype), indexing="ij")
+    x = jnp.broadcast_to(jnp.sin(12.9898 * u + 78.233 * v) * 43.7585 % 1.0 - 0.5, (S.shape[1], h, w)) * m
+    tiny = jnp.finfo(S.dtype).tiny
+
+    def step(_, state):
+        x, _ = state
+        y = apply_blocks(inv, apply_stencil(S, x)) * m
+        lam = jnp.sqrt(_dot(y, y) / jnp.maximum(_dot(x, x), tiny))
+        return y / jnp.maximum(jnp.sqrt(_dot(y, y)), tiny), lam
+
+    # a loop, not unrolled: one stencil product per iteration and grid kept compile time flat
+    return jax.lax.fori_loop(0, iterations, step, (x, jnp.asarray(0.0, S.dtype)))[1]
+
+
+def _dot(a, b):
+    return jnp.sum(a * b)
+
+
+def smoother_damping(S, inv, mask, omega: float = 0.6):
+    """Damping of the block-Jacobi smoother: ``omega``, lowered to 4/(3·1.1·λ_max(D⁻¹A)) where
+    the operator needs it.  The V-cycle is SPD — a CG preconditioner — only while
+    ω·λ_max(D⁻¹A) < 2; the depth stencil of a near-light fit with albedo eliminated has
+    λ_max ≈ 3.6 on the fine grid, so a fixed 0.6 made the cycle indefinite there and CG
+    stalled on the soft modes however many steps it ran."""
+    lam = jacobi_spectral_radius(S, inv, mask)
+    lam = jnp.where(jnp.isfinite(lam), lam, 0.0)  # a non-finite stencil: leave ω, CG stops on it
+    return jnp.minimum(omega, 4.0 / (3.0 * 1.1 * jnp.maximum(lam, 1e-30)))
 
 
 def build_hierarchy(fine_stencil, fine_mask, num_levels: int, omega=0.6):
-    """Galerkin coarse stencils for ``num_levels`` grids below the fine one, and a Cholesky
-    factor of the coarsest (dense) operator."""
+    """Galerkin coarse stencils for ``num_levels`` grids below the fine one, the smoother's
+    damping on each grid, and a Cholesky factor of the coarsest (dense) operator."""
     F = fine_stencil.shape[1]
     dtype = fine_stencil.dtype
     levels = []
     S, mask = fine_stencil, fine_mask
+    omegas = [smoother_damping(S, block_inverse(S[12], mask), mask, omega)]
     for _ in range(num_levels):
         shape = mask.shape
         cshape = coarse_shape(shape)
@@ -211,6 +257,7 @@ def build_hierarchy(fine_stencil, fine_mask, num_levels: int, omega=0.6):
         S = galerkin_stencil(S, cmask)  # S is zero off the mask (rows and columns), as query builds it
         levels.append(Level(S, block_inverse(S[12], cmask), cmask.astype(dtype)[None]))
         mask = cmask
+        omegas.append(smoother_damping(S, levels[-1].inv_diag, mask, omega))
     # dense Cholesky on the coarsest grid
     shape = mask.shape
     n = F * shape[0] * shape[1]
@@ -221,10 +268,13 @@ def build_hierarchy(fine_stencil, fine_mask, num_levels: int, omega=0.6):
     A = jnp.where(mflat[:, None] & mflat[None, :], A, jnp.eye(n, dtype=dtype))
     A = 0.5 * (A + A.T)
     # SPD (a Galerkin product of the damped normal operator); a jitter keeps the factor
-    # defined when the coarsest operator is only semi-definite
-    jitter = 1e-6 * jnp.mean(jnp.diagonal(A)) + jnp.finfo(dtype).tiny
+    # defined when the coarsest operator is only semi-definite — relative to the precision:
+    # float32's 1e-6 in float64 damps the coarse correction of the depth scale (~1e-7 of the
+    # diagonal in a near-light fit with albedo free)
+    jitter = max(8 * float(jnp.finfo(dtype).eps), 1e-12) * jnp.mean(jnp.diagonal(A)) + jnp.finfo(dtype).tiny
     chol = jnp.linalg.cholesky(A + jitter * jnp.eye(n, dtype=dtype))
-    return Hierarchy(tuple(levels), jnp.where(jnp.isfinite(chol), chol, 0.0), mflat.astype(dtype), omega)
+    return Hierarchy(tuple(levels), jnp.where(jnp.isfinite(chol), chol, 0.0), mflat.astype(dtype),
+                     jnp.stack(omegas))
 
 
 def _smooth(S, inv, m, x, b, omega, sweeps):
@@ -245,11 +295,11 @@ def v_cycle(h: Hierarchy, fine_stencil, fine_inv, fine_mask, b, sweeps: int = 1)
             x = jax.scipy.linalg.cho_solve((h.coarsest_chol, True), flat)
             return (x * h.coarsest_mask).reshape(rhs.shape)
         S, inv, m = stencils[level], invs[level], masks[level]
-        x = _smooth(S, inv, m, jnp.zeros_like(rhs), rhs, h.omega, sweeps)
+        x = _smooth(S, inv, m, jnp.zeros_like(rhs), rhs, h.omegas[level], sweeps)
         r = rhs - apply_stencil(S, x)
         shape_c = masks[level + 1].shape[-2:]
         ec = cycle(level + 1, restrict(r * m, shape_c) * masks[level + 1])
         x = x + prolong(ec, rhs.shape[-2:]) * m
-        return _smooth(S, inv, m, x, rhs, h.omega, sweeps)
+        return _smooth(S, inv, m, x, rhs, h.omegas[level], sweeps)
 
     return cycle(0, b * masks[0])

@@ -54,7 +54,7 @@ def num_coarse_levels(shape, max_levels: int, coarsest: int = 8) -> int:
     """Coarse grids to build: halve until the grid is about ``coarsest`` pixels across."""
     n, k = min(shape), 0
     while n > coarsest and k < max_levels:
-        n, k = (n + 1) // 2, k + 1
+        n, k = n // 2 + 1, k + 1  # multigrid.coarse_shape
     return k
 
 __all__ = ["PixelLayout", "StructuredDescent", "StructuredLevenbergMarquardt", "pcg", "gauss_newton_blocks", "num_coarse_levels"]
