@@ -467,3 +467,29 @@ def test_structured_step_with_shared_variables_equals_dense_solve(case):
             scale = float(jnp.max(jnp.abs(ref[n])))
             assert scale > 0, n
             np.testing.assert_allclose(np.asarray(got[n]), np.asarray(ref[n]), rtol=0, atol=1e-6 * scale, err_msg=n)
+
+
+def test_structured_lm_stops_once_its_step_is_small_though_residuals_still_move():
+    """A noise-free 32² depth fit whose residual test (each residual within atol = 1e-9 of its
+    last value) cannot pass at the residuals' floor: optimistix's rule (step *and* residuals
+    small) ran 22 LM steps; with scipy's (either) it stops after a handful, on the same
+    answer to well within the discretisation error."""
+    import equinox as eqx
+
+    from sfs_jax.config import StageConfig
+    from sfs_jax.energy import to_physical
+    from sfs_jax.fit import _image_scale, build_problem, crop_to_mask, initial_params, metrics, run_stage
+
+    sc, _ = crop_to_mask(make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", seed=0))
+    cfg = config_from_dict({"data": {"size": 32}, "fit": {"solver": "lm", "max_steps": 30, "rtol": 1e-4, "atol": 1e-9},
+                            "loss": {"data": "l2"}})
+    template, _ = initial_params(sc, cfg, sc.lights)
+    template = eqx.tree_at(lambda p: p.material.albedo, template, jnp.asarray(sc.albedo))
+    problem = build_problem(sc, cfg, template, ("depth",))
+    raw, rep = run_stage(StageConfig(name="depth", free=["depth"], loss="l2"), dict(problem.init_raw), problem, cfg,
+                         _image_scale(sc))
+    assert rep.result == "successful" and rep.steps <= 10
+    depth = np.asarray(to_physical(raw, problem).depth)
+    n = np.asarray(normals_from_depth(sc.camera, jnp.asarray(depth), jnp.asarray(sc.mask)))
+    m = metrics(sc, depth, n, np.asarray(sc.albedo))
+    assert m["depth_rel_rmse"] < 1e-5 and m["model_mean_angular_error_deg"] < 0.02

@@ -645,3 +645,19 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
         self.descent = StructuredDescent(problem, layout, lambda0, cg_steps, cg_rtol, multigrid)
         self.search = optx.ClassicalTrustRegion(high_cutoff=0.5, low_cutoff=0.01, high_constant=4.0, low_constant=0.25)
         self.verbose = verbose if verbose is not None else _quiet
+
+    def step(self, fn, y, args, options, state, tags):
+        """optimistix's step, and a stop once an accepted step is small in y alone.
+
+        optimistix stops when the step *and* each residual's change are within
+        ``atol + rtol·|·|``; scipy's TRF (and MINPACK) stop when either is.  The residual test
+        is absolute per residual: once a fit reaches the floor of its residuals (discretisation,
+        float32 rounding) they keep moving by ~atol per step while the cost creeps down 2–4 %
+        per step, and a 512² depth fit whose error was final by step 10 ran 34 steps."""
+        y_new, new_state, aux = super().step(fn, y, args, options, state, tags)
+        accepted = new_state.num_accepted_steps > state.num_accepted_steps
+        scale = (self.atol + self.rtol * ω(y_new).call(jnp.abs)).ω
+        moved = self.norm(jax.tree.map(lambda a, b, s: jnp.abs(a - b) / s, y_new, y, scale))
+        small = accepted & ~state.first_step & (moved > 0) & (moved < 1)
+        new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | small)
+        return y_new, new_state, aux
