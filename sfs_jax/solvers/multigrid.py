@@ -241,14 +241,16 @@ def smoother_damping(S, inv, mask, omega: float = 0.6):
     return jnp.minimum(omega, 4.0 / (3.0 * 1.1 * jnp.maximum(lam, 1e-30)))
 
 
-def build_hierarchy(fine_stencil, fine_mask, num_levels: int, omega=0.6):
+def build_hierarchy(fine_stencil, fine_mask, num_levels: int, omega=0.6, fine_inv=None):
     """Galerkin coarse stencils for ``num_levels`` grids below the fine one, the smoother's
-    damping on each grid, and a Cholesky factor of the coarsest (dense) operator."""
+    damping on each grid, and a Cholesky factor of the coarsest (dense) operator;
+    ``fine_inv``: the fine grid's inverse diagonal blocks, when the caller has them."""
     F = fine_stencil.shape[1]
     dtype = fine_stencil.dtype
     levels = []
     S, mask = fine_stencil, fine_mask
-    omegas = [smoother_damping(S, block_inverse(S[12], mask), mask, omega)]
+    fine_inv = block_inverse(S[12], mask) if fine_inv is None else fine_inv
+    omegas = [smoother_damping(S, fine_inv, mask, omega)]
     for _ in range(num_levels):
         shape = mask.shape
         cshape = coarse_shape(shape)

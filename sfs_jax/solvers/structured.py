@@ -579,7 +579,8 @@ class StructuredDescent(optx.AbstractDescent):
         if self.multigrid:
             # coarse grids of this trial's own damped operator: a hierarchy built at another
             # (larger) λ over-damps the least observed modes, which CG then leaves unconverged
-            hierarchy = build_hierarchy(Sd, mask, num_coarse_levels(mask.shape, self.multigrid))
+            hierarchy = build_hierarchy(Sd, mask, num_coarse_levels(mask.shape, self.multigrid),
+                                        fine_inv=inv_center)
 
             def precond(r):
                 return v_cycle(hierarchy, Sd, inv_center, mask, r) * fmask
@@ -656,8 +657,7 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
         per step, and a 512² depth fit whose error was final by step 10 ran 34 steps."""
         y_new, new_state, aux = super().step(fn, y, args, options, state, tags)
         accepted = new_state.num_accepted_steps > state.num_accepted_steps
-        scale = (self.atol + self.rtol * ω(y_new).call(jnp.abs)).ω
-        moved = self.norm(jax.tree.map(lambda a, b, s: jnp.abs(a - b) / s, y_new, y, scale))
-        small = accepted & ~state.first_step & (moved > 0) & (moved < 1)
+        moved = self.norm(jax.tree.map(lambda a, b: jnp.abs(a - b) / (self.atol + self.rtol * jnp.abs(a)), y_new, y))
+        small = accepted & ~state.first_step & (moved < 1)  # the first step only evaluates y
         new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | small)
         return y_new, new_state, aux
