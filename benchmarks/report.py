@@ -25,6 +25,9 @@ START, END = "<!-- benchmarks:start -->", "<!-- benchmarks:end -->"
 
 #: the order of the sections, and what each chart shows (one line)
 KNOWN = {
+    "quick": ("All quick presets (`benchmarks/quick.py`)",
+              "Wall time of each quick preset of speed_accuracy, stability, scaling, floor and point_vs_area, run "
+              "one after another by `python benchmarks/quick.py` (target: 15 minutes together on 2 cores)."),
     "speed_accuracy": ("Speed against accuracy",
                        "Mean angular error (against the true depth map's own normals) and depth error against wall "
                        "time per fit for every method on the same residuals; compile time apart on the right."),
@@ -68,6 +71,8 @@ def _model_str(m) -> str:
 
 
 COLUMNS = {
+    "quick": [("script", "script", "s"), ("wall s", "wall_s", ".0f"), ("wall min", lambda r: r.get("wall_s", 0) / 60, ".1f"),
+              ("exit status", "rc", "d")],
     "speed_accuracy": [("method", "label", "s"), ("size", "size", "d"), ("fit s (median)", "fit_s", ".3g"),
                        ("LS start s", "init_s", ".2g"), ("compile s", "compile_s", ".3g"), ("steps", "steps", "d"),
                        ("mean err °", "mean_angular_error_deg", ".3f"),
@@ -244,6 +249,11 @@ def summary(name, doc) -> list:
                    f"{f(100 * m['correct_fraction'], '.0f')} % of {m['cases']} cases; median time auto ÷ oracle "
                    f"{f(m.get('median_time_vs_oracle'), '.2f')}, auto ÷ richest {f(m.get('median_time_vs_richest'), '.2f')}; "
                    f"worst error given up against the richest fit {f(m.get('max_error_given_up_vs_richest_deg'), '.3f')}°.")
+    if name == "quick" and doc.get("total_s") is not None:
+        ok = all(r.get("rc") == 0 for r in rows)
+        out.append(f"All quick presets together: {doc['total_s'] / 60:.1f} min with the compile cache "
+                   f"{'fresh and empty (a first run)' if doc.get('preset') == 'cold cache' else 'as it was (warm)'}"
+                   f"{'' if ok else '; some scripts failed (exit status above)'}.")
     if name == "floor":
         fits = [r for r in rows if r.get("kind") == "fit" and r.get("equivalents")]
         if fits:

@@ -28,7 +28,9 @@ def _setup_jax_cache():
     cache = os.environ.get("SFS_JAX_CACHE", str(Path.home() / ".cache" / "sfs_jax" / "jax"))
     try:
         jax.config.update("jax_compilation_cache_dir", cache)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        # every program, however quick to compile: a fit also runs ~100 small op-by-op programs
+        # (the start, the scoring), 45 ms each to compile and 4.6 s together at 48² (of 12.5 s)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     except Exception:  # pragma: no cover - older jax
         pass
 

@@ -67,6 +67,7 @@ from .reflectance import Material
 from .losses import robust_residual
 from .render import SceneParams, render
 from .scene import Scene
+from .solvers.dense import dense_levenberg_marquardt
 
 __all__ = ["Rung", "select_model", "held_out_images", "directional_deviation", "richer_lights",
            "held_out_error", "count_parameters"]
@@ -272,11 +273,9 @@ def projected_residuals(free, problem):
 
 @eqx.filter_jit
 def _solve_projected(free0, problem, max_steps: int):
-    import optimistix as optx
-
-    solver = optx.LevenbergMarquardt(rtol=1e-5, atol=1e-7, norm=optx.rms_norm)
-    sol = optx.least_squares(projected_residuals, solver, free0, args=problem, max_steps=max_steps, throw=False)
-    return sol.value, sol.stats["num_steps"]
+    # a few shared values: a small dense LM (an optimistix solve took longer to trace and
+    # lower than to run: most of a probe's time on a small image)
+    return dense_levenberg_marquardt(projected_residuals, free0, problem, max_steps, rtol=1e-5, atol=1e-7)
 
 
 def _with_albedo(params: SceneParams, a) -> SceneParams:

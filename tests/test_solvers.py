@@ -493,3 +493,38 @@ def test_structured_lm_stops_once_its_step_is_small_though_residuals_still_move(
     n = np.asarray(normals_from_depth(sc.camera, jnp.asarray(depth), jnp.asarray(sc.mask)))
     m = metrics(sc, depth, n, np.asarray(sc.albedo))
     assert m["depth_rel_rmse"] < 1e-5 and m["model_mean_angular_error_deg"] < 0.02
+
+
+def test_dense_lm_finds_the_least_squares_minimum_of_a_few_parameters():
+    """The model ladder's probe solver: a decaying exponential and an offset (three shared
+    values, badly scaled against each other) fitted to noisy samples, against scipy's TRF."""
+    from scipy.optimize import least_squares as scipy_lsq
+
+    from sfs_jax.solvers.dense import dense_levenberg_marquardt
+
+    t = np.linspace(0.0, 4.0, 60)
+    rng = np.random.default_rng(0)
+    y = 2.5 * np.exp(-1.3 * t) + 0.02 + 0.01 * rng.standard_normal(t.size)
+
+    def fn(p, args):
+        tt, yy = args
+        return {"r": p["a"] * jnp.exp(-p["k"] * tt) + 1e-2 * p["b"] - yy}
+
+    x0 = {"a": jnp.asarray(1.0), "k": jnp.asarray(0.5), "b": jnp.asarray(0.0)}
+    args = (jnp.asarray(t, jnp.float32), jnp.asarray(y, jnp.float32))
+    x, steps = jax.jit(dense_levenberg_marquardt, static_argnums=(0, 3))(fn, x0, args, 50)
+    ref = scipy_lsq(lambda p: p[0] * np.exp(-p[1] * t) + 1e-2 * p[2] - y, [1.0, 0.5, 0.0], xtol=1e-12, ftol=1e-12).x
+    np.testing.assert_allclose([float(x["a"]), float(x["k"]), float(x["b"])], ref, rtol=2e-3, atol=2e-3)
+    assert 2 <= int(steps) < 50  # it stopped on its tolerance, not on the step limit
+
+
+def test_dense_lm_stays_put_at_the_minimum_and_ignores_a_non_finite_trial():
+    from sfs_jax.solvers.dense import dense_levenberg_marquardt
+
+    # r = log(x) - log 2: from x = 40 the Gauss–Newton step δ = -x·log(x/2) ≈ -120 lands where
+    # log is NaN; that trial is rejected and the damping grows until the steps are finite
+    fn = lambda p, _: jnp.log(p) - jnp.log(2.0)  # noqa: E731
+    x, steps = dense_levenberg_marquardt(fn, jnp.asarray(2.0), None, 20)
+    assert float(x) == pytest.approx(2.0) and int(steps) <= 2
+    x, steps = dense_levenberg_marquardt(fn, jnp.asarray(40.0), None, 40)
+    assert np.isfinite(float(x)) and float(x) == pytest.approx(2.0, rel=1e-4)

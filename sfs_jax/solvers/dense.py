@@ -1,0 +1,79 @@
+"""Levenberg–Marquardt for a handful of parameters (a model ladder's probes: a light radius, a
+falloff exponent, a specular strength and shininess shared by every pixel).
+
+The Jacobian J (N × P, P small) comes from P forward-mode JVPs in one batched pass, and each
+step solves the Marquardt-damped normal equations
+
+    (JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀr
+
+by :func:`~sfs_jax._math.small_inverse`.  λ is divided by 3 after an accepted step and
+multiplied by 4 after a rejected one; the loop stops after a step with
+‖δ‖ ≤ atol + rtol·‖x‖ (rms; taken when it lowers the cost), after an accepted step that lowers
+the cost by less than rtol·cost, or after ``max_steps`` steps.
+
+One ``lax.while_loop`` over the residual function and its JVP: it traces and lowers in a
+fraction of the time an optimistix solve takes (whose descents, searches and adjoint are built
+for large problems), which is most of what a probe costs on a small image.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+
+from .._math import small_inverse
+
+__all__ = ["dense_levenberg_marquardt"]
+
+
+def _flat_residuals(fn: Callable, unravel, args):
+    def r(v):
+        return jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(fn(unravel(v), args))])
+
+    return r
+
+
+def _rms(x):
+    return jnp.sqrt(jnp.mean(x * x))
+
+
+def dense_levenberg_marquardt(fn: Callable, x0, args, max_steps: int, rtol: float = 1e-5,
+                              atol: float = 1e-7, lambda0: float = 1e-3):
+    """Minimise Σ fn(x, args)² over the pytree ``x`` (few elements) from ``x0``; returns
+    (x, number of steps).  Jittable; ``max_steps`` must be static under jit."""
+    v0, unravel = ravel_pytree(x0)
+    r = _flat_residuals(fn, unravel, args)
+    eye = jnp.eye(v0.size, dtype=v0.dtype)
+
+    def linearise(v):
+        res, cols = jax.vmap(lambda t: jax.jvp(r, (v,), (t,)), out_axes=(None, 0))(eye)
+        return res, cols  # r (N,), Jᵀ (P, N)
+
+    def cond(state):
+        _, _, _, step, done = state
+        return (step < max_steps) & ~done
+
+    def body(state):
+        v, lam, cost, step, _ = state
+        res, jt = linearise(v)
+        h = jt @ jt.T
+        g = jt @ res
+        damped = h + lam * jnp.diag(jnp.maximum(jnp.diag(h), jnp.finfo(v.dtype).tiny))
+        delta = -small_inverse(damped) @ g
+        trial = v + delta
+        new_cost = jnp.sum(r(trial) ** 2)
+        accept = jnp.isfinite(new_cost) & (new_cost < cost)
+        small_step = _rms(delta) <= atol + rtol * _rms(v)
+        small_gain = (cost - new_cost) <= rtol * cost
+        # a rejected step that small: the damping has shrunk it below the tolerance at the minimum
+        done = small_step | (accept & small_gain)
+        return (jnp.where(accept, trial, v), jnp.where(accept, lam / 3.0, lam * 4.0),
+                jnp.where(accept, new_cost, cost), step + 1, done)
+
+    cost0 = jnp.sum(r(v0) ** 2)
+    lam0 = jnp.asarray(lambda0, v0.dtype)
+    v, _, _, steps, _ = jax.lax.while_loop(cond, body, (v0, lam0, cost0, jnp.asarray(0), jnp.asarray(False)))
+    return unravel(v), steps
