@@ -6,7 +6,8 @@ step solves the Marquardt-damped normal equations
 
     (JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀr
 
-by :func:`~sfs_jax._math.small_inverse`.  λ is divided by 3 after an accepted step and
+by :func:`~sfs_jax._math.small_inverse`; each step linearises its trial point (P + 1
+evaluations of the residuals in one batched JVP), which is the next step's when accepted.  λ is divided by 3 after an accepted step and
 multiplied by 4 after a rejected one; the loop stops after a step with
 ‖δ‖ ≤ atol + rtol·‖x‖ (rms; taken when it lowers the cost), after an accepted step that lowers
 the cost by less than rtol·cost, or after ``max_steps`` steps.
@@ -22,6 +23,7 @@ from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
+import optimistix as optx
 from jax.flatten_util import ravel_pytree
 
 from .._math import small_inverse
@@ -34,10 +36,6 @@ def _flat_residuals(fn: Callable, unravel, args):
         return jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(fn(unravel(v), args))])
 
     return r
-
-
-def _rms(x):
-    return jnp.sqrt(jnp.mean(x * x))
 
 
 def dense_levenberg_marquardt(fn: Callable, x0, args, max_steps: int, rtol: float = 1e-5,
@@ -53,27 +51,30 @@ def dense_levenberg_marquardt(fn: Callable, x0, args, max_steps: int, rtol: floa
         return res, cols  # r (N,), Jᵀ (P, N)
 
     def cond(state):
-        _, _, _, step, done = state
+        step, done = state[-2:]
         return (step < max_steps) & ~done
 
     def body(state):
-        v, lam, cost, step, _ = state
-        res, jt = linearise(v)
+        # the trial point is linearised at once: when it is accepted, its residuals and
+        # Jacobian are the next step's (one pass of P + 1 evaluations per step)
+        v, res, jt, lam, step, _ = state
+        cost = jnp.sum(res * res)
         h = jt @ jt.T
-        g = jt @ res
         damped = h + lam * jnp.diag(jnp.maximum(jnp.diag(h), jnp.finfo(v.dtype).tiny))
-        delta = -small_inverse(damped) @ g
+        delta = -small_inverse(damped) @ (jt @ res)
         trial = v + delta
-        new_cost = jnp.sum(r(trial) ** 2)
+        res_t, jt_t = linearise(trial)
+        new_cost = jnp.sum(res_t * res_t)
         accept = jnp.isfinite(new_cost) & (new_cost < cost)
-        small_step = _rms(delta) <= atol + rtol * _rms(v)
+        small_step = optx.rms_norm(delta) <= atol + rtol * optx.rms_norm(v)
         small_gain = (cost - new_cost) <= rtol * cost
         # a rejected step that small: the damping has shrunk it below the tolerance at the minimum
         done = small_step | (accept & small_gain)
-        return (jnp.where(accept, trial, v), jnp.where(accept, lam / 3.0, lam * 4.0),
-                jnp.where(accept, new_cost, cost), step + 1, done)
+        keep = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+        return (keep(trial, v), keep(res_t, res), keep(jt_t, jt), keep(lam / 3.0, lam * 4.0), step + 1, done)
 
-    cost0 = jnp.sum(r(v0) ** 2)
+    res0, jt0 = linearise(v0)
     lam0 = jnp.asarray(lambda0, v0.dtype)
-    v, _, _, steps, _ = jax.lax.while_loop(cond, body, (v0, lam0, cost0, jnp.asarray(0), jnp.asarray(False)))
+    state = (v0, res0, jt0, lam0, jnp.asarray(0), jnp.asarray(False))
+    v, *_, steps, _ = jax.lax.while_loop(cond, body, state)
     return unravel(v), steps

@@ -46,7 +46,7 @@ from jax.flatten_util import ravel_pytree
 
 from ..energy import Problem, data_residuals_local, local_quantities, prior_terms, residuals, to_physical
 from ..geometry import depth_gradients
-from .multigrid import (OFFSETS, apply_blocks, apply_stencil, block_inverse, build_hierarchy, shift_plane,
+from .multigrid import (OFFSETS, apply_blocks, apply_stencil, block_inverse, build_hierarchy, coarse_shape, shift_plane,
                         stencil_mask, v_cycle)
 
 
@@ -54,7 +54,7 @@ def num_coarse_levels(shape, max_levels: int, coarsest: int = 8) -> int:
     """Coarse grids to build: halve until the grid is about ``coarsest`` pixels across."""
     n, k = min(shape), 0
     while n > coarsest and k < max_levels:
-        n, k = n // 2 + 1, k + 1  # multigrid.coarse_shape
+        n, k = coarse_shape((n, n))[0], k + 1
     return k
 
 __all__ = ["PixelLayout", "StructuredDescent", "StructuredLevenbergMarquardt", "pcg", "gauss_newton_blocks", "num_coarse_levels"]
