@@ -18,6 +18,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Bool, Float
 
 from ._math import safe_normalize
@@ -85,7 +86,8 @@ class LossWeights(eqx.Module):
 
     def __init__(self, eta=None, lambda_albedo=0.0, eta_albedo=None, lambda_specular=0.0, eta_specular=None,
                  lambda_depth=0.0, depth_prior_weight=1.0):
-        f = lambda x: None if x is None else jnp.asarray(x, jnp.result_type(float))
+        # host arrays: a device array per weight cost a dispatch each, most of a rung's scoring
+        f = lambda x: None if x is None else np.asarray(x, jnp.result_type(float))
         for name, val in (("eta", eta), ("eta_albedo", eta_albedo), ("eta_specular", eta_specular)):
             if val is not None and not val > 0:
                 raise ValueError(f"loss.{name} must be > 0 (or null for L2), got {val}")
@@ -321,3 +323,8 @@ def residuals(free: dict, problem: Problem):
 def energy(free: dict, problem: Problem):
     """E = Σ residual² (the robust energy of DESIGN.md)."""
     return sum(jnp.sum(r * r) for r in residuals(free, problem))
+
+
+#: :func:`energy` compiled once per problem structure (a stage's final cost, a rung's score:
+#: evaluated op by op it took as long as a small fit's solve)
+energy_jit = eqx.filter_jit(energy)

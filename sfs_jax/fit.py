@@ -35,6 +35,7 @@ from .energy import (
     PIXEL_FIELDS,
     LossWeights,
     Problem,
+    energy_jit,
     gauge_anchors,
     residuals,
     to_physical,
@@ -659,7 +660,7 @@ def run_stage(stage: StageConfig, raw: dict, base_problem: Problem, cfg: Config,
             total_t += dt
             comp_t += ct
     problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
-    cost = float(sum(jnp.sum(r * r) for r in residuals({n: raw[n] for n in names}, problem)))
+    cost = float(energy_jit({n: raw[n] for n in names}, problem))
     rep = StageReport(stage.name, list(names), kind, steps, res, cost, total_t, comp_t)
     if log:
         log(f"  stage {stage.name:<10} solver {kind:<11} steps {steps:4d}  cost {cost:.4e}  "

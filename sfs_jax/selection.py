@@ -23,7 +23,10 @@ image (from image 1) is held out of the *probes* and scored on:
    at the fitted shape (projection alone);
 3. each richer rung is first *probed*: from the last kept fit, its new parameters alone are
    fitted on the training images with the shape held and the albedo eliminated in closed form
-   (variable projection, :func:`projected_residuals`; a small dense LM).  It is kept when that
+   (variable projection, :func:`projected_residuals`; a small dense LM).  The ambient offset's
+   probe frees the shape's relief scale with it (:func:`with_relief`): a ring of lights sees an
+   offset much as normals flattened towards the camera, so a Lambertian fit has absorbed it
+   into a flatter shape, and with the shape held no offset would pay.  A rung is kept when that
    lowers the held-out error by more than ``model.min_improvement`` (relative, against the kept
    model measured the same way) without raising the BIC; then the rung is fitted in full
    (shape, albedo and its parameters together) as a plain fit of that model would be, from the
@@ -62,7 +65,7 @@ import numpy as np
 from . import lights as L
 from .camera import backproject
 from .config import Config, StageConfig
-from .energy import residuals, to_physical
+from .energy import energy_jit, to_physical
 from .reflectance import Material
 from .losses import robust_residual
 from .render import SceneParams, render
@@ -130,7 +133,13 @@ def directional_deviation(lights, camera, depth, mask, max_points: int = 4096) -
     X = np.asarray(backproject(camera, jnp.asarray(depth)))[np.asarray(mask, bool)]
     if X.shape[0] > max_points:
         X = X[np.linspace(0, X.shape[0] - 1, max_points).astype(int)]
-    X = jnp.asarray(X)
+    ang, spread = _direction_spread(lights, jnp.asarray(X))
+    return {"max_angle_deg": float(ang), "max_irradiance_spread": float(spread)}
+
+
+@eqx.filter_jit
+def _direction_spread(lights, X):
+    """(largest angle in degrees, largest irradiance spread) of :func:`directional_deviation`."""
     centre = jnp.mean(X, 0, keepdims=True)
 
     def one(light):
@@ -141,7 +150,7 @@ def directional_deviation(lights, camera, depth, mask, max_points: int = 4096) -
         return jnp.max(ang), jnp.max(e) / jnp.maximum(jnp.min(e), 1e-30) - 1.0
 
     ang, spread = jax.vmap(one)(lights)
-    return {"max_angle_deg": float(jnp.max(ang)), "max_irradiance_spread": float(jnp.max(spread))}
+    return jnp.max(ang), jnp.max(spread)
 
 
 def _centre(camera, depth, mask):
@@ -240,18 +249,12 @@ def project_albedo(params: SceneParams, problem) -> tuple:
 
 #: most LM steps of a probe
 PROBE_STEPS = 20
-#: most LM steps of the ambient rung's probe (a short fit of everything, warm-started)
-AMBIENT_PROBE_STEPS = 8
+#: the probe variable (not a model's) that scales the shape's relief: log s (:func:`with_relief`)
+RELIEF = "relief"
 
 # compiled once per shape: scoring a rung op by op cost as much as a probe's solve
 _render = eqx.filter_jit(render)
 _project_albedo = eqx.filter_jit(project_albedo)
-
-
-@eqx.filter_jit
-def _total_cost(free, problem):
-    """Σ r² over every residual of the energy."""
-    return sum(jnp.sum(x * x) for x in residuals(free, problem))
 
 
 def _expand_shared(free, problem) -> dict:
@@ -260,11 +263,25 @@ def _expand_shared(free, problem) -> dict:
     return {n: jnp.broadcast_to(v, jnp.shape(problem.init_raw[n])) for n, v in free.items()}
 
 
+def with_relief(params: SceneParams, log_scale, mask) -> SceneParams:
+    """The depth's relief scaled by s = exp(``log_scale``) about its mean z̄ over the mask,
+    z' = z̄ + s·(z − z̄): the shape change that flattens (s < 1) or steepens every normal
+    towards the camera at once."""
+    m = jnp.asarray(mask, params.depth.dtype)
+    zbar = jnp.sum(params.depth * m) / jnp.maximum(jnp.sum(m), 1.0)
+    return eqx.tree_at(lambda p: p.depth, params, zbar + jnp.exp(log_scale) * (params.depth - zbar))
+
+
 def projected_residuals(free, problem):
     """Data residuals (robust when the problem's loss is) with the albedo eliminated by
     :func:`project_albedo`: a function of the global parameters alone (variable projection).
-    A scalar given for a per-light variable is shared by all lights."""
+    A scalar given for a per-light variable is shared by all lights; ``free['relief']`` (a
+    probe's own variable, not a model's) scales the depth's relief (:func:`with_relief`)."""
+    free = dict(free)
+    relief = free.pop(RELIEF, None)
     params = to_physical(_expand_shared(free, problem), problem)
+    if relief is not None:
+        params = with_relief(params, relief, problem.mask)
     a, A, B = project_albedo(params, problem)
     w = problem.weights if A.ndim == 3 else problem.weights[..., None]
     r = jnp.sqrt(w) * (problem.images - (a[None] * A + B))
@@ -305,6 +322,7 @@ class _Ladder:
         self.kept_count = 0  # fits kept so far: probes made from the kept fit are reused until it changes
         self.model: dict | None = None
         self.params: SceneParams | None = None
+        self._references: dict = {}
 
     def _score(self, model, params, problem, free, extra_parameters: int | None = None, l2: bool = False):
         from .fit import _loss_weights
@@ -312,7 +330,7 @@ class _Ladder:
         # the last stage's loss weights (or the squared residuals, ``l2``)
         last = StageConfig(name="score", free=["depth"], loss="l2" if l2 else self.cfg.loss.data)
         problem = eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale))
-        cost = float(_total_cost(free, problem))
+        cost = float(energy_jit(free, problem))
         n = int(np.sum(np.asarray(problem.weights) > 0))
         p = count_parameters(model, params, problem.mask)
         # a probe's BIC counts what it fitted: the kept model's parameters plus its shared values
@@ -361,29 +379,39 @@ class _Ladder:
     def reference(self, model: dict, params: SceneParams) -> tuple:
         """The kept model's held-out error measured as a probe measures it (shape held, albedo
         projected): the (held-out error, BIC) a probe's are compared with."""
-        r = self.projected(model, params)
-        return r.held_out_error, r.bic
+        key = (self.kept_count, _name(model))
+        if params is not self.params or key not in self._references:  # the kept fit's: computed once
+            r = self.projected(model, params)
+            if params is not self.params:
+                return r.held_out_error, r.bic
+            self._references[key] = (r.held_out_error, r.bic)
+        return self._references[key]
 
     def probe(self, model: dict, template: SceneParams, free_names, note: str = "") -> tuple[SceneParams, Rung]:
         """Fit only ``free_names`` (the rung's new globals) with the shape held at ``template``
         and the albedo eliminated (:func:`projected_residuals`)."""
         t0 = time.perf_counter()
-        problem = self._problem(model, template, free_names)
+        names = tuple(n for n in free_names if n != RELIEF)
+        problem = self._problem(model, template, names)
         free0 = {n: jnp.mean(problem.init_raw[n]) if n.startswith("light_") else problem.init_raw[n]
-                 for n in free_names}
+                 for n in names}
+        if RELIEF in free_names:
+            free0[RELIEF] = jnp.zeros((), template.depth.dtype)
         # one or two shared values: 20 steps settle them, or show they drift to the simpler
         # model's boundary (a falloff exponent or radius shrinking to 0), which is the answer
         value, steps = _solve_projected(free0, problem, min(self.cfg.fit.max_steps, PROBE_STEPS))
-        value = _expand_shared(value, problem)
-        params = to_physical(value, problem)
+        relief = value.pop(RELIEF, None)
+        params = to_physical(_expand_shared(value, problem), problem)
+        if relief is not None:
+            params = with_relief(params, relief, problem.mask)
         a, _, _ = _project_albedo(params, problem)
         params = _with_albedo(params, a)
         if self.log:
             self.log(f"  probe {_name(model):<22} {', '.join(free_names)} free, shape held, albedo projected: "
                      f"{int(steps)} steps")
         # scored with the projected albedo in place (the template's albedo is the last fit's)
-        problem = self._problem(model, params, free_names)
-        cost, held, bic, p = self._score(model, params, problem, {n: problem.init_raw[n] for n in free_names},
+        problem = self._problem(model, params, names)
+        cost, held, bic, p = self._score(model, params, problem, {n: problem.init_raw[n] for n in names},
                                          extra_parameters=len(free_names))
         return params, Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
 
@@ -567,13 +595,13 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         key = (lad.kept_count, "ambient")
         if key not in probes:
             # a Lambertian fit absorbs an offset into its shape (a ring of lights sees b much as
-            # normals flattened towards the camera), so with the shape held no offset pays; the
-            # probe is a short fit of everything from the kept one, compared as full fits are
+            # normals flattened towards the camera), so with the shape held no offset pays: the
+            # probe frees the offset and the shape's relief scale (the flattening) together
             cand = dict(lad.model, ambient=True)
-            last = stages_for(cand)[-1].model_copy(update={"name": "ambient_probe", "max_steps": AMBIENT_PROBE_STEPS})
-            probed, rung = lad.fit(cand, lad.params, [last],
-                                   note=f"probe: {AMBIENT_PROBE_STEPS} steps of the whole fit from the kept one")
-            probes[key] = (cand, probed, rung, None, lad.params.lights)
+            ref = lad.reference(lad.model, lad.params)
+            probed, rung = lad.probe(cand, lad.params, ("ambient", RELIEF),
+                                     note="probe: offset and relief scale free, albedo projected")
+            probes[key] = (cand, probed, rung, ref, lad.params.lights)
         return probes[key]
 
     def climb_lights(note=""):

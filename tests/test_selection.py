@@ -121,6 +121,34 @@ def test_projected_albedo_is_the_least_squares_value_per_pixel_or_for_the_object
         assert err(np.asarray(a, np.float64)) < err(np.asarray(a, np.float64) * 1.01)
 
 
+def test_relief_scale_flattens_the_shape_about_its_mean_depth_and_has_exact_gradients():
+    import equinox as eqx
+    from jax.test_util import check_grads
+
+    from sfs_jax.fit import build_problem, initial_params
+    from sfs_jax.geometry import normals_from_depth
+    from sfs_jax.selection import projected_residuals, with_relief
+
+    with jax.enable_x64(True):
+        sc = make_scene(scene="sphere", size=16, num_lights=6, albedo="blobs", seed=3)
+        cfg = config_from_dict({"data": {"size": 16}, "fit": {"init": "truth", "dtype": "float64"}})
+        tmpl, _ = initial_params(sc, cfg, sc.lights)
+        tmpl = jax.tree.map(lambda x: x.astype(jnp.float64) if eqx.is_inexact_array(x) else x, tmpl)
+        m = jnp.asarray(sc.mask)
+        z = np.asarray(tmpl.depth)[sc.mask]
+        assert np.asarray(with_relief(tmpl, 0.0, m).depth)[sc.mask] == pytest.approx(z)  # s = 1: unchanged
+        flat = np.asarray(with_relief(tmpl, np.log(0.5), m).depth)[sc.mask]
+        assert flat.mean() == pytest.approx(z.mean())  # about the mean depth
+        np.testing.assert_allclose(flat - flat.mean(), 0.5 * (z - z.mean()), atol=1e-12)
+        # a flatter relief turns every normal towards the camera (-z): larger |n_z| on average
+        nz = lambda p: np.abs(np.asarray(normals_from_depth(sc.camera, p.depth, m))[sc.mask, 2])  # noqa: E731
+        assert nz(with_relief(tmpl, np.log(0.5), m)).mean() > nz(tmpl).mean()
+        prob = build_problem(sc, cfg, tmpl, ("ambient",))
+        f = lambda b, s: projected_residuals({"ambient": b, "relief": s}, prob)[0]  # noqa: E731
+        check_grads(f, (jnp.asarray(0.01, jnp.float64), jnp.asarray(0.05, jnp.float64)), order=1, modes=("fwd", "rev"))
+        assert np.all(np.isfinite(np.asarray(jax.jacfwd(f, argnums=1)(0.0, 0.0))))
+
+
 def test_auto_with_explicit_stages_is_a_config_error():
     with pytest.raises(ConfigError, match="auto"):
         config_from_dict({"model": {"light": "auto"}, "fit": {"stages": [{"free": ["depth"]}]}})
