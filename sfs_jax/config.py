@@ -142,6 +142,9 @@ class StageConfig(_Strict):
     max_steps: int | None = Field(None, ge=1)
     solver: Literal[SOLVERS] | None = None  # type: ignore[valid-type]
     rounds: int = Field(1, ge=1)
+    #: a robust stage preceded by stages at larger η (graduated non-convexity): "on", "off", or
+    #: "auto" (when the fit so far leaves outliers; see ``loss.gnc``)
+    gnc: Literal["auto", "on", "off"] = "off"
 
     @field_validator("free")
     @classmethod
@@ -193,6 +196,11 @@ class LossConfig(_Strict):
     #: lambda_albedo there; a specular prior, lambda_specular > 0, is annealed by the same factors)
     anneal_lambda: list[float] | None = None
     relative_eta: bool = True
+    #: graduated non-convexity of the generated robust stage (without anneal_eta): "auto"
+    #: anneals η from 8η and 3η when more than 1 % of the L2 warm start's residuals exceed 3η
+    #: (observations the model lacks, e.g. cast shadows, which can leave the L2 fit in a basin
+    #: a Geman–McClure fit at η alone does not leave); "on": always; "off": never
+    gnc: Literal["auto", "on", "off"] = "auto"
 
     @field_validator("anneal_lambda")
     @classmethod

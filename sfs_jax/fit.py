@@ -435,10 +435,53 @@ def default_stages(cfg: Config) -> list[StageConfig]:
     if cfg.loss.data == "geman_mcclure":
         etas = cfg.loss.anneal_eta or [cfg.loss.eta] * (len(lams) if lams else 1)
         many = len(etas) > 1
+        gnc = cfg.loss.gnc if not (cfg.loss.anneal_eta or many) else "off"
         for i, (eta, lam) in enumerate(zip(etas, lams or [None] * len(etas))):
             stages.append(StageConfig(name=f"robust{i if many else ''}", free=free, loss="geman_mcclure", eta=eta,
-                                      **lam_kw(lam)))
+                                      gnc=gnc, **lam_kw(lam)))
     return stages
+
+
+#: graduated non-convexity (a stage's ``gnc``): the robust stage is preceded by stages at these
+#: multiples of its η …
+GNC_ETA_FACTORS = (8.0, 3.0)
+#: … with ``gnc: auto``, when more than this fraction of the residuals exceed GNC_OUTLIER_ETAS·η
+GNC_OUTLIER_FRACTION = 0.01
+GNC_OUTLIER_ETAS = 3.0
+
+
+@eqx.filter_jit
+def outlier_fraction(free: dict, problem: Problem, threshold):
+    """The fraction of the observations (weight > 0) whose image residual |Î − I| exceeds
+    ``threshold`` at ``free``."""
+    l2 = eqx.tree_at(lambda p: p.loss, problem, LossWeights())
+    r = residuals(free, l2)[0]  # √w (Î − I)
+    w = problem.weights if r.ndim == 3 else problem.weights[..., None] * jnp.ones(r.shape[-1:], r.dtype)
+    big = (jnp.abs(r) > threshold * jnp.sqrt(w)) & (w > 0)
+    return jnp.sum(big) / jnp.maximum(jnp.sum(w > 0), 1)
+
+
+def gnc_stages(stage: StageConfig, raw: dict, problem: Problem, cfg: Config, scale: float) -> tuple[list, float | None]:
+    """The stages that run for ``stage``: itself, preceded by its graduated non-convexity
+    stages at η·:data:`GNC_ETA_FACTORS` when ``stage.gnc`` is "on", or "auto" and more than
+    :data:`GNC_OUTLIER_FRACTION` of the residuals at ``raw`` exceed :data:`GNC_OUTLIER_ETAS`·η.
+    Returns (stages, the outlier fraction or None when not measured).
+
+    Measured on the 64² heightfield lit from 50° (39 % of the pixels in a cast shadow in some
+    image, 1 % noise): the L2 warm start ends at 10.9°; Geman–McClure from it at η alone
+    9.7°, annealed from 8η 1.3°; on shadow-free scenes the check finds no outliers (no cost)."""
+    if stage.loss != "geman_mcclure" or stage.gnc == "off":
+        return [stage], None
+    eta = stage.eta or cfg.loss.eta
+    frac = None
+    if stage.gnc == "auto":
+        thr = GNC_OUTLIER_ETAS * eta * (scale if cfg.loss.relative_eta else 1.0)
+        frac = float(outlier_fraction({n: raw[n] for n in stage.free}, eqx.tree_at(lambda p: p.init_raw, problem, raw), thr))
+        if frac <= GNC_OUTLIER_FRACTION:
+            return [stage], frac
+    pre = [stage.model_copy(update={"name": f"{stage.name}_gnc{i}", "eta": eta * f, "gnc": "off"})
+           for i, f in enumerate(GNC_ETA_FACTORS)]
+    return pre + [stage], frac
 
 
 def _loss_weights(stage: StageConfig, cfg: Config, scale: float) -> LossWeights:
@@ -979,8 +1022,13 @@ def _fit_level(scene: Scene, cfg: Config, template: SceneParams, stage_cfgs, log
     for st in stage_cfgs:
         if tag:
             st = st.model_copy(update={"name": f"{st.name}{tag}"})
-        raw, rep = run_stage(st, raw, problem, cfg, scale, log=log, verbose=verbose)
-        reports.append(rep)
+        run, frac = gnc_stages(st, raw, problem, cfg, scale)
+        if len(run) > 1 and log:
+            why = "gnc: on" if frac is None else f"{100 * frac:.1f} % of the residuals exceed {GNC_OUTLIER_ETAS:g}η"
+            log(f"  stage {st.name}: {why}: η annealed from " + ", ".join(f"{f:g}η" for f in GNC_ETA_FACTORS))
+        for s in run:
+            raw, rep = run_stage(s, raw, problem, cfg, scale, log=log, verbose=verbose)
+            reports.append(rep)
     return to_physical(raw, problem), reports
 
 

@@ -16,12 +16,21 @@ __all__ = ["geman_mcclure_residual", "robust_residual", "geman_mcclure", "edge_d
 
 def geman_mcclure(x, eta):
     """ρ_η(x) = x²/(η² + x²)."""
-    return x * x / (eta * eta + x * x)
+    return jnp.square(geman_mcclure_residual(x, eta))
 
 
 def geman_mcclure_residual(x, eta):
-    """x/sqrt(η² + x²): the least-squares residual whose square is ρ_η(x)."""
-    return x / jnp.sqrt(eta * eta + x * x)
+    """x/sqrt(η² + x²): the least-squares residual whose square is ρ_η(x).
+
+    With t = x/η it is t/sqrt(1 + t²) for |t| ≤ 1 and sign(t)/sqrt(1 + 1/t²) beyond, so that
+    neither it nor its derivative overflows: written directly, x² is infinite in float32 for
+    |x| > 1.8e19 (an albedo run off to exp(80) where every observation of a pixel is an
+    outlier), x/∞ gives 0 instead of ±1 and the derivative x·x·∞^(-3/2) gives NaN."""
+    t = x / eta
+    small = jnp.abs(t) <= 1.0
+    ts = jnp.where(small, t, 0.0)  # each branch sees only arguments it is safe for (value and gradient)
+    tl = jnp.where(small, 1.0, t)
+    return jnp.where(small, ts / jnp.sqrt(1.0 + ts * ts), jnp.sign(tl) / jnp.sqrt(1.0 + jnp.square(1.0 / tl)))
 
 
 def robust_residual(x, eta=None):

@@ -22,6 +22,8 @@ def test_defaults_validate():
         ({"model": {"light": "laser"}}, "model.light"),
         ({"fit": {"stages": [{"free": ["depth", "albedoo"]}]}}, "albedoo"),
         ({"data": {"format": "diligent"}}, "data.path is required"),
+        ({"loss": {"gnc": "sometimes"}}, "loss.gnc"),
+        ({"fit": {"stages": [{"free": ["depth"], "gnc": True}]}}, "gnc"),
     ],
 )
 def test_bad_config_names_key(raw, needle):

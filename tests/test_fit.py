@@ -66,6 +66,43 @@ def test_robust_loss_resists_cast_shadows():
     assert gm < 0.5 * l2 and gm < 2.0
 
 
+def test_graduated_non_convexity_where_the_l2_warm_start_leaves_outliers():
+    """loss.gnc auto: cast shadows leave > 1 % of the L2 fit's residuals above 3η, so the robust
+    stage is annealed from 8η and 3η, and ends nearer the surface than at η alone (7.2° against
+    3.9° measured); a shadow-free scene gets no extra stages; gnc: on forces them."""
+    sc = make_scene(scene="heightfield", size=32, num_lights=8, albedo="blobs", light_distance=5.0, noise=0.01,
+                    seed=0, shadows=True, light_polar_deg=60.0)
+    gm = lambda g: _cfg(loss={"data": "geman_mcclure", "gnc": g})  # noqa: E731
+    off = fit_scene(sc, gm("off"), log=None)
+    auto = fit_scene(sc, gm("auto"), log=None)
+    assert [s.name for s in off.stages] == ["l2", "robust"]
+    assert [s.name for s in auto.stages] == ["l2", "robust_gnc0", "robust_gnc1", "robust"]
+    err = lambda r: r.metrics["model_mean_angular_error_deg"]  # noqa: E731
+    assert err(auto) < 0.7 * err(off)
+    clean = make_scene(scene="heightfield", size=32, num_lights=8, albedo="blobs", light_distance=5.0, noise=0.01, seed=0)
+    assert [s.name for s in fit_scene(clean, gm("auto"), log=None).stages] == ["l2", "robust"]
+    assert [s.name for s in fit_scene(clean, gm("on"), log=None).stages] == ["l2", "robust_gnc0", "robust_gnc1", "robust"]
+
+
+def test_geman_mcclure_residual_saturates_without_overflow():
+    """x/sqrt(η² + x²) written directly overflows in float32 beyond |x| ≈ 1.8e19 (value 0, NaN
+    derivative): a pixel whose albedo ran off had stalled every later LM step."""
+    from sfs_jax.losses import geman_mcclure, geman_mcclure_residual
+
+    x = jnp.asarray([-1e38, -3e20, -0.05, 0.0, 0.03, 0.05, 0.2, 3e20, 1e38], jnp.float32)
+    r = np.asarray(geman_mcclure_residual(x, 0.05))
+    assert np.all(np.isfinite(r)) and r[0] == -1.0 and r[-1] == 1.0
+    ref = np.asarray(x, np.float64)[1:-1]
+    np.testing.assert_allclose(r[1:-1], ref / np.sqrt(0.05**2 + ref**2), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(geman_mcclure(x, 0.05)), r * r, rtol=1e-6)
+    g = np.asarray(jax.vmap(jax.grad(lambda t: geman_mcclure_residual(t, 0.05)))(x))
+    assert np.all(np.isfinite(g)) and g[0] == 0.0 and g[3] == pytest.approx(20.0)
+    with jax.enable_x64(True):  # both branches and the seam between them at |x| = η
+        for x0 in (-1.3, -0.05, -0.0499, 0.0, 0.0501, 0.05, 0.4, 7.0):
+            check_grads(lambda t: geman_mcclure_residual(t, 0.05), (jnp.asarray(x0, jnp.float64),), order=2,
+                        modes=["fwd", "rev"], eps=1e-7)
+
+
 def test_light_intensity_refinement_with_gauge(sphere32):
     # intensities off by up to 20%: light 0 is the gauge anchor, the others are refined
     import dataclasses
