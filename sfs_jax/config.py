@@ -126,6 +126,10 @@ class ModelConfig(_Strict):
     directional_tolerance_deg: float = Field(1.0, gt=0.0)
     #: uniform: one albedo (per channel) for the whole object; auto: chosen (uniform ⊂ per pixel)
     albedo: Literal["per_pixel", "uniform", "auto"] = "per_pixel"
+    #: colour images: "rgb" an albedo per channel; "grey" one albedo for every channel (a grey
+    #: object under white lights: the prediction is the same in each channel); auto: chosen
+    #: (grey ⊂ RGB).  Grey images have one channel either way
+    albedo_colour: Literal["rgb", "grey", "auto"] = "rgb"
     specular: Literal["global", "per_pixel"] = "global"
     light_radius_init: float = Field(0.1, gt=0.0)
     shininess_init: float = Field(20.0, gt=0.0)
@@ -277,9 +281,9 @@ class Config(_Strict):
 
     @model_validator(mode="after")
     def _auto_builds_its_stages(self):
-        auto = "auto" in (self.model.light, self.model.reflectance, self.model.albedo)
+        auto = "auto" in (self.model.light, self.model.reflectance, self.model.albedo, self.model.albedo_colour)
         if auto and self.fit.stages:
-            raise ValueError("model.light/reflectance/albedo 'auto' builds its own stages for each candidate model: "
+            raise ValueError("model.light/reflectance/albedo/albedo_colour 'auto' builds its own stages for each candidate model: "
                              "remove fit.stages, or name the model (e.g. model.light: point)")
         if self.loss.anneal_lambda and self.fit.stages:
             raise ValueError("loss.anneal_lambda generates the stages, but fit.stages declares them: remove "

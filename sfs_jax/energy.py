@@ -25,7 +25,7 @@ from ._math import safe_normalize
 from .camera import backproject, view_directions
 from .geometry import _safe_reciprocal, depth_gradients, neighbour_distances, normals_from_gradients
 from .losses import robust_residual, smoothness_residuals
-from .render import SceneParams, shade_images
+from .render import SceneParams, as_channels, shade_images
 
 __all__ = [
     "PIXEL_FIELDS",
@@ -266,7 +266,7 @@ def local_images(z, zu, zv, params: SceneParams, problem: Problem):
 
 def data_residuals_local(z, zu, zv, params: SceneParams, problem: Problem):
     """w · ρ-residual(Î - I) per image and pixel (K, H, W[, C])."""
-    pred = local_images(z, zu, zv, params, problem)
+    pred = as_channels(local_images(z, zu, zv, params, problem), problem.images)
     w = problem.weights
     if pred.ndim == 4:
         w = w[..., None]

@@ -257,6 +257,10 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
         if images.ndim == 4:
             albedo = jnp.repeat(albedo[..., None], images.shape[-1], -1)
     albedo = jnp.where(jnp.isfinite(albedo) & (albedo > 1e-4), albedo, 1e-4)
+    if cfg.model.albedo_colour == "grey" and albedo.ndim == 3:
+        # one albedo for every channel: the least-squares value over the channels of a pixel
+        # is the mean of the per-channel ones weighted by their shading, ≈ their mean
+        albedo = jnp.mean(albedo, -1)
     if cfg.model.albedo == "uniform":
         am = jnp.where(mask if albedo.ndim == 2 else mask[..., None], albedo, jnp.nan)
         albedo = jnp.broadcast_to(jnp.nanmedian(am, axis=(0, 1)), albedo.shape)
@@ -1041,7 +1045,8 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
     started from the one below (:func:`pyramid`, :func:`upsample_field`).  ``init_params``
     (whole-grid parameters, e.g. an earlier fit's) replaces the configured start."""
     scene = attach_depth_prior(scene, cfg)
-    if init_params is None and "auto" in (cfg.model.light, cfg.model.reflectance, cfg.model.albedo):
+    if init_params is None and "auto" in (cfg.model.light, cfg.model.reflectance, cfg.model.albedo,
+                                          cfg.model.albedo_colour):
         from .selection import select_model
 
         return select_model(scene, cfg, log=log)
@@ -1088,9 +1093,9 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
             params, reps = _fit_level(lv, cfg, template, stage_cfgs, log, verbose, tag)
             reports += reps
     mask = jnp.asarray(scene.mask)
-    from .render import render
+    from .render import as_channels, render
 
-    pred = np.asarray(render(params, _as_dtype(scene.camera, dtype), mask))
+    pred = np.asarray(as_channels(render(params, _as_dtype(scene.camera, dtype), mask), scene.images))
     depth = np.asarray(params.depth, np.float32)
     normals = np.asarray(normals_from_depth(_as_dtype(scene.camera, dtype), params.depth, mask), np.float32)
     if cfg.fit.method == "baseline" and ps_normals is not None:
@@ -1108,6 +1113,8 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
     model = {"light": light_model_name(params.lights),
              "reflectance": "lambert" if lobe == "none" else lobe,
              "albedo": cfg.model.albedo, "specular": cfg.model.specular if lobe != "none" else None}
+    if scene.images.ndim == 4:  # colour images: one albedo for every channel, or one per channel
+        model["albedo_colour"] = "grey" if params.material.albedo.ndim == 2 else "rgb"
     if any("ambient" in st.free for st in stage_cfgs):  # an ambient offset was fitted
         model["ambient"] = float(params.material.ambient)
     scores = metrics(scene, depth, normals, albedo, pred)

@@ -61,6 +61,14 @@ def render_terms(params: SceneParams, camera, mask=None, visibility=None):
     return {"images": images, "points": points, "normals": normals, "irradiance": E, "attached": (E > 0) & mask[None]}
 
 
+def as_channels(pred, images):
+    """``pred`` with a channel axis broadcast to match colour ``images`` (K, H, W, C) when the
+    model is grey (a grey albedo: the same prediction in every channel)."""
+    if jnp.ndim(pred) == jnp.ndim(images) - 1:
+        return jnp.broadcast_to(pred[..., None], jnp.shape(images))
+    return pred
+
+
 @eqx.filter_jit
 def render(params: SceneParams, camera, mask=None, visibility=None):
     """Render K images (K, H, W[, C]); zero outside the mask."""

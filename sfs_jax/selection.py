@@ -5,7 +5,10 @@ Families, simplest first (each member contains the one before it):
                  ⊂ sphere (radius free; with the spot falloff when that was kept)
     reflectance  lambert ⊂ + ambient (one offset b for every image) ⊂ blinn_phong with one
                  global specular strength and shininess ⊂ blinn_phong with a specular map
-    albedo       uniform (one value per channel) ⊂ per pixel (``model.albedo: auto``)
+    albedo       uniform (one value per channel) ⊂ per pixel (``model.albedo: auto``);
+                 of colour images, grey (one value for every channel) ⊂ RGB
+                 (``model.albedo_colour: auto``: chosen at the start like the extent, and an
+                 RGB albedo probed again at the chosen fit when grey was kept)
 
 The choice climbs the ladder.  Every full fit uses all images; every ``model.held_out_every``-th
 image (from image 1) is held out of the *probes* and scored on:
@@ -68,7 +71,7 @@ from .config import Config, StageConfig
 from .energy import energy_jit, to_physical
 from .reflectance import Material
 from .losses import robust_residual
-from .render import SceneParams, render
+from .render import SceneParams, as_channels, render
 from .scene import Scene
 from .solvers.dense import dense_levenberg_marquardt
 
@@ -214,7 +217,7 @@ def count_parameters(model: dict, params: SceneParams, mask) -> int:
 def held_out_error(params: SceneParams, scene: Scene, weights, held, eta) -> float:
     """Mean data-term cost per residual over the ``held`` images (ρ_GM with ``eta``, or the
     squared residual when ``eta`` is None)."""
-    pred = np.asarray(_render(params, scene.camera, jnp.asarray(scene.mask)), np.float64)
+    pred = np.asarray(as_channels(_render(params, scene.camera, jnp.asarray(scene.mask)), scene.images), np.float64)
     r = pred - np.asarray(scene.images, np.float64)
     w = np.asarray(weights, np.float64)
     if r.ndim == 4:
@@ -231,20 +234,21 @@ def project_albedo(params: SceneParams, problem) -> tuple:
         a* = Σ_k w_k A_k (I_k − B_k) / Σ_k w_k A_k²
 
     over the images that carry a residual (weights w); a uniform albedo (the problem's
-    ``albedo_per_pixel`` False) sums over the pixels too.  Returns (a*, A, B)."""
+    ``albedo_per_pixel`` False) sums over the pixels too, and a grey albedo of colour images
+    (``params`` with an (H, W) albedo) over the channels.  Returns (a*, A, B)."""
     mat = params.material
     at = lambda v: eqx.tree_at(lambda p: p.material.albedo, params, jnp.broadcast_to(v, jnp.shape(mat.albedo)).astype(mat.albedo.dtype))
-    B = render(at(0.0), problem.camera, problem.mask, problem.visibility)
-    A = render(at(1.0), problem.camera, problem.mask, problem.visibility) - B
-    w = problem.weights if A.ndim == 3 else problem.weights[..., None]
     I = problem.images
-    axes = 0 if problem.albedo_per_pixel else (0, 1, 2)  # a uniform albedo: summed over the pixels too
+    B = as_channels(render(at(0.0), problem.camera, problem.mask, problem.visibility), I)
+    A = as_channels(render(at(1.0), problem.camera, problem.mask, problem.visibility), I) - B
+    w = problem.weights if A.ndim == 3 else problem.weights[..., None]
+    grey = A.ndim == 4 and jnp.ndim(mat.albedo) == 2
+    axes = (0,) if problem.albedo_per_pixel else (0, 1, 2)  # a uniform albedo: summed over the pixels too
+    axes += (3,) if grey else ()
     num, den = jnp.sum(w * A * (I - B), axes), jnp.sum(w * A * A, axes)
-    a = jnp.broadcast_to(num / jnp.maximum(den, 1e-20), A.shape[1:])
-    a = jnp.where(jnp.broadcast_to(den, A.shape[1:]) > 0, jnp.clip(a, 1e-4, None), jnp.asarray(mat.albedo) * jnp.ones_like(a))
-    if jnp.ndim(mat.albedo) == 2 and a.ndim == 3:  # a grey albedo of colour images: the channels' mean
-        a = jnp.mean(a, -1)
-    return a, A, B
+    shape = jnp.shape(mat.albedo) if grey else A.shape[1:]
+    a = jnp.broadcast_to(num / jnp.maximum(den, 1e-20), shape)
+    return jnp.where(jnp.broadcast_to(den, shape) > 0, jnp.clip(a, 1e-4, None), jnp.asarray(mat.albedo) * jnp.ones(shape, a.dtype)), A, B
 
 
 #: most LM steps of a probe
@@ -284,6 +288,7 @@ def projected_residuals(free, problem):
         params = with_relief(params, relief, problem.mask)
     a, A, B = project_albedo(params, problem)
     w = problem.weights if A.ndim == 3 else problem.weights[..., None]
+    a = a[..., None] if a.ndim < A.ndim - 1 else a  # a grey albedo of colour images
     r = jnp.sqrt(w) * (problem.images - (a[None] * A + B))
     return robust_residual(r, problem.loss.eta)
 
@@ -331,7 +336,8 @@ class _Ladder:
         last = StageConfig(name="score", free=["depth"], loss="l2" if l2 else self.cfg.loss.data)
         problem = eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale))
         cost = float(energy_jit(free, problem))
-        n = int(np.sum(np.asarray(problem.weights) > 0))
+        # residuals: the observations that carry one, times the colour channels
+        n = int(np.sum(np.asarray(problem.weights) > 0)) * (problem.images.shape[-1] if problem.images.ndim == 4 else 1)
         p = count_parameters(model, params, problem.mask)
         # a probe's BIC counts what it fitted: the kept model's parameters plus its shared values
         p_fit = p if extra_parameters is None else count_parameters(self.model, params, problem.mask) + extra_parameters
@@ -447,13 +453,16 @@ def _name(model: dict) -> str:
     if refl != "lambert" and model.get("specular") == "per_pixel":
         refl += "+specular_map"
     albedo = ", uniform albedo" if model.get("albedo") == "uniform" else ""
+    if model.get("albedo_colour") == "grey":
+        albedo += ", grey albedo"
     return f"{model['light']}/{refl}{albedo}"
 
 
 def _config_for(cfg: Config, model: dict) -> Config:
     m = cfg.model.model_copy(update={"light": "data", "reflectance": model["reflectance"],
                                      "specular": model.get("specular", "global"),
-                                     "albedo": model.get("albedo", "per_pixel")})
+                                     "albedo": model.get("albedo", "per_pixel"),
+                                     "albedo_colour": model.get("albedo_colour", "rgb")})
     return cfg.model_copy(update={"model": m})
 
 
@@ -504,6 +513,10 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     model = {"light": light_model_name(lights), "reflectance": refl0,
              "specular": cfg.model.specular if refl0 != "lambert" else None,
              "albedo": "per_pixel" if albedo_auto else cfg.model.albedo, "ambient": False}
+    colour = sc.images.ndim == 4
+    colour_auto = colour and cfg.model.albedo_colour == "auto"
+    if colour:
+        model["albedo_colour"] = "rgb" if colour_auto else cfg.model.albedo_colour
     cfg0 = _config_for(cfg, model)
     template, _ = initial_params(sc, cfg0, lights)
     template = _as_dtype(template, dtype)
@@ -523,6 +536,21 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
             lights = richer_lights(lights, "directional", centre)
             template = eqx.tree_at(lambda p: p.lights, template, lights)
             model["light"] = "directional"
+
+    if colour_auto:
+        # grey ⊂ RGB, judged like the albedo's extent below, and first: one albedo for every
+        # channel (a grey object under white lights) against one per channel
+        grey_t = _with_albedo(template, jnp.mean(template.material.albedo, -1))
+        grey = lad.projected(dict(model, albedo_colour="grey"), grey_t, l2=True,
+                             note="at the start: one albedo for every channel, projected (L2 scores)")
+        rgb = lad.projected(dict(model, albedo_colour="rgb"), template, l2=True,
+                            note="at the start: an albedo per channel, projected (L2 scores)")
+        rgb_pays = lad.pays(rgb, (grey.held_out_error, grey.bic))
+        (rgb if rgb_pays else grey).note += "; chosen for the first fit"
+        if not rgb_pays:
+            model["albedo_colour"], template = "grey", grey_t
+        lad.rungs += [grey, rgb]
+        say(_rung_line(grey) + "\n" + _rung_line(rgb))
 
     if albedo_auto:
         # uniform ⊂ per pixel, judged before any fit at the least-squares start (both albedos
@@ -688,6 +716,15 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
                 full.note += "; the per-pixel fit pays against it" if ok else "; diverged"
                 lad.rungs.append(full)  # the per-pixel fit stays the result (lad.kept_result)
             say(_rung_line(uni) + "\n" + _rung_line(full))
+
+    if colour_auto and lad.model.get("albedo_colour") == "grey":
+        # the grey albedo kept: one per channel probed at the chosen shape (projection alone)
+        cand = dict(lad.model, albedo_colour="rgb")
+        channels = sc.images.shape[-1]
+        rgb_t = _with_albedo(lad.params, jnp.repeat(lad.params.material.albedo[..., None], channels, -1))
+        base = lad.projected(lad.model, lad.params, l2=True)
+        rung = lad.projected(cand, rgb_t, l2=True, note="probe at the chosen fit: an albedo per channel, projected (L2 scores)")
+        consider(cand, None, rung, (base.held_out_error, base.bic), lad.params.lights)
 
     # every full fit was on all images: the last kept one is the result
     chosen = lad.model

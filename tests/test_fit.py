@@ -152,6 +152,41 @@ def test_energy_gradients(robust):
         check_grads(e, (free,), order=2, modes=["fwd", "rev"], eps=1e-6, atol=1e-4, rtol=1e-4)
 
 
+def test_grey_albedo_of_colour_images_gradients_and_fit():
+    """model.albedo_colour: grey — one albedo (H, W) predicting every channel of colour images:
+    check_grads of its energy; on a grey object seen in colour it fits as well as an albedo per
+    channel with a third of the albedo values, on a coloured object it cannot."""
+    import dataclasses
+
+    import equinox as eqx
+
+    with jax.enable_x64(True):
+        sc = make_scene(scene="heightfield", size=8, num_lights=4, albedo="blobs", channels=3, dtype=np.float64)
+        cfg = _cfg(data={"size": 8}, model={"albedo_colour": "grey"}, fit={"dtype": "float64", "init": "truth"})
+        tmpl, _ = initial_params(sc, cfg, sc.lights)
+        tmpl = jax.tree.map(lambda x: x.astype(jnp.float64) if eqx_inexact(x) else x, tmpl)
+        assert tmpl.material.albedo.shape == (8, 8)
+        prob = build_problem(sc, cfg, tmpl, ("depth", "albedo"))
+        prob = eqx.tree_at(lambda p: p.loss, prob, LossWeights(eta=0.05, lambda_albedo=0.1, eta_albedo=0.1))
+        assert residuals({}, prob)[0].shape == sc.images.shape
+        free = {n: prob.init_raw[n] + 1e-3 for n in ("depth", "albedo")}
+        check_grads(lambda f: sum(jnp.sum(r * r) for r in residuals(f, prob)), (free,), order=2,
+                    modes=["fwd", "rev"], eps=1e-6, atol=1e-4, rtol=1e-4)
+    grey_obj = make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", noise=0.002)
+    grey_obj = dataclasses.replace(grey_obj, images=np.repeat(grey_obj.images[..., None], 3, -1))
+    colour_obj = make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", noise=0.002, channels=3)
+    fits = {(name, col): fit_scene(sc, _cfg(model={"albedo_colour": col}), log=None)
+            for name, sc in (("grey", grey_obj), ("colour", colour_obj)) for col in ("grey", "rgb")}
+    g = fits["grey", "grey"]
+    assert g.albedo.shape == (32, 32) and g.model["albedo_colour"] == "grey"
+    assert g.images.shape == grey_obj.images.shape  # the prediction in every channel
+    assert fits["grey", "rgb"].model["albedo_colour"] == "rgb"
+    err = lambda r: r.metrics["model_mean_angular_error_deg"]  # noqa: E731
+    assert err(g) < 0.5 and err(g) <= err(fits["grey", "rgb"]) + 0.01  # 0.2 % noise: ~0.16° either way
+    assert g.stages[-1].cost == pytest.approx(fits["grey", "rgb"].stages[-1].cost, rel=0.05)
+    assert fits["colour", "grey"].stages[-1].cost > 10 * fits["colour", "rgb"].stages[-1].cost
+
+
 def test_uniform_albedo_energy_gradients_and_fit():
     """model.albedo: uniform — one raw value broadcast over the object, check_grads of the energy
     with it and an ambient offset free; a fit of uniform-albedo data recovers the value."""

@@ -208,6 +208,27 @@ def test_auto_picks_a_uniform_albedo_and_an_ambient_offset_where_the_scene_has_t
 
 
 @pytest.mark.slow
+def test_auto_picks_a_grey_albedo_for_a_grey_object_in_colour_images_and_rgb_for_a_coloured_one():
+    import dataclasses
+
+    cfg = config_from_dict({"model": {"light": "point", "reflectance": "lambert", "albedo_colour": "auto"},
+                            "fit": {"max_steps": 30}})
+    grey = make_scene(scene="sphere", size=SIZE, num_lights=8, albedo="blobs", seed=0, noise=0.002)
+    grey = dataclasses.replace(grey, images=np.repeat(grey.images[..., None], 3, -1))
+    res = fit_scene(grey, cfg, log=None)
+    table = ladder_table(res.model["ladder"])
+    assert res.model["albedo_colour"] == "grey" and res.albedo.shape == (SIZE, SIZE), table
+    assert _kept(res.model["ladder"])[-1] == "point/lambert, grey albedo", table
+    # an albedo per channel was probed again at the chosen fit and did not pay
+    assert "probe at the chosen fit: an albedo per channel" in table
+    colour = make_scene(scene="sphere", size=SIZE, num_lights=8, albedo="blobs", seed=0, noise=0.002, channels=3)
+    res = fit_scene(colour, cfg, log=None)
+    table = ladder_table(res.model["ladder"])
+    assert res.model["albedo_colour"] == "rgb" and res.albedo.shape == (SIZE, SIZE, 3), table
+    assert res.metrics["model_mean_angular_error_deg"] < 0.5
+
+
+@pytest.mark.slow
 def test_auto_picks_the_sphere_model_for_large_area_lights():
     res = _select(light="sphere", light_radius=1.5, light_distance=5.0)
     assert res.model["light"] == "sphere", ladder_table(res.model["ladder"])
