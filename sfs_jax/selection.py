@@ -382,6 +382,19 @@ class _Ladder:
         cost, held, bic, p = self._score(model, params, problem, {}, l2=l2)
         return Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
 
+    def start_choice(self, simple: dict, simple_params, rich: dict, rich_params, what_simple: str, what_rich: str) -> bool:
+        """Two albedo models at the start, each projected there and scored by squared residuals
+        (:meth:`projected`): whether the richer one pays.  Both become rungs; the chosen one's
+        note says so."""
+        a = self.projected(simple, simple_params, l2=True, note=f"at the start: {what_simple} (L2 scores)")
+        b = self.projected(rich, rich_params, l2=True, note=f"at the start: {what_rich} (L2 scores)")
+        pays = self.pays(b, (a.held_out_error, a.bic))
+        (b if pays else a).note += "; chosen for the first fit"
+        self.rungs += [a, b]
+        if self.log:
+            self.log(_rung_line(a) + "\n" + _rung_line(b))
+        return pays
+
     def reference(self, model: dict, params: SceneParams) -> tuple:
         """The kept model's held-out error measured as a probe measures it (shape held, albedo
         projected): the (held-out error, BIC) a probe's are compared with."""
@@ -541,29 +554,16 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         # grey ⊂ RGB, judged like the albedo's extent below, and first: one albedo for every
         # channel (a grey object under white lights) against one per channel
         grey_t = _with_albedo(template, jnp.mean(template.material.albedo, -1))
-        grey = lad.projected(dict(model, albedo_colour="grey"), grey_t, l2=True,
-                             note="at the start: one albedo for every channel, projected (L2 scores)")
-        rgb = lad.projected(dict(model, albedo_colour="rgb"), template, l2=True,
-                            note="at the start: an albedo per channel, projected (L2 scores)")
-        rgb_pays = lad.pays(rgb, (grey.held_out_error, grey.bic))
-        (rgb if rgb_pays else grey).note += "; chosen for the first fit"
-        if not rgb_pays:
+        if not lad.start_choice(dict(model, albedo_colour="grey"), grey_t, dict(model, albedo_colour="rgb"), template,
+                                "one albedo for every channel, projected", "an albedo per channel, projected"):
             model["albedo_colour"], template = "grey", grey_t
-        lad.rungs += [grey, rgb]
-        say(_rung_line(grey) + "\n" + _rung_line(rgb))
 
     if albedo_auto:
         # uniform ⊂ per pixel, judged before any fit at the least-squares start (both albedos
         # projected there): a textured object skips the uniform fit it would not keep
-        uni = lad.projected(dict(model, albedo="uniform"), template, l2=True,
-                            note="at the start: albedo projected, uniform (L2 scores)")
-        per = lad.projected(dict(model, albedo="per_pixel"), template, l2=True,
-                            note="at the start: albedo projected per pixel (L2 scores)")
-        per_pays = lad.pays(per, (uni.held_out_error, uni.bic))
-        (per if per_pays else uni).note += "; chosen for the first fit"
+        per_pays = lad.start_choice(dict(model, albedo="uniform"), template, dict(model, albedo="per_pixel"), template,
+                                    "albedo projected, uniform", "albedo projected per pixel")
         model["albedo"] = "per_pixel" if per_pays else "uniform"
-        lad.rungs += [uni, per]
-        say(_rung_line(uni) + "\n" + _rung_line(per))
 
     def stages_for(m):
         return _stages(cfg, m.get("specular") == "per_pixel", _rung_globals(m))
