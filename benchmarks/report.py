@@ -56,6 +56,12 @@ KNOWN = {
                   "The structured LM against scipy's TRF with the exact sparse Jacobian on the same residuals, one run "
                   "(noise-free sphere, blob albedo, 8 near point lights, L2, from the least-squares start; both solvers "
                   "stop at the listed rtol; lm: median of the repeats after compilation)."),
+    "cast_shadows": ("Cast shadows the model lacks",
+                     "The 64² heightfield lit from steeper and steeper angles (longer cast shadows), 1 % noise: L2 and "
+                     "Geman–McClure (default stages, graduated non-convexity where the L2 fit leaves outliers) "
+                     "against the same scene without shadows; accepted where ≥ 30 % of the pixels are shadowed "
+                     "in some image and Geman–McClure stays within 2× its shadow-free error "
+                     "(`python benchmarks/cast_shadows.py`)."),
     "forward": ("Forward model", "Forward and forward+VJP render time (benchmarks/forward.py)."),
     "real_data": ("Real data", "Least squares against the fit on the shared real captures (benchmarks/real_data.py)."),
 }
@@ -106,6 +112,12 @@ COLUMNS = {
                   ("fit s", "fit_s", ".3g"), ("repeats", "repeats", "d"), ("compile s", "compile_s", ".3g"),
                   ("steps", "steps", "d"), ("err vs model °", "model_mean_angular_error_deg", ".4f"),
                   ("depth rel RMSE", "depth_rel_rmse", ".2e"), ("rtol", "rtol", ".0e"), ("result", "result", "s")],
+    "cast_shadows": [("polar °", "light_polar_deg", ".0f"), ("shadowed pixels", "shadowed_pixels", ".0%"),
+                     ("shadowed observations", "shadowed_observations", ".1%"), ("L2 °", "l2_deg", ".3f"),
+                     ("GM °", "gm_deg", ".3f"), ("L2 no shadows °", "l2_no_shadows_deg", ".3f"),
+                     ("GM no shadows °", "gm_no_shadows_deg", ".3f"), ("GM ratio", "gm_ratio", ".2f"),
+                     ("GM stages", lambda r: ", ".join(x.split(":")[0] for x in r.get("gm_stages") or []), "s"),
+                     ("accepted", "accepted", "s")],
     "forward": [("size", "size", "d"), ("lights", "lights", "d"), ("lobe", "lobe", "s"), ("dtype", "dtype", "s"),
                 ("forward ms", "_fwd_ms", ".3g"), ("fwd+VJP ms", "_vjp_ms", ".3g"),
                 ("fwd s/(Mpx·light)", "forward_s_per_mpx_light", ".3g"),

@@ -35,7 +35,6 @@ from .energy import (
     PIXEL_FIELDS,
     LossWeights,
     Problem,
-    energy_jit,
     gauge_anchors,
     residuals,
     to_physical,
@@ -43,6 +42,7 @@ from .energy import (
     uniform_albedo_raw,
 )
 from .geometry import normals_from_depth
+from .losses import robust_residual
 from .reflectance import Material
 from .render import SceneParams
 from .scene import DataError, Scene
@@ -455,21 +455,30 @@ GNC_OUTLIER_ETAS = 3.0
 
 
 @eqx.filter_jit
-def outlier_fraction(free: dict, problem: Problem, threshold):
-    """The fraction of the observations (weight > 0) whose image residual |Î − I| exceeds
-    ``threshold`` at ``free``."""
-    l2 = eqx.tree_at(lambda p: p.loss, problem, LossWeights())
-    r = residuals(free, l2)[0]  # √w (Î − I)
+def energy_and_outliers(free: dict, problem: Problem, threshold):
+    """(E, the fraction of the observations (weight > 0) whose image residual |Î − I| exceeds
+    ``threshold``) at ``free``: one program for a stage's final cost and the outlier check of
+    graduated non-convexity.  The data residual is √w·ρ(Î − I) with ρ increasing, so
+    |Î − I| > t exactly where |r| > √w·ρ(t)."""
+    res = residuals(free, problem)
+    r = res[0]
     w = problem.weights if r.ndim == 3 else problem.weights[..., None] * jnp.ones(r.shape[-1:], r.dtype)
-    big = (jnp.abs(r) > threshold * jnp.sqrt(w)) & (w > 0)
-    return jnp.sum(big) / jnp.maximum(jnp.sum(w > 0), 1)
+    t = robust_residual(jnp.asarray(threshold, r.dtype), problem.loss.eta)
+    big = (jnp.abs(r) > t * jnp.sqrt(w)) & (w > 0)
+    return sum(jnp.sum(x * x) for x in res), jnp.sum(big) / jnp.maximum(jnp.sum(w > 0), 1)
 
 
-def gnc_stages(stage: StageConfig, raw: dict, problem: Problem, cfg: Config, scale: float) -> tuple[list, float | None]:
+def _outlier_threshold(eta: float, cfg: Config, scale: float) -> float:
+    return GNC_OUTLIER_ETAS * eta * (scale if cfg.loss.relative_eta else 1.0)
+
+
+def gnc_stages(stage: StageConfig, raw: dict, problem: Problem, cfg: Config, scale: float,
+               previous: StageReport | None = None) -> tuple[list, float | None]:
     """The stages that run for ``stage``: itself, preceded by its graduated non-convexity
     stages at η·:data:`GNC_ETA_FACTORS` when ``stage.gnc`` is "on", or "auto" and more than
-    :data:`GNC_OUTLIER_FRACTION` of the residuals at ``raw`` exceed :data:`GNC_OUTLIER_ETAS`·η.
-    Returns (stages, the outlier fraction or None when not measured).
+    :data:`GNC_OUTLIER_FRACTION` of the residuals at ``raw`` exceed :data:`GNC_OUTLIER_ETAS`·η
+    (the ``previous`` stage's own count when it measured at this η, as run_stage does at the
+    configured one).  Returns (stages, the outlier fraction or None when not measured).
 
     Measured on the 64² heightfield lit from 50° (39 % of the pixels in a cast shadow in some
     image, 1 % noise): the L2 warm start ends at 10.9°; Geman–McClure from it at η alone
@@ -479,8 +488,11 @@ def gnc_stages(stage: StageConfig, raw: dict, problem: Problem, cfg: Config, sca
     eta = stage.eta or cfg.loss.eta
     frac = None
     if stage.gnc == "auto":
-        thr = GNC_OUTLIER_ETAS * eta * (scale if cfg.loss.relative_eta else 1.0)
-        frac = float(outlier_fraction({n: raw[n] for n in stage.free}, eqx.tree_at(lambda p: p.init_raw, problem, raw), thr))
+        if previous is not None and previous.outliers is not None and eta == cfg.loss.eta:
+            frac = previous.outliers
+        else:
+            prob = eqx.tree_at(lambda p: p.init_raw, problem, raw)
+            frac = float(energy_and_outliers({n: raw[n] for n in stage.free}, prob, _outlier_threshold(eta, cfg, scale))[1])
         if frac <= GNC_OUTLIER_FRACTION:
             return [stage], frac
     pre = [stage.model_copy(update={"name": f"{stage.name}_gnc{i}", "eta": eta * f, "gnc": "off"})
@@ -529,6 +541,9 @@ class StageReport:
     cost: float
     seconds: float
     compile_seconds: float
+    #: the fraction of the observations whose image residual exceeds 3 η (the configured η) at
+    #: the stage's end: the outlier check of graduated non-convexity (``loss.gnc``)
+    outliers: float | None = None
 
 
 def _verbose_printer(name: str, every: int = 1):
@@ -707,8 +722,8 @@ def run_stage(stage: StageConfig, raw: dict, base_problem: Problem, cfg: Config,
             total_t += dt
             comp_t += ct
     problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
-    cost = float(energy_jit({n: raw[n] for n in names}, problem))
-    rep = StageReport(stage.name, list(names), kind, steps, res, cost, total_t, comp_t)
+    cost, outliers = energy_and_outliers({n: raw[n] for n in names}, problem, _outlier_threshold(cfg.loss.eta, cfg, scale))
+    rep = StageReport(stage.name, list(names), kind, steps, res, float(cost), total_t, comp_t, float(outliers))
     if log:
         log(f"  stage {stage.name:<10} solver {kind:<11} steps {steps:4d}  cost {cost:.4e}  "
             f"fit {total_t:7.2f} s  compile {comp_t:6.2f} s  ({res})")
@@ -1026,7 +1041,7 @@ def _fit_level(scene: Scene, cfg: Config, template: SceneParams, stage_cfgs, log
     for st in stage_cfgs:
         if tag:
             st = st.model_copy(update={"name": f"{st.name}{tag}"})
-        run, frac = gnc_stages(st, raw, problem, cfg, scale)
+        run, frac = gnc_stages(st, raw, problem, cfg, scale, reports[-1] if reports else None)
         if len(run) > 1 and log:
             why = "gnc: on" if frac is None else f"{100 * frac:.1f} % of the residuals exceed {GNC_OUTLIER_ETAS:g}η"
             log(f"  stage {st.name}: {why}: η annealed from " + ", ".join(f"{f:g}η" for f in GNC_ETA_FACTORS))
