@@ -57,6 +57,7 @@ __all__ = [
     "attenuation",
     "stack",
     "num_lights",
+    "area_point_limit",
 ]
 
 
@@ -655,6 +656,25 @@ class PolygonLight(Light):
         l, r = to_light(centroid, points)
         emit = jnp.maximum(-dot(l, safe_normalize(an)), 0.0)
         return l, self.radiance * safe_norm(an) * emit / jnp.maximum(r * r, eps_for(r))
+
+
+def area_point_limit(lights):
+    """The point light a flat area light becomes far away (R/r → 0): at the disc's centre
+    (the polygon's centroid) with the emitter's cosine as its falloff (a power falloff of
+    exponent 1 about the emission normal) and the radiant intensity along it — I0 for a disc,
+    L·A for a polygon of area A.  What both lights' ``specular_source`` already uses."""
+    if isinstance(lights, DiscLight):
+        position, axis, intensity = lights.position, lights.axis, lights.intensity
+    elif isinstance(lights, PolygonLight):
+        an = polygon_area_normal(lights.vertices)
+        position, axis = jnp.mean(lights.vertices, -2), safe_normalize(an)
+        intensity = lights.radiance * safe_norm(an)
+    else:
+        raise TypeError(f"area_point_limit takes disc or polygon lights, not {type(lights).__name__}")
+    ones = jnp.ones(jnp.shape(intensity), jnp.result_type(intensity))
+    falloff = PowerFalloff(axis, ones, -ones, 0.02 * ones)
+    return PointLight(position, intensity, jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], ones.dtype), jnp.shape(position)),
+                      falloff)
 
 
 # --------------------------------------------------------------------------- hemisphere light

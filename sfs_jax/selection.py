@@ -207,7 +207,7 @@ def count_parameters(model: dict, params: SceneParams, mask) -> int:
         n += 1
     if model["reflectance"] != "lambert":
         n += (m if model.get("specular") == "per_pixel" else 1) + 1
-    if model["light"] in ("spot",) or isinstance(getattr(params.lights, "falloff", None), L.PowerFalloff):
+    if model["light"] == "spot" or model.get("spot"):  # (a declared area light's point limit fits no falloff)
         n += 4 * k
     if model["light"] == "sphere":
         n += k
@@ -253,8 +253,11 @@ def project_albedo(params: SceneParams, problem) -> tuple:
 
 #: most LM steps of a probe
 PROBE_STEPS = 20
-#: the probe variable (not a model's) that scales the shape's relief: log s (:func:`with_relief`)
+#: probe variables (not a model's): log s of the shape's relief scale (:func:`with_relief`) and
+#: of its distance from the camera (z' = s·z)
 RELIEF = "relief"
+DEPTH_SCALE = "depth_scale"
+SHAPE_PROBES = (RELIEF, DEPTH_SCALE)
 
 # compiled once per shape: scoring a rung op by op cost as much as a probe's solve
 _render = eqx.filter_jit(render)
@@ -276,16 +279,24 @@ def with_relief(params: SceneParams, log_scale, mask) -> SceneParams:
     return eqx.tree_at(lambda p: p.depth, params, zbar + jnp.exp(log_scale) * (params.depth - zbar))
 
 
+def _reshape(params: SceneParams, shape: dict, mask) -> SceneParams:
+    """``params`` with a probe's shape variables applied: the relief scale, then the distance."""
+    if RELIEF in shape:
+        params = with_relief(params, shape[RELIEF], mask)
+    if DEPTH_SCALE in shape:
+        params = eqx.tree_at(lambda p: p.depth, params, params.depth * jnp.exp(shape[DEPTH_SCALE]))
+    return params
+
+
 def projected_residuals(free, problem):
     """Data residuals (robust when the problem's loss is) with the albedo eliminated by
     :func:`project_albedo`: a function of the global parameters alone (variable projection).
     A scalar given for a per-light variable is shared by all lights; ``free['relief']`` (a
-    probe's own variable, not a model's) scales the depth's relief (:func:`with_relief`)."""
+    probe's own variable, not a model's) scales the depth's relief (:func:`with_relief`),
+    ``free['depth_scale']`` its distance from the camera."""
     free = dict(free)
-    relief = free.pop(RELIEF, None)
-    params = to_physical(_expand_shared(free, problem), problem)
-    if relief is not None:
-        params = with_relief(params, relief, problem.mask)
+    shape = {n: free.pop(n) for n in SHAPE_PROBES if n in free}
+    params = _reshape(to_physical(_expand_shared(free, problem), problem), shape, problem.mask)
     a, A, B = project_albedo(params, problem)
     w = problem.weights if A.ndim == 3 else problem.weights[..., None]
     a = a[..., None] if a.ndim < A.ndim - 1 else a  # a grey albedo of colour images
@@ -367,7 +378,7 @@ class _Ladder:
 
         cfg = _config_for(self.cfg, model)
         problem = build_problem(self.train, cfg, template, tuple(dict.fromkeys(names)))
-        last = StageConfig(name="probe", free=list(names), loss=self.cfg.loss.data)
+        last = StageConfig(name="probe", free=list(names) or ["depth"], loss=self.cfg.loss.data)  # (its loss weights)
         return eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale))
 
     def projected(self, model: dict, params: SceneParams, note: str = "", l2: bool = False) -> Rung:
@@ -410,19 +421,16 @@ class _Ladder:
         """Fit only ``free_names`` (the rung's new globals) with the shape held at ``template``
         and the albedo eliminated (:func:`projected_residuals`)."""
         t0 = time.perf_counter()
-        names = tuple(n for n in free_names if n != RELIEF)
+        names = tuple(n for n in free_names if n not in SHAPE_PROBES)
         problem = self._problem(model, template, names)
         free0 = {n: jnp.mean(problem.init_raw[n]) if n.startswith("light_") else problem.init_raw[n]
                  for n in names}
-        if RELIEF in free_names:
-            free0[RELIEF] = jnp.zeros((), template.depth.dtype)
+        free0.update({n: jnp.zeros((), template.depth.dtype) for n in free_names if n in SHAPE_PROBES})
         # one or two shared values: 20 steps settle them, or show they drift to the simpler
         # model's boundary (a falloff exponent or radius shrinking to 0), which is the answer
         value, steps = _solve_projected(free0, problem, min(self.cfg.fit.max_steps, PROBE_STEPS))
-        relief = value.pop(RELIEF, None)
-        params = to_physical(_expand_shared(value, problem), problem)
-        if relief is not None:
-            params = with_relief(params, relief, problem.mask)
+        shape = {n: value.pop(n) for n in SHAPE_PROBES if n in value}
+        params = _reshape(to_physical(_expand_shared(value, problem), problem), shape, problem.mask)
         a, _, _ = _project_albedo(params, problem)
         params = _with_albedo(params, a)
         if self.log:
@@ -515,15 +523,18 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     light_auto, refl_auto = cfg.model.light == "auto", cfg.model.reflectance == "auto"
     data_lights = _as_dtype(sc.lights, dtype)
     point_like = isinstance(data_lights, (L.PointLight, L.SphereLight))
+    # a rig that declares flat area lights: their point limit first, the declared lights the rung
+    area_declared = light_auto and isinstance(data_lights, (L.DiscLight, L.PolygonLight))
 
     # the start: lights from the data (or the configured model), Lambert when reflectance is auto
     if light_auto:
-        lights = richer_lights(data_lights, "point", None) if point_like else data_lights
+        lights = (richer_lights(data_lights, "point", None) if point_like else
+                  L.area_point_limit(data_lights) if area_declared else data_lights)
     else:
         lights = _as_dtype(model_lights(sc.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
     refl0 = "lambert" if refl_auto else cfg.model.reflectance
     albedo_auto = cfg.model.albedo == "auto"
-    model = {"light": light_model_name(lights), "reflectance": refl0,
+    model = {"light": "point" if area_declared else light_model_name(lights), "reflectance": refl0,
              "specular": cfg.model.specular if refl0 != "lambert" else None,
              "albedo": "per_pixel" if albedo_auto else cfg.model.albedo, "ambient": False}
     colour = sc.images.ndim == 4
@@ -534,7 +545,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     template, _ = initial_params(sc, cfg0, lights)
     template = _as_dtype(template, dtype)
 
-    if light_auto and point_like:
+    if light_auto and (point_like or area_declared):
         dev = directional_deviation(lights, sc.camera, template.depth, sc.mask)
         directional = (dev["max_angle_deg"] < cfg.model.directional_tolerance_deg
                        and dev["max_irradiance_spread"] < 0.02)
@@ -650,7 +661,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     # an ambient offset and an area light's wrap past the terminator both brighten the dim
     # side: whichever probe explains more of the held-out images is climbed first, and the other
     # is probed again from it
-    climb_point = light_auto and model["light"] == "point"
+    climb_point = light_auto and model["light"] == "point" and not area_declared
     ambient_first = False
     if refl_auto and climb_point:
         def gain(probe):  # held-out error relative to the kept model measured as the probe was
@@ -662,8 +673,21 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         ambient_first = gain(probe_ambient()) < gain(probe_light("sphere"))
     if refl_auto and ambient_first:
         climb_ambient()
+    def climb_area(note=""):
+        # the declared discs or polygons against their point limit: nothing else to fit (the rig
+        # gives their size), the shape held but for its distance from the camera (a point model
+        # of area-lit data moves the object towards the lights), the albedo projected
+        cand = dict(lad.model, light=light_model_name(data_lights))
+        ref = lad.reference(lad.model, lad.params)
+        _, rung = lad.probe(cand, eqx.tree_at(lambda p: p.lights, lad.params, data_lights), (DEPTH_SCALE,),
+                            note="probe: the declared area lights, the shape's distance free, albedo projected" + note)
+        consider(cand, None, rung, ref, data_lights)
+
     if climb_point:
         climb_lights()
+    climb_area_lights = area_declared and lad.model["light"] == "point"
+    if climb_area_lights:
+        climb_area()
     lights_climbed = lad.model["light"]
 
     if refl_auto:
@@ -690,7 +714,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         # highlights the Lambertian rungs misfit can hide what the lights need: with the lobe
         # kept and the lights still point lights, their rungs are probed once more
         if lad.model["reflectance"] != "lambert" and light_auto and lights_climbed == "point":
-            climb_lights(note=" (again, with the lobe)")
+            (climb_area if climb_area_lights else climb_lights)(note=" (again, with the lobe)")
 
     if albedo_auto and lad.model["albedo"] == "per_pixel":
         # the start can favour a per-pixel albedo that only absorbed the start's shape error (an
@@ -732,6 +756,8 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     t_sel = time.perf_counter() - t_start
     result = lad.kept_result
     result.model.setdefault("ambient", False)  # the fitted offset when the chosen model has one
+    # the ladder's name: a declared disc's point limit is a point light (with the emitter's cosine)
+    result.model["light"] = chosen["light"]
     result.model.update({"selected": True, "ladder": [dataclasses.asdict(r) for r in lad.rungs],
                          "held_out_images": [int(i) for i in np.nonzero(lad.held)[0]],
                          "selection_s": t_sel})

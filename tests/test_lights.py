@@ -538,6 +538,28 @@ def test_polygon_far_field_and_specular_source(x64):
     np.testing.assert_allclose(e, ep, rtol=1e-10)
 
 
+def test_area_point_limit_is_the_far_field_of_stacked_discs_and_polygons(x64):
+    """area_point_limit: a rig of discs or polygons as the point lights they become far away."""
+    from sfs_jax.lights import area_point_limit, stack
+
+    rng = np.random.default_rng(5)
+    X = jnp.asarray(rng.normal(size=(20, 3)) * 0.2 + [0, 0, 4.0])
+    n = -X / jnp.linalg.norm(X, axis=-1, keepdims=True)
+    axes = [np.array([0.2, 0.1, 1.0]), np.array([-0.3, 0.2, 1.0])]
+    discs = stack([DiscLight(c, a, 1e-3, i) for c, a, i in zip(([0, 0, 0.0], [0.5, 0, 0.0]), axes, (2.0, 3.0))])
+    h = 1e-3
+    sq = np.array([[-h, -h, 0.0], [h, -h, 0.0], [h, h, 0.0], [-h, h, 0.0]])
+    polys = stack([PolygonLight(sq + [0.2, 0.0, 0.0], 5.0), PolygonLight(sq - [0.0, 0.3, 0.0], 4.0)])
+    for rig in (discs, polys):
+        pts = area_point_limit(rig)
+        assert isinstance(pts, PointLight) and pts.position.shape == (2, 3)
+        area = jax.vmap(lambda li: li.irradiance(X, n))(rig)
+        point = jax.vmap(lambda li: li.irradiance(X, n))(pts)
+        np.testing.assert_allclose(point, area, rtol=1e-5)
+    with pytest.raises(TypeError, match="disc or polygon"):
+        area_point_limit(PointLight([0, 0, 0.0]))
+
+
 # --------------------------------------------------------------------------- hemisphere light
 
 

@@ -229,6 +229,22 @@ def test_auto_picks_a_grey_albedo_for_a_grey_object_in_colour_images_and_rgb_for
 
 
 @pytest.mark.slow
+def test_auto_climbs_from_the_point_limit_to_declared_disc_lights_only_where_they_are_large():
+    """A rig that declares disc lights: their point limit (centre, emitter cosine) first, the
+    declared discs as the rung (R/d = 0.3: kept, and nearer the surface than the point limit)."""
+    small = _select(light="disc", light_radius=0.05, light_distance=5.0)
+    assert small.model["light"] == "point", ladder_table(small.model["ladder"])
+    large = _select(light="disc", light_radius=1.5, light_distance=5.0)
+    table = ladder_table(large.model["ladder"])
+    assert large.model["light"] == "disc", table
+    assert "the declared area lights" in table
+    point = next(r for r in large.model["ladder"] if r["name"] == "point/lambert" and r["kept"])
+    disc = next(r for r in large.model["ladder"] if r["name"] == "disc/lambert" and r["kept"])
+    assert disc["held_out_error"] < point["held_out_error"]
+    assert large.metrics["model_mean_angular_error_deg"] < 0.3
+
+
+@pytest.mark.slow
 def test_auto_picks_the_sphere_model_for_large_area_lights():
     res = _select(light="sphere", light_radius=1.5, light_distance=5.0)
     assert res.model["light"] == "sphere", ladder_table(res.model["ladder"])
