@@ -47,6 +47,8 @@ CASES = {
                           ("point", "blinn_phong")),
     "directional_lambert": ({"light": "directional"}, ("directional", "lambert")),
     "spot_lambert": ({"light": "spot"}, ("spot", "lambert")),
+    # a rig that declares its disc lights (R/d = 0.3): auto climbs from their point limit
+    "disc_R0.3_lambert": ({"light": "disc", "light_radius": 1.5, "light_distance": 5.0}, ("disc", "lambert")),
     "sphere_R0.3_blinn_phong": ({"light": "sphere", "light_radius": 1.5, "light_distance": 5.0,
                                  "reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0},
                                 ("sphere", "blinn_phong")),
@@ -144,7 +146,8 @@ def run_case(name, data_kw, gen, size, base_fit, loss_data):
                    + (["ambient"] if gen[3] else []))
     oracle = _fit(scene, {**base, "model": {"light": "data", "reflectance": gen[1], "albedo": gen[2]},
                           "fit": {**base_fit, "stages": _stages(oracle_free, loss_data)}}, "oracle")
-    rich_light = "directional" if gen[0] == "directional" else "sphere"
+    # (a rig that declares discs: the discs themselves, their size given)
+    rich_light = gen[0] if gen[0] in ("directional", "disc") else "sphere"
     rich_free = (["depth", "albedo", "specular", "shininess", "ambient"]
                  + (["light_radius"] if rich_light == "sphere" else []))
     # the richest fit knows what auto knows: the lights' positions, not their radii (it starts

@@ -182,7 +182,8 @@ def test_report_contents(out, fitted):
     assert t["load_s"] == 0.25 and t["total_s"] == pytest.approx(0.25 + result.timing["total_s"])
     assert t["compile_s"] == pytest.approx(result.timing["compile_s"]) and t["fit_s"] == pytest.approx(result.timing["fit_s"])
     assert [s["name"] for s in rep["steps"]] == [s.name for s in result.stages]
-    assert set(rep["steps"][0]) == {"name", "free", "solver", "steps", "result", "cost", "seconds", "compile_seconds"}
+    assert set(rep["steps"][0]) == {"name", "free", "solver", "steps", "result", "cost", "seconds", "compile_seconds",
+                                    "outliers"}
     assert rep["final_cost"] == pytest.approx(result.stages[-1].cost)
     assert rep["termination"] == result.stages[-1].result
     assert rep["model"]["light"] == "point" and rep["model"]["reflectance"] == "lambert"

@@ -3,6 +3,7 @@ effective point light, the fit error's growth with R/d, and the command's output
 
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -94,8 +95,12 @@ def test_deviation_vanishes_as_the_light_shrinks_and_a_disc_matches_its_axis_for
             light, point, X = _on_axis(kind, q)
             worst[kind].append(R.deviation_summary(light, point, vol)["worst_of_facing"])
             if kind == "disc":
-                e_a, e_p, e_f = R.deviation_samples(light, point, X, jnp.zeros(1), jnp.zeros(1))
-                dev = float(R.relative_deviation(e_a, e_p, e_f[:, None, None])[0, 0, 0])
+                # in float64: in float32 the 128-sample quadrature's rounding alone is ~1e-7 of E,
+                # as large as the deviation's tolerance at q = 0.0125 (-1.6e-4)
+                with jax.enable_x64(True):
+                    light, point, X = _on_axis(kind, q)
+                    e_a, e_p, e_f = R.deviation_samples(light, point, X, jnp.zeros(1, jnp.float64), jnp.zeros(1, jnp.float64))
+                    dev = float(R.relative_deviation(e_a, e_p, e_f[:, None, None])[0, 0, 0])
                 np.testing.assert_allclose(dev, R.disc_axis_deviation(q), rtol=1e-4, atol=1e-7)
     for kind, w in worst.items():
         assert w[0] > w[1] > w[2] > 0, (kind, w)
