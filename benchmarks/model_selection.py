@@ -6,7 +6,7 @@ model, fitted three ways in one run on the same data:
                 and ambient offset, fitted);
 * ``richest``   the richest family member: sphere lights with the radius free, Blinn–Phong
                 with a specular map, an ambient offset and a per-pixel albedo (directional
-                data: directional lights).
+                data: directional lights; a rig that declares discs: those discs).
 
 A case counts as correct when auto picks the generating model, or a simpler one whose error is
 within 0.1° of the oracle's; the error auto gives up is measured against the richest fit (the
