@@ -288,15 +288,21 @@ def _reshape(params: SceneParams, shape: dict, mask) -> SceneParams:
     return params
 
 
+def _probe_params(free: dict, problem) -> SceneParams:
+    """The scene parameters at a probe's free values: shared values broadcast, the shape
+    variables (:data:`SHAPE_PROBES`) applied."""
+    free = dict(free)
+    shape = {n: free.pop(n) for n in SHAPE_PROBES if n in free}
+    return _reshape(to_physical(_expand_shared(free, problem), problem), shape, problem.mask)
+
+
 def projected_residuals(free, problem):
     """Data residuals (robust when the problem's loss is) with the albedo eliminated by
     :func:`project_albedo`: a function of the global parameters alone (variable projection).
     A scalar given for a per-light variable is shared by all lights; ``free['relief']`` (a
     probe's own variable, not a model's) scales the depth's relief (:func:`with_relief`),
     ``free['depth_scale']`` its distance from the camera."""
-    free = dict(free)
-    shape = {n: free.pop(n) for n in SHAPE_PROBES if n in free}
-    params = _reshape(to_physical(_expand_shared(free, problem), problem), shape, problem.mask)
+    params = _probe_params(free, problem)
     a, A, B = project_albedo(params, problem)
     w = problem.weights if A.ndim == 3 else problem.weights[..., None]
     a = a[..., None] if a.ndim < A.ndim - 1 else a  # a grey albedo of colour images
@@ -406,16 +412,13 @@ class _Ladder:
             self.log(_rung_line(a) + "\n" + _rung_line(b))
         return pays
 
-    def reference(self, model: dict, params: SceneParams) -> tuple:
+    def reference(self) -> tuple:
         """The kept model's held-out error measured as a probe measures it (shape held, albedo
-        projected): the (held-out error, BIC) a probe's are compared with."""
-        key = (self.kept_count, _name(model))
-        if params is not self.params or key not in self._references:  # the kept fit's: computed once
-            r = self.projected(model, params)
-            if params is not self.params:
-                return r.held_out_error, r.bic
-            self._references[key] = (r.held_out_error, r.bic)
-        return self._references[key]
+        projected): the (held-out error, BIC) a probe's are compared with; once per kept fit."""
+        if self.kept_count not in self._references:
+            r = self.projected(self.model, self.params)
+            self._references[self.kept_count] = (r.held_out_error, r.bic)
+        return self._references[self.kept_count]
 
     def probe(self, model: dict, template: SceneParams, free_names, note: str = "") -> tuple[SceneParams, Rung]:
         """Fit only ``free_names`` (the rung's new globals) with the shape held at ``template``
@@ -429,8 +432,7 @@ class _Ladder:
         # one or two shared values: 20 steps settle them, or show they drift to the simpler
         # model's boundary (a falloff exponent or radius shrinking to 0), which is the answer
         value, steps = _solve_projected(free0, problem, min(self.cfg.fit.max_steps, PROBE_STEPS))
-        shape = {n: value.pop(n) for n in SHAPE_PROBES if n in value}
-        params = _reshape(to_physical(_expand_shared(value, problem), problem), shape, problem.mask)
+        params = _probe_params(value, problem)
         a, _, _ = _project_albedo(params, problem)
         params = _with_albedo(params, a)
         if self.log:
@@ -625,7 +627,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
             cand = dict(lad.model, light=step, spot=key[2])
             lts = richer_lights(lad.params.lights, step, centre, cfg.model.light_radius_init)
             tmpl = eqx.tree_at(lambda p: p.lights, lad.params, lts)
-            ref = lad.reference(lad.model, lad.params)
+            ref = lad.reference()
             probed, rung = lad.probe(cand, tmpl, PROBE_VARIABLES[step], note="probe: shape held, albedo projected" + note)
             probes[key] = (cand, probed, rung, ref, lts)
         return probes[key]
@@ -637,7 +639,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
             # normals flattened towards the camera), so with the shape held no offset pays: the
             # probe frees the offset and the shape's relief scale (the flattening) together
             cand = dict(lad.model, ambient=True)
-            ref = lad.reference(lad.model, lad.params)
+            ref = lad.reference()
             probed, rung = lad.probe(cand, lad.params, ("ambient", RELIEF),
                                      note="probe: offset and relief scale free, albedo projected")
             probes[key] = (cand, probed, rung, ref, lad.params.lights)
@@ -647,16 +649,29 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         for step in ("spot", "sphere"):
             consider(*probe_light(step, note))
 
+    def climb_area(note=""):
+        # the declared discs or polygons against their point limit: nothing else to fit (the rig
+        # gives their size), the shape held but for its distance from the camera (a point model
+        # of area-lit data moves the object towards the lights), the albedo projected
+        cand = dict(lad.model, light=light_model_name(data_lights))
+        ref = lad.reference()
+        _, rung = lad.probe(cand, eqx.tree_at(lambda p: p.lights, lad.params, data_lights), (DEPTH_SCALE,),
+                            note="probe: the declared area lights, the shape's distance free, albedo projected" + note)
+        consider(cand, None, rung, ref, data_lights)
+
     def climb_ambient():
         consider(*probe_ambient())
 
-    if albedo_auto and lad.model["albedo"] == "uniform":
-        # the uniform albedo fitted: the per-pixel one probed at its shape (projection alone)
-        cand = dict(lad.model, albedo="per_pixel")
+    def consider_albedo(cand, cand_params, note):
+        """A richer albedo probed at the kept shape by projection alone (L2 scores, as at the start)."""
         base = lad.projected(lad.model, lad.params, l2=True)
-        rung = lad.projected(cand, lad.params, l2=True, note="probe: shape held, albedo projected per pixel (L2 scores)")
-        ref = (base.held_out_error, base.bic)
-        consider(cand, None, rung, ref, lad.params.lights)
+        rung = lad.projected(cand, cand_params, l2=True, note=note)
+        consider(cand, None, rung, (base.held_out_error, base.bic), lad.params.lights)
+
+    if albedo_auto and lad.model["albedo"] == "uniform":
+        # the uniform albedo fitted: the per-pixel one probed at its shape
+        consider_albedo(dict(lad.model, albedo="per_pixel"), lad.params,
+                        "probe: shape held, albedo projected per pixel (L2 scores)")
 
     # an ambient offset and an area light's wrap past the terminator both brighten the dim
     # side: whichever probe explains more of the held-out images is climbed first, and the other
@@ -673,16 +688,6 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         ambient_first = gain(probe_ambient()) < gain(probe_light("sphere"))
     if refl_auto and ambient_first:
         climb_ambient()
-    def climb_area(note=""):
-        # the declared discs or polygons against their point limit: nothing else to fit (the rig
-        # gives their size), the shape held but for its distance from the camera (a point model
-        # of area-lit data moves the object towards the lights), the albedo projected
-        cand = dict(lad.model, light=light_model_name(data_lights))
-        ref = lad.reference(lad.model, lad.params)
-        _, rung = lad.probe(cand, eqx.tree_at(lambda p: p.lights, lad.params, data_lights), (DEPTH_SCALE,),
-                            note="probe: the declared area lights, the shape's distance free, albedo projected" + note)
-        consider(cand, None, rung, ref, data_lights)
-
     if climb_point:
         climb_lights()
     climb_area_lights = area_declared and lad.model["light"] == "point"
@@ -697,7 +702,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         cand = dict(lad.model, reflectance="blinn_phong", specular="global")
         tmpl = eqx.tree_at(lambda p: p.material, lad.params,
                            _specular_material(lad.params.material, cfg, False, sc.shape))
-        ref = lad.reference(lad.model, lad.params)
+        ref = lad.reference()
         probed, rung = lad.probe(cand, tmpl, PROBE_VARIABLES["blinn_phong"], note="probe: shape held, albedo projected")
         if consider(cand, probed, rung, ref, lad.params.lights):
             cand = dict(lad.model, specular="per_pixel")
@@ -742,13 +747,10 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
             say(_rung_line(uni) + "\n" + _rung_line(full))
 
     if colour_auto and lad.model.get("albedo_colour") == "grey":
-        # the grey albedo kept: one per channel probed at the chosen shape (projection alone)
-        cand = dict(lad.model, albedo_colour="rgb")
-        channels = sc.images.shape[-1]
-        rgb_t = _with_albedo(lad.params, jnp.repeat(lad.params.material.albedo[..., None], channels, -1))
-        base = lad.projected(lad.model, lad.params, l2=True)
-        rung = lad.projected(cand, rgb_t, l2=True, note="probe at the chosen fit: an albedo per channel, projected (L2 scores)")
-        consider(cand, None, rung, (base.held_out_error, base.bic), lad.params.lights)
+        # the grey albedo kept: one per channel probed at the chosen shape
+        rgb_t = _with_albedo(lad.params, jnp.repeat(lad.params.material.albedo[..., None], sc.images.shape[-1], -1))
+        consider_albedo(dict(lad.model, albedo_colour="rgb"), rgb_t,
+                        "probe at the chosen fit: an albedo per channel, projected (L2 scores)")
 
     # every full fit was on all images: the last kept one is the result
     chosen = lad.model
