@@ -256,14 +256,15 @@ def failure_reason(metrics: dict, stages: list, threshold: float = FAIL_DEG) -> 
     return None
 
 
-def run_fit(scene, cfg, repeats: int = 3, transform=None) -> dict:
+def run_fit(scene, cfg, repeats: int = 3, transform=None, keep_result: bool = False) -> dict:
     """Fit ``scene`` ``repeats`` times with :func:`sfs_jax.fit.fit_scene`; the row of figures.
 
     Optimistix solvers compile apart from the run inside ``fit_scene`` (its ``compile_s``), and
     later calls reuse the compiled program, so every call's ``fit_s`` is a post-compile time.
     ``jaxopt_lm`` and ``scipy_trf`` trace and compile inside their run: for those one more call
     goes first as the warm-up, and ``compile_s`` is that call's time minus the median.
-    Never raises: an exception becomes ``failed``."""
+    Never raises: an exception becomes ``failed``.  ``keep_result``: the last run's
+    :class:`~sfs_jax.fit.FitResult` under ``_result`` (not written to JSON: pop it)."""
     from sfs_jax.fit import fit_scene
 
     warm = cfg.fit.method != "baseline" and cfg.fit.solver in ("jaxopt_lm", "scipy_trf")
@@ -299,11 +300,13 @@ def run_fit(scene, cfg, repeats: int = 3, transform=None) -> dict:
         "model": res.model, **m,
     }
     row["failed"] = failure_reason(m, row["stages"])
+    if keep_result:
+        row["_result"] = res
     return row
 
 
 def synthetic_fit(data: dict, model: dict | None = None, fit: dict | None = None, loss: dict | None = None,
-                  repeats: int = 3, transform=None, scene_hook=None, **tags) -> dict:
+                  repeats: int = 3, transform=None, scene_hook=None, keep_result: bool = False, **tags) -> dict:
     """Make the scene, fit it ``repeats`` times, return the row: ``tags``, the config as given,
     the seed, the figures (:func:`run_fit`).  ``scene_hook(scene) -> scene`` edits the data
     (e.g. perturbs the lights the fit is told about) before the fit."""
@@ -318,7 +321,7 @@ def synthetic_fit(data: dict, model: dict | None = None, fit: dict | None = None
     row = {**tags, "size": cfg.data.size, "num_lights": cfg.data.num_lights, "seed": cfg.data.seed,
            "method": cfg.fit.method, "solver": None if cfg.fit.method == "baseline" else cfg.fit.solver,
            "mask_pixels": int(np.asarray(scene.mask).sum()), "config": raw}
-    row.update(run_fit(scene, cfg, repeats=repeats, transform=transform))
+    row.update(run_fit(scene, cfg, repeats=repeats, transform=transform, keep_result=keep_result))
     row["row_wall_s"] = time.perf_counter() - t0
     return row
 

@@ -62,6 +62,13 @@ KNOWN = {
                      "against the same scene without shadows; accepted where ≥ 30 % of the pixels are shadowed "
                      "in some image and Geman–McClure stays within 2× its shadow-free error "
                      "(`python benchmarks/cast_shadows.py`)."),
+    "accuracy": ("Accuracy in float32 and float64",
+                 "The 128² sphere and heightfield, 8 near point lights, depth and albedo free from the least-squares "
+                 "start, default stages and tolerances, in float32 (the default) and in `fit.dtype: float64`, "
+                 "noise-free and with 16-bit quantisation noise; targets 0.05° against the true depth map's normals "
+                 "and depth relative RMSE 1e-4 (`python benchmarks/accuracy.py`). The float64 rows carry the energy "
+                 "at their optimum evaluated in float32: float32 rendering's own rounding, far above the float64 "
+                 "optimum, is what stops the float32 fit along the weakly observed depth-scale direction."),
     "forward": ("Forward model", "Forward and forward+VJP render time (benchmarks/forward.py)."),
     "real_data": ("Real data", "Least squares against the fit on the shared real captures (benchmarks/real_data.py)."),
 }
@@ -118,6 +125,11 @@ COLUMNS = {
                      ("GM no shadows °", "gm_no_shadows_deg", ".3f"), ("GM ratio", "gm_ratio", ".2f"),
                      ("GM stages", lambda r: ", ".join(x.split(":")[0] for x in r.get("gm_stages") or []), "s"),
                      ("accepted", "accepted", "s")],
+    "accuracy": [("scene", "scene", "s"), ("size", "size", "d"), ("noise σ", "noise", ".2g"), ("dtype", "dtype", "s"),
+                 ("fit s", "fit_s", ".3g"), ("steps", "steps", "d"), ("err vs model °", "model_mean_angular_error_deg", ".4f"),
+                 ("err vs analytic normals °", "mean_angular_error_deg", ".3f"), ("depth rel RMSE", "depth_rel_rmse", ".2e"),
+                 ("final cost", "cost", ".3g"), ("E* in float32", "energy_at_float64_optimum_float32", ".3g"),
+                 ("meets targets", "meets_targets", "s")],
     "forward": [("size", "size", "d"), ("lights", "lights", "d"), ("lobe", "lobe", "s"), ("dtype", "dtype", "s"),
                 ("forward ms", "_fwd_ms", ".3g"), ("fwd+VJP ms", "_vjp_ms", ".3g"),
                 ("fwd s/(Mpx·light)", "forward_s_per_mpx_light", ".3g"),
