@@ -225,13 +225,24 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
         normals, albedo, depth = least_squares(images)
         if cfg.model.reflectance in ("blinn_phong", "phong"):
             # specular-compensated least squares: the lobe estimated at the current shape is
-            # taken off the images and the Lambert solve repeated on what is left
-            for _ in range(SPECULAR_REFINE):
+            # taken off the images and the Lambert solve repeated on what is left.  A round is
+            # kept only while the images' residual (per-pixel Lambert + the lobe) falls: a broad
+            # lobe is nearly a Lambert term, its estimate can overshoot, and the rounds then
+            # diverge (s = 0.3, α = 5 at 64²: s 0.57, 1.2, 3.6 and depths from 1e-13 to 3e19)
+            kept = None
+            for i in range(SPECULAR_REFINE + 1):
                 zc = jnp.where(mask & jnp.isfinite(depth) & (depth > 0), depth, z0)
                 est = _estimate_lobe(scene, cfg, zc, albedo, lights, valid, return_image=True)
+                if est is not None and kept is not None and not est[3] < kept[0]:
+                    est = None  # this round explains the images worse than the last one
                 if est is None:
+                    if kept is not None:
+                        normals, albedo, depth = kept[1]
                     break
-                sp, _, f = est
+                kept = (est[3], (normals, albedo, depth))
+                if i == SPECULAR_REFINE:
+                    break
+                sp, _, f, _ = est
                 f = jnp.asarray(f, images.dtype)
                 comp = images - sp * (f if images.ndim == 3 else f[..., None])
                 normals, albedo, depth = least_squares(comp)
@@ -345,7 +356,7 @@ _SHININESS_GRID = np.geomspace(1.0, 500.0, 48)
 
 
 def _estimate_lobe(scene: Scene, cfg: Config, depth, albedo, lights, valid, return_image: bool = False):
-    """A start for the global specular strength s and shininess α at the least-squares shape,
+    """A start (s, α) for the global specular strength s and shininess α at the least-squares shape,
     by variable projection: for each α of a grid, the per-pixel albedo and the global s that
     best explain the images (I_k = a·E_k + s·f_k(α), linear in both) are solved in closed
     form; the α of least residual wins.  The config's values are kept when it sets them
@@ -353,7 +364,10 @@ def _estimate_lobe(scene: Scene, cfg: Config, depth, albedo, lights, valid, retu
 
     Without this the fit starts at s = 0.1, α = 20 against highlights of s = 0.5, α = 30: the
     pixel step bends shape and albedo to the wrong lobe, the depth scale drifts (relative
-    depth error 0.15 at 32²) and the alternation stalls at 2.5–5.6° (issue 3)."""
+    depth error 0.15 at 32²) and the alternation stalls at 2.5–5.6° (issue 3).
+
+    ``return_image``: (s, α, the lobe images f at α, the residual Σ(y − a·E − s·f)²).  None
+    where no α gives s > 0."""
     from .render import render
 
     fixed = cfg.model.model_fields_set & {"specular_init", "shininess_init"}
@@ -401,7 +415,7 @@ def _estimate_lobe(scene: Scene, cfg: Config, depth, albedo, lights, valid, retu
         best = min(fine + [best], key=lambda t: t[0])
     if best is None:
         return None
-    return (best[1], best[2], best[3]) if return_image else (best[1], best[2])
+    return (best[1], best[2], best[3], best[0]) if return_image else (best[1], best[2])
 
 
 # --------------------------------------------------------------------------- stages

@@ -285,6 +285,29 @@ def test_specular_start_estimates_the_lobe(highlights32):
     assert float(params.material.shininess) == pytest.approx(20.0)
 
 
+def test_specular_start_keeps_a_round_only_while_it_explains_the_images_better():
+    """A broad lobe (s = 0.3, α = 5) is nearly a Lambert term: its estimate at the least-squares
+    shape overshoots (s 0.57, α 2.9), the compensated solve bends the shape, and further rounds
+    diverged (depths 1e-13 to 3e19; the fit's residuals NaN from its first step).  A round that
+    explains the images worse than the last is undone: the start stays near the object, and the
+    fit from it reaches the discretisation error (0.54° here, 80.7° and NaN before)."""
+    sc = make_scene(scene="sphere", size=64, num_lights=8, albedo="blobs", reflectance="blinn_phong",
+                    specular=0.3, shininess=5.0)
+    from sfs_jax.fit import crop_to_mask, model_lights
+
+    cfg = config_from_dict({"data": {"size": 64}, "model": {"reflectance": "blinn_phong"}, "loss": {"data": "l2"}})
+    cropped, _ = crop_to_mask(sc)
+    params, info = initial_params(cropped, cfg, model_lights(cropped.lights, "point"))
+    z = np.asarray(params.depth)[np.asarray(cropped.mask, bool)]
+    true = np.asarray(cropped.depth)[np.asarray(cropped.mask, bool)]
+    assert np.all(np.isfinite(z))
+    assert np.max(np.abs(z / true - 1.0)) < 0.2, (z.min(), z.max())  # the start: within 5 % here
+    res = fit_scene(sc, cfg, log=None)
+    assert np.isfinite(res.metrics["model_mean_angular_error_deg"])
+    assert res.metrics["mean_angular_error_deg"] < 1.0
+    assert res.metrics["depth_rel_rmse"] < 1e-3
+
+
 @pytest.mark.slow
 def test_blinn_phong_highlights_are_fitted(highlights32):
     """Issue 3: noise-free Blinn–Phong highlights (s = 0.5, α = 30) under point lights are fitted
