@@ -3,7 +3,9 @@
     python benchmarks/speed_accuracy.py --quick    # 64²: baseline, sfs_jax LM (point, sphere,
                                                    # Blinn–Phong, coarse-to-fine), the optimistix
                                                    # solvers, scipy_trf (jaxopt_lm: full preset)
-    python benchmarks/speed_accuracy.py            # 64², 128², 256², 512², all variants (hours)
+    python benchmarks/speed_accuracy.py            # 64², 128², 256², 512², all variants; a method is
+                                                   # skipped at a size where its last row predicts
+                                                   # more than --budget s (300 s; ~1 h on 2 cores)
 
 Scene: the synthetic sphere (``data.scene: sphere``, blob albedo, 8 lights on a ring 5 units
 from the object, noise-free), L2 data term, the fit started from least squares + integration.
@@ -23,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -59,6 +60,20 @@ def c2f_levels(size: int) -> int:
 QUICK = {"sizes": [64], "labels": {"LS + integration", "lm point Lambert", "lm sphere Lambert", "lm point Blinn-Phong",
                                   "lm_generic point Lambert", "gauss_newton point Lambert", "dogleg point Lambert",
                                   "scipy_trf point Lambert"}}
+
+
+def over_budget(last, size: int, budget: float) -> str | None:
+    """Why a method's row at ``size`` is skipped, or None: its row at a smaller size (``last``:
+    (size, wall s of that whole row — warm-up, repeats, compile)) scaled by the pixel count (a
+    lower bound: no method here grows slower than the pixels) exceeds ``budget`` seconds."""
+    if last is None or budget <= 0:
+        return None
+    n, wall = last
+    expect = wall * (size / n) ** 2
+    if expect <= budget:
+        return None
+    return (f"over the per-row budget of {budget:.0f} s: its {n}² row took {wall:.0f} s, so ≥ {expect:.0f} s expected "
+            f"at {size}² (rerun with a larger --budget to include it)")
 
 
 def coarse_to_fine_key() -> str | None:
@@ -150,6 +165,10 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=common.RESULTS / "speed_accuracy.json")
     ap.add_argument("--append", action="store_true",
                     help="keep the rows already in --out (another run's; each row says its run_started)")
+    ap.add_argument("--budget", type=float, default=300.0,
+                    help="seconds one row (a method at one size: warm-up, repeats, compile) may take; a method whose "
+                         "smaller-size row, scaled by the pixel count, would exceed it is skipped at the larger sizes, "
+                         "the reason in its row (0: no budget)")
     ap.add_argument("--plot-only", action="store_true", help="redraw the chart from the JSON")
     args = ap.parse_args(argv)
     if args.plot_only:
@@ -174,8 +193,14 @@ def main(argv=None):
                                  "wall_s": old.get("wall_s")}]) + runs
         res.doc["preset"] = "+".join(dict.fromkeys(str(r.get("preset")) for r in runs))
     res.doc["runs"] = runs
+    last_wall = {}  # label → (size, wall time of its last row)
     for size in sizes:
         for label, fam, d, m, f in vs:
+            over = over_budget(last_wall.get(label), size, args.budget)
+            if over:
+                res.add({"label": label, "family": fam, "size": size, "skipped": over, "run_started": res.doc["started"]})
+                print(f"{label} {size}²: skipped ({over})", flush=True)
+                continue
             if f is None:
                 res.add({"label": label, "family": fam, "size": size,
                          "skipped": "coarse-to-fine is not built yet: sfs_jax.config has no fit.coarse_to_fine key"})
@@ -186,6 +211,7 @@ def main(argv=None):
             row = common.synthetic_fit({**BASE_DATA, **d, "size": size}, m, f, {"data": "l2"}, repeats=args.repeats,
                                        label=label, family=fam)
             row["run_started"] = res.doc["started"]
+            last_wall[label] = (size, row.get("row_wall_s") or 0.0)
             res.add(row)
             runs[-1]["wall_s"] = res.doc["wall_s"]
             common.print_row(row)

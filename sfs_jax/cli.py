@@ -316,11 +316,12 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     _setup_jax_cache()
     from .config import ConfigError
+    from .fit import FitError
     from .scene import DataError
 
     try:
         return args.fn(args)
-    except (ConfigError, DataError, FileExistsError, FileNotFoundError, ValueError) as e:
+    except (ConfigError, DataError, FitError, FileExistsError, FileNotFoundError, ValueError) as e:
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         print(f"sfs-jax {args.command}: error: {msg}", file=sys.stderr)
         return 2

@@ -48,8 +48,24 @@ from .render import SceneParams
 from .scene import DataError, Scene
 from .solvers.structured import PixelLayout, StructuredLevenbergMarquardt
 
-__all__ = ["FitResult", "fit_scene", "initial_params", "model_lights", "default_stages", "metrics", "angular_error_deg",
+__all__ = ["FitError", "FitResult", "fit_scene", "initial_params", "model_lights", "default_stages", "metrics", "angular_error_deg",
            "attach_depth_prior", "depth_prior_report"]
+
+
+class FitError(RuntimeError):
+    """A fit that cannot give a result: its energy is not finite after a stage."""
+
+
+def check_finite_stages(reports) -> None:
+    """Raise :class:`FitError` naming the first stage whose final energy is not finite.  LM
+    rejects every step whose cost is not finite, so such a stage started from a point with
+    non-finite residuals and returns that point unchanged: no output of it can be trusted."""
+    for r in reports:
+        if not np.isfinite(r.cost):
+            raise FitError(
+                f"stage {r.name!r}: the energy is {r.cost} after {r.steps} steps, so its start already had non-finite "
+                "residuals and every step was rejected; check the images and lights for NaN or inf values, a given "
+                "start (depth <= 0, NaN albedo), or start from a plane (fit.init: plane, fit.init_depth: DISTANCE)")
 
 
 # --------------------------------------------------------------------------- metrics
@@ -1121,6 +1137,7 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
             tag = "" if i == len(levels) - 1 else f"@1/{2 ** (len(levels) - 1 - i)}"
             params, reps = _fit_level(lv, cfg, template, stage_cfgs, log, verbose, tag)
             reports += reps
+    check_finite_stages(reports)
     mask = jnp.asarray(scene.mask)
     from .render import as_channels, render
 

@@ -85,3 +85,13 @@ def test_report_renders_tables_and_keeps_the_rest_of_the_readme(tmp_path):
                                             ("a|b", "s", "a\\|b"), (0.000123, ".2e", "1.23e-04")])
 def test_format(value, spec, out):
     assert report._fmt(value, spec) == out
+
+
+def test_speed_accuracy_skips_a_method_whose_smaller_row_predicts_more_than_the_budget():
+    import speed_accuracy
+
+    assert speed_accuracy.over_budget(None, 128, 300.0) is None  # first size: always run
+    assert speed_accuracy.over_budget((64, 60.0), 128, 300.0) is None  # 240 s expected
+    why = speed_accuracy.over_budget((128, 80.0), 256, 300.0)  # 320 s expected
+    assert why is not None and "128² row took 80 s" in why and "≥ 320 s" in why
+    assert speed_accuracy.over_budget((128, 80.0), 256, 0.0) is None  # no budget

@@ -1,5 +1,6 @@
 """The fitter end to end on small synthetic scenes, and the gradients of its energy."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -283,6 +284,20 @@ def test_specular_start_estimates_the_lobe(highlights32):
     params, _ = initial_params(highlights32, cfg, model_lights(highlights32.lights, "point"))
     assert float(np.mean(params.material.specular)) == pytest.approx(0.1)
     assert float(params.material.shininess) == pytest.approx(20.0)
+
+
+def test_a_start_with_non_finite_residuals_is_an_error_not_a_result(sphere32):
+    """A stage that starts at NaN residuals rejects every step and returns its start: the fit
+    says so (FitError naming the stage and what to check) instead of writing NaN outputs."""
+    from sfs_jax.fit import FitError
+
+    good = fit_scene(sphere32, _cfg(fit={"max_steps": 2}), log=None)
+    depth = np.asarray(good.params.depth).copy()
+    i, j = np.argwhere(sphere32.mask)[len(np.argwhere(sphere32.mask)) // 2]
+    depth[i, j] = np.nan
+    bad = eqx.tree_at(lambda p: p.depth, good.params, jnp.asarray(depth))
+    with pytest.raises(FitError, match=r"stage 'l2'.*non-finite residuals.*fit.init: plane"):
+        fit_scene(sphere32, _cfg(fit={"max_steps": 2}), log=None, init_params=bad)
 
 
 def test_specular_start_keeps_a_round_only_while_it_explains_the_images_better():
