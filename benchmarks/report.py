@@ -252,9 +252,14 @@ def summary(name, doc) -> list:
                 out.append(f"{s}²: lm with coarse-to-fine {c['fit_s']:.3g} s, "
                            f"{c.get('mean_angular_error_deg') or float('nan'):.3g}° ({_status(c)}); "
                            f"without {p['fit_s']:.3g} s, {p.get('mean_angular_error_deg') or float('nan'):.3g}°.")
-        gaps = sorted({r["label"] for r in rows if r.get("skipped")})
+        gaps = {}
+        for r in rows:
+            if r.get("skipped"):
+                gaps.setdefault(r["label"], []).append(r)
         if gaps:
-            out.append("Gaps (not measured): " + ", ".join(gaps) + f" — {rows[[r.get('label') for r in rows].index(gaps[0])]['skipped']}.")
+            out.append("Not measured: " + "; ".join(
+                f"{lab} at " + ", ".join(f"{r['size']}²" for r in rr) + f" ({rr[0]['skipped'].split(':')[0]})"
+                for lab, rr in gaps.items()) + ". Each skipped row gives its reason in full.")
     if name == "scaling" and doc.get("exponents"):
         e = doc["exponents"]
         f = lambda v: "–" if v is None else f"{v:.2f}"
@@ -266,6 +271,17 @@ def summary(name, doc) -> list:
         out.append(f"{len(fails)} of {len(rows)} cells failed" + (": " + "; ".join(
             f"{r['sweep']}/{r['panel']} at {r['x_name']} = {r['x']}, {r['y_name']} = {r['y']} ({r['failed']})"
             for r in fails[:12]) + ("; …" if len(fails) > 12 else "") if fails else "") + ".")
+        panels = list(dict.fromkeys((r.get("sweep"), r.get("panel")) for r in rows))
+        if len(panels) > 1:
+            parts = []
+            for sw, pa in panels:
+                rr = [r for r in rows if (r.get("sweep"), r.get("panel")) == (sw, pa)]
+                errs = sorted(r["mean_angular_error_deg"] for r in rr
+                              if isinstance(r.get("mean_angular_error_deg"), (int, float))
+                              and math.isfinite(r["mean_angular_error_deg"]))
+                med = f", median {errs[len(errs) // 2]:.3g}°" if errs else ""
+                parts.append(f"{sw}/{pa} {sum(1 for r in rr if r.get('failed'))} of {len(rr)} failed{med}")
+            out.append("By panel: " + "; ".join(parts) + ".")
     if name == "model_selection" and doc.get("summary"):
         m = doc["summary"]
         f = lambda v, spec: "–" if v is None else format(v, spec)

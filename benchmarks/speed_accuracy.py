@@ -24,6 +24,7 @@ relative RMSE) and ``speed_accuracy.png`` (error against wall time, log–log, p
 from __future__ import annotations
 
 import argparse
+import subprocess
 import sys
 from pathlib import Path
 
@@ -169,18 +170,31 @@ def main(argv=None):
                     help="seconds one row (a method at one size: warm-up, repeats, compile) may take; a method whose "
                          "smaller-size row, scaled by the pixel count, would exceed it is skipped at the larger sizes, "
                          "the reason in its row (0: no budget)")
+    ap.add_argument("--preset", help=argparse.SUPPRESS)  # the preset's name, for the per-size processes
     ap.add_argument("--plot-only", action="store_true", help="redraw the chart from the JSON")
     args = ap.parse_args(argv)
     if args.plot_only:
         return plot(common.read_json(args.out)["rows"], args.out.with_suffix(".png"))
     if args.repeats < 3:
         ap.error("--repeats must be at least 3 (the figures are medians)")
-    common.setup_jax()
     sizes = args.sizes or (QUICK["sizes"] if args.quick else [64, 128, 256, 512])
+    preset = args.preset or ("quick" if args.quick else ("custom" if (args.only or args.sizes) else "full"))
+    if len(sizes) > 1:
+        # one process per size, each appending its rows: one process that compiled every
+        # variant at every size ran out of memory mappings (LLVM "Cannot allocate memory", then
+        # a segfault) while compiling the coarse-to-fine fits at 256²
+        for i, size in enumerate(sizes):
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--sizes", str(size), "--repeats", str(args.repeats),
+                   "--budget", str(args.budget), "--out", str(args.out), "--preset", preset]
+            cmd += ["--quick"] if args.quick else []
+            cmd += ["--only", *args.only] if args.only else []
+            cmd += ["--append"] if (i > 0 or args.append) else []
+            subprocess.run(cmd, check=True)
+        return None
+    common.setup_jax()
     vs, key = variants(args.quick)
     if args.only:  # in the order given
         vs = [v for lab in args.only for v in vs if v[0] == lab]
-    preset = "quick" if args.quick else ("custom" if (args.only or args.sizes) else "full")
     res = common.Results("speed_accuracy", preset, args.out, sizes=sizes, base_data=BASE_DATA, coarse_to_fine_key=key)
     runs = [{"started": res.doc["started"], "preset": preset, "sizes": sizes, "labels": [v[0] for v in vs]}]
     if args.append and args.out.is_file():
@@ -193,7 +207,10 @@ def main(argv=None):
                                  "wall_s": old.get("wall_s")}]) + runs
         res.doc["preset"] = "+".join(dict.fromkeys(str(r.get("preset")) for r in runs))
     res.doc["runs"] = runs
-    last_wall = {}  # label → (size, wall time of its last row)
+    last_wall = {}  # label → (size, wall time of its last row), from an appended run's rows too
+    for r in sorted(res.rows, key=lambda r: r.get("size") or 0):
+        if r.get("row_wall_s") and r.get("size") and r["size"] < min(sizes):
+            last_wall[r["label"]] = (r["size"], r["row_wall_s"])
     for size in sizes:
         for label, fam, d, m, f in vs:
             over = over_budget(last_wall.get(label), size, args.budget)
@@ -217,7 +234,7 @@ def main(argv=None):
             common.print_row(row)
     # ratios measured in this run, on the same residuals
     ratios = []
-    for size in sizes:
+    for size in sorted({r["size"] for r in res.rows if r.get("size")}):
         by = {r["label"]: r for r in res.rows if r["size"] == size and r.get("fit_s")}
         ref = by.get("lm point Lambert")
         for lab, r in by.items():
