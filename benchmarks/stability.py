@@ -2,7 +2,7 @@
 scene and fit settings, failures (NaN, exception, divergence, error > 5°) marked.
 
     python benchmarks/stability.py --quick     # 1–3 values per axis, the cheap panels (~4 min warm cache)
-    python benchmarks/stability.py             # finer grids, every panel (an hour or more)
+    python benchmarks/stability.py             # finer grids, every panel (282 cells, ~10 min cold)
     python benchmarks/stability.py --sweeps noise_lights init
 
 Sweeps (each a figure row; panels are the models or losses compared):
