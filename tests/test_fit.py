@@ -47,6 +47,21 @@ def test_float64_fit_starts_from_the_near_light_baseline(sphere32):
     assert res.metrics["depth_rel_rmse"] < 1e-3
 
 
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", ["sphere", "heightfield"])
+def test_float64_meets_the_depth_accuracy_target_at_128(scene):
+    """Issue 3's acceptance: noise-free 128², 8 near point lights, Lambert, albedo free, from the
+    least-squares start: ≤ 0.05° against the true depth map's normals and depth relative RMSE
+    ≤ 1e-4.  float64 meets it (measured 1.9e-5 and 1.1e-5); float32's rendering rounding
+    leaves it at 2.4e-4 and 3.9e-4 (benchmarks/accuracy.py)."""
+    with jax.enable_x64(True):  # the images correctly rounded to float32, as the benchmark's
+        sc = make_scene(scene=scene, size=128, num_lights=8, albedo="blobs")
+        res = fit_scene(sc, config_from_dict({"data": {"size": 128, "scene": scene}, "fit": {"dtype": "float64"},
+                                              "loss": {"data": "l2"}}), log=None)
+    assert res.metrics["model_mean_angular_error_deg"] < 0.05
+    assert res.metrics["depth_rel_rmse"] < 1e-4
+
+
 def test_fit_improves_on_baseline_and_is_deterministic(sphere32):
     base = fit_scene(sphere32, _cfg(fit={"method": "baseline"}), log=None)
     fit1 = fit_scene(sphere32, _cfg(), log=None)
