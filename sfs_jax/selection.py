@@ -366,13 +366,18 @@ class _Ladder:
     def fit(self, model: dict, template: SceneParams, stages, note: str = "") -> tuple[SceneParams, Rung]:
         """Fit ``model`` from ``template`` on all images (``fit_scene`` with these stages); keep
         the FitResult, and score the fit on the training images like a probe."""
-        from .fit import _crop_params, _uncrop_params, fit_scene
+        from .fit import FitError, _crop_params, _uncrop_params, fit_scene
 
         cfg = _config_for(self.cfg, model)
         cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"stages": list(stages)})})
         t0 = time.perf_counter()
-        self.last_result = fit_scene(self.whole, cfg, log=self.log,
-                                     init_params=_uncrop_params(template, self.box, self.whole.shape))
+        try:
+            self.last_result = fit_scene(self.whole, cfg, log=self.log,
+                                         init_params=_uncrop_params(template, self.box, self.whole.shape))
+        except FitError:  # no finite energy: scored as a diverged fit, which the ladder drops
+            nan = float("nan")
+            return template, Rung(_name(model), dict(model), count_parameters(model, template, self.train.mask),
+                                  nan, nan, nan, time.perf_counter() - t0, False, note)
         params = _crop_params(self.last_result.params, self.box)
         names = tuple(dict.fromkeys(n for s in stages for n in s.free))
         problem = self._problem(model, params, names)
