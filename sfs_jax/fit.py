@@ -220,6 +220,7 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
     z0 = cfg.fit.init_depth or float(_object_centre(scene)[2])
     info = {"init": cfg.fit.init, "init_depth": z0}
     mode = cfg.fit.init
+    lobe_at_start = None  # (s, α) the specular-compensated rounds estimated at the start's depth
     if mode == "truth":
         if scene.depth is None:
             raise DataError("fit.init: truth needs ground-truth depth in the data; use baseline or plane")
@@ -245,23 +246,26 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
             # kept only while the images' residual (per-pixel Lambert + the lobe) falls: a broad
             # lobe is nearly a Lambert term, its estimate can overshoot, and the rounds then
             # diverge (s = 0.3, α = 5 at 64²: s 0.57, 1.2, 3.6 and depths from 1e-13 to 3e19)
-            kept = None
+            kept = None  # (residual, (normals, albedo, depth), (s, α)) of the last round kept
             for i in range(SPECULAR_REFINE + 1):
                 zc = jnp.where(mask & jnp.isfinite(depth) & (depth > 0), depth, z0)
                 est = _estimate_lobe(scene, cfg, zc, albedo, lights, valid, return_image=True)
-                if est is not None and kept is not None and not est[3] < kept[0]:
-                    est = None  # this round explains the images worse than the last one
-                if est is None:
+                if est is None or (kept is not None and not est[3] < kept[0]):
+                    # no lobe at this shape, or this round explains the images worse than the last
                     if kept is not None:
                         normals, albedo, depth = kept[1]
                     break
-                kept = (est[3], (normals, albedo, depth))
+                kept = (est[3], (normals, albedo, depth), est[:2])
                 if i == SPECULAR_REFINE:
                     break
                 sp, _, f, _ = est
                 f = jnp.asarray(f, images.dtype)
                 comp = images - sp * (f if images.ndim == 3 else f[..., None])
                 normals, albedo, depth = least_squares(comp)
+            # the kept round's (s, α) was estimated at the start's depth: the lobe's start below,
+            # unless that depth moves (an orthographic shift, the partial-depth prior's alignment)
+            if kept is not None and not scene.camera.orthographic and scene.known_depth is None:
+                lobe_at_start = kept[2]
         if scene.camera.orthographic:
             # orthographic depth has a free shift: keep every point in front of the camera
             nearest = jnp.min(jnp.where(mask, depth, jnp.inf))
@@ -293,7 +297,7 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
         albedo = jnp.broadcast_to(jnp.nanmedian(am, axis=(0, 1)), albedo.shape)
     material = _material(scene, cfg, albedo)
     if material.lobe != "none" and mode != "truth":
-        est = _estimate_lobe(scene, cfg, depth, albedo, lights, valid)
+        est = lobe_at_start or _estimate_lobe(scene, cfg, depth, albedo, lights, valid)
         if est is not None:
             spec, shin = est
             info["specular_init"], info["shininess_init"] = spec, shin
