@@ -1,7 +1,7 @@
 """The fitter's accuracy on noise-free data, in float32 and in float64, side by side in one run.
 
     python benchmarks/accuracy.py                  # 128²: sphere and heightfield, noise-free and
-                                                   # 16-bit quantisation noise (~5 min on 2 cores)
+                                                   # 16-bit quantisation noise (about a minute)
     python benchmarks/accuracy.py --sizes 64 128 256
 
 Scenes: the synthetic sphere and heightfield with a blob albedo, 8 near point lights on a ring,

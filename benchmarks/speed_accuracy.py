@@ -207,7 +207,8 @@ def main(argv=None):
                                  "wall_s": old.get("wall_s")}]) + runs
         res.doc["preset"] = "+".join(dict.fromkeys(str(r.get("preset")) for r in runs))
     res.doc["runs"] = runs
-    last_wall = {}  # label → (size, wall time of its last row), from an appended run's rows too
+    # label → (size, wall time) of its row at the largest smaller size, from the rows this run appends to
+    last_wall = {}
     for r in sorted(res.rows, key=lambda r: r.get("size") or 0):
         if r.get("row_wall_s") and r.get("size") and r["size"] < min(sizes):
             last_wall[r["label"]] = (r["size"], r["row_wall_s"])
@@ -228,7 +229,6 @@ def main(argv=None):
             row = common.synthetic_fit({**BASE_DATA, **d, "size": size}, m, f, {"data": "l2"}, repeats=args.repeats,
                                        label=label, family=fam)
             row["run_started"] = res.doc["started"]
-            last_wall[label] = (size, row.get("row_wall_s") or 0.0)
             res.add(row)
             runs[-1]["wall_s"] = res.doc["wall_s"]
             common.print_row(row)
