@@ -87,8 +87,10 @@ def test_shipped_real_data_config_makes_an_albedo_runaway_cost_more_than_the_dat
 
 def test_diligent_ball_calibrated_response_lowers_least_squares_error():
     """configs/diligent_ball.yaml's data.gamma (the ball's own exponent from its mask-fitted
-    sphere, not Normal_gt) lowers least squares at downsample 4: measured 2.50° against 3.11°
-    with the files as stored."""
+    sphere, not Normal_gt) lowers least squares at downsample 4: measured 2.21° against 2.85°
+    with the files as stored.  (2.50° and 3.11° before 620d1b3: the specular-compensated start
+    now stops where a round explains the images worse, here after the first round, whose
+    residual 14.4 rose to 20.3 in the second.)"""
     from sfs_jax.config import load_config
 
     shared_data_dir("diligent", "ballPNG")
@@ -96,7 +98,7 @@ def test_diligent_ball_calibrated_response_lowers_least_squares_error():
     for name, extra in (("gamma", []), ("linear", ["data.gamma=null"])):
         cfg = load_config(REPO / "configs" / "diligent_ball.yaml", ["data.downsample=4", "fit.method=baseline", *extra])
         errs[name] = fit_scene(load_scene(cfg), cfg, log=None).metrics["mean_angular_error_deg"]
-    assert errs["gamma"] < 2.7 and errs["linear"] > 3.0, errs
+    assert errs["gamma"] < 2.4 and errs["linear"] - errs["gamma"] > 0.4, errs
 
 
 #: measured 3.63° at downsample 4 (least squares through the same config 6.37°, Lambertian
