@@ -24,6 +24,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common  # noqa: E402
+
 CONFIGS = ROOT / "configs"
 RESULTS = Path(__file__).parent / "results" / "real_data.json"
 
@@ -81,7 +85,9 @@ def run_one(name: str, config: str, overrides: list, out_root: Path | None) -> d
     bm, bmed = _errors(base.metrics)
     fm, fmed = _errors(res.metrics)
     return {
-        "name": name, "date": datetime.datetime.now().isoformat(timespec="seconds"), "config": f"configs/{config}", "overrides": overrides,
+        "name": name, "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        # rows of earlier runs are kept beside new ones: each says what code measured it
+        "commit": common.git_commit(), "uncommitted": common.git_dirty(), "config": f"configs/{config}", "overrides": overrides,
         "images": scene.num_images, "height": scene.shape[0], "width": scene.shape[1],
         "mask_pixels": int(scene.mask.sum()), "light": res.model["light"], "reflectance": res.model["reflectance"],
         "method": cfg.fit.method, "gamma": cfg.data.gamma, "response": cfg.data.response,
