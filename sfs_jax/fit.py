@@ -904,14 +904,45 @@ def _fill_outside(a, mask):
     return a[idx[0], idx[1]]
 
 
-def upsample_field(a, coarse_mask, fine_shape, factor: int = 2):
+def _extrapolate_ring(a, mask):
+    """``a`` (H, W) with each pixel just outside ``mask`` set to the linear extrapolation
+    2·a(p+d) − a(p+2d) from its inside 4-neighbours p+d (averaged over the directions that have
+    two inside pixels; the neighbour's value where only one is inside), and the mask grown by
+    that ring.  Keeps a field's slope across the silhouette instead of flattening it there."""
+    a = np.asarray(a, np.float64)
+    mask = np.asarray(mask, bool)
+    h, w = mask.shape
+    pad = lambda x, fill: np.pad(x, 2, constant_values=fill)  # noqa: E731
+    ap, mp = pad(a, 0.0), pad(mask, False)
+    num, lin, one, near = (np.zeros((h, w)) for _ in range(4))
+    for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        n1 = (slice(2 + dv, 2 + dv + h), slice(2 + du, 2 + du + w))
+        n2 = (slice(2 + 2 * dv, 2 + 2 * dv + h), slice(2 + 2 * du, 2 + 2 * du + w))
+        in1, in2 = mp[n1], mp[n1] & mp[n2]
+        lin += np.where(in2, 2.0 * ap[n1] - ap[n2], 0.0)
+        num += in2
+        near += np.where(in1, ap[n1], 0.0)
+        one += in1
+    ring = ~mask & (one > 0)
+    val = np.where(num > 0, lin / np.maximum(num, 1), near / np.maximum(one, 1))
+    return np.where(ring, val, a), mask | ring
+
+
+def upsample_field(a, coarse_mask, fine_shape, factor: int = 2, extrapolate: bool = False):
     """A coarse pixel field (h, w[, C]) bilinearly interpolated onto the fine grid of
     ``fine_shape``: fine pixel u sits at coarse coordinate (u − (f − 1)/2)/f, the inverse of
     :func:`sfs_jax.preprocess.downsample`'s block averaging; values outside the coarse mask are
-    replaced by the nearest inside ones first."""
+    replaced by the nearest inside ones first.  ``extrapolate`` (a 2-D field): the ring just
+    outside the mask is extrapolated linearly first (:func:`_extrapolate_ring`), so fine pixels
+    beyond the coarse silhouette keep its slope — depth, whose nearest-value fill made the fine
+    border flat (normals off by tens of degrees there; a Blinn–Phong fit then ran its border
+    albedos away)."""
     from scipy import ndimage
 
-    a = _fill_outside(np.asarray(a, np.float64), coarse_mask)
+    a = np.asarray(a, np.float64)
+    if extrapolate:
+        a, coarse_mask = _extrapolate_ring(a, coarse_mask)
+    a = _fill_outside(a, coarse_mask)
     v = (np.arange(fine_shape[0]) - (factor - 1) / 2.0) / factor
     u = (np.arange(fine_shape[1]) - (factor - 1) / 2.0) / factor
     vv, uu = np.meshgrid(v, u, indexing="ij")
@@ -944,7 +975,7 @@ def pyramid(scene: Scene, levels: int) -> list[Scene]:
 def _prolong_params(params: SceneParams, coarse: Scene, fine: Scene) -> SceneParams:
     """A coarse level's fitted parameters as the start of the next finer level: depth and
     per-pixel material maps upsampled, lights, gains and global material kept."""
-    depth = upsample_field(params.depth, coarse.mask, fine.shape)
+    depth = upsample_field(params.depth, coarse.mask, fine.shape, extrapolate=True)
     depth = np.where(fine.mask, depth, float(np.median(depth[fine.mask])))
     mat = params.material
     for name in ("albedo", "specular"):

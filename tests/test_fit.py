@@ -256,6 +256,38 @@ def test_upsample_field_inverts_block_averaging_of_linear_fields():
     assert np.abs(up2).max() < 100
 
 
+def _border_normal_error(scene, depth):
+    """Mean angle (°) between the normals of ``depth`` and of the true depth on the mask's
+    border pixels (those with a 4-neighbour outside the mask)."""
+    from scipy import ndimage
+
+    from sfs_jax.geometry import normals_from_depth
+
+    m = np.asarray(scene.mask, bool)
+    border = m & ~ndimage.binary_erosion(m)
+    n = lambda z: np.asarray(normals_from_depth(scene.camera, jnp.asarray(z, jnp.float32), jnp.asarray(m)))  # noqa: E731
+    cos = np.clip(np.sum(n(depth) * n(scene.depth), -1), -1, 1)
+    return float(np.degrees(np.arccos(cos[border])).mean())
+
+
+def test_prolonged_depth_keeps_its_slope_at_the_silhouette():
+    """Fine pixels beyond the coarse silhouette take the coarse depth's linear extrapolation:
+    the nearest-value fill made them flat and their normals tens of degrees off (then a
+    Blinn–Phong coarse-to-fine fit ran its border albedos away)."""
+    from sfs_jax.fit import pyramid, upsample_field
+
+    scene = make_scene(scene="sphere", size=64, num_lights=8)
+    coarse, fine = pyramid(scene, 1)
+    up = lambda **kw: upsample_field(coarse.depth, coarse.mask, fine.shape, **kw)  # noqa: E731
+    flat, kept = _border_normal_error(fine, up()), _border_normal_error(fine, up(extrapolate=True))
+    assert kept < 0.5 * flat, (kept, flat)
+    # inside, where no coarse pixel outside the mask is read, nothing changes
+    from scipy import ndimage
+
+    inner = np.kron(ndimage.binary_erosion(np.asarray(coarse.mask, bool), iterations=2), np.ones((2, 2), bool))
+    np.testing.assert_allclose(up(extrapolate=True)[inner], up()[inner], rtol=1e-12)
+
+
 def test_pyramid_halves_and_stops_before_the_mask_vanishes(sphere32):
     from sfs_jax.fit import pyramid
 
@@ -282,6 +314,14 @@ def test_coarse_to_fine_fit_reaches_the_plain_fits_accuracy(sphere32):
 def highlights32():
     return make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", reflectance="blinn_phong",
                       specular=0.5, shininess=30.0)
+
+
+def test_blinn_phong_coarse_to_fine_fit_reaches_the_plain_fits_accuracy(highlights32):
+    bp = {"reflectance": "blinn_phong"}
+    plain = fit_scene(highlights32, _cfg(model=bp), log=None)
+    c2f = fit_scene(highlights32, _cfg(model=bp, fit={"coarse_to_fine": 1}), log=None)
+    assert c2f.metrics["model_mean_angular_error_deg"] < max(2.0 * plain.metrics["model_mean_angular_error_deg"], 0.1), \
+        (c2f.metrics, plain.metrics)
 
 
 def test_specular_start_estimates_the_lobe(highlights32):
