@@ -40,6 +40,8 @@ __all__ = [
     "residuals",
     "local_images",
     "local_quantities",
+    "depth_reference",
+    "depth_local_quantities",
     "local_normals",
     "differenced_depth",
     "energy",
@@ -109,7 +111,9 @@ class Problem(eqx.Module):
     outside the mask, saturated, known-bad); ``template`` the :class:`SceneParams` whose
     fixed parts are used as they are and whose free parts are overwritten by the variables;
     ``init_raw`` the raw variables at the start (gauge anchors); ``log_depth`` whether the
-    depth variable is log z; ``known_depth``/``known_weight`` an optional partial-depth prior.
+    depth variable is log z; ``known_depth``/``known_weight`` an optional partial-depth prior;
+    ``depth_ref`` (:func:`depth_reference`): with it the depth variable is u = log(z/z₀),
+    measured from the start z₀, whose differences are taken once in float64.
     """
 
     images: Float[Array, "k h w ..."]
@@ -128,6 +132,7 @@ class Problem(eqx.Module):
     albedo_per_pixel: bool = eqx.field(static=True, default=True)
     gauge_depth: bool = eqx.field(static=True, default=False)
     anchors: tuple = eqx.field(static=True, default=())
+    depth_ref: tuple | None = None
 
 
 # --------------------------------------------------------------------------- raw <-> physical
@@ -199,7 +204,7 @@ def to_physical(raw: dict, problem: Problem) -> SceneParams:
     mat, L, gain = p.material, p.lights, p.gain
     depth = p.depth
     if "depth" in raw:
-        depth = jnp.exp(raw["depth"]) if problem.log_depth else raw["depth"]
+        depth = depth_from_raw(raw["depth"], problem)
         depth = jnp.where(problem.mask, depth, p.depth)
     if "albedo" in raw:
         a = jnp.exp(raw["albedo"])
@@ -244,6 +249,41 @@ def local_quantities(depth, mask, camera):
     pixel differences of :func:`differenced_depth` — linear in that field for a fixed mask."""
     gu, gv = depth_gradients(differenced_depth(camera, depth), mask)
     return depth, gu, gv
+
+
+def depth_from_raw(u, problem: Problem):
+    """The depth of the raw variable: z₀·e^u (relative, :func:`depth_reference`), e^u (log z) or u."""
+    if problem.depth_ref is not None:
+        return problem.depth_ref[0] * jnp.exp(u)
+    return jnp.exp(u) if problem.log_depth else u
+
+
+def depth_reference(camera, depth, mask, dtype) -> tuple:
+    """(z₀, ∂g₀/∂u, ∂g₀/∂v): a start depth and the differences of its differenced field
+    g₀ (:func:`differenced_depth`), taken in float64 and stored in ``dtype``.
+
+    Depth held as log z in float32 quantises every pixel to 1.2e-7 in log z, and the normals
+    are differences of neighbours that differ by ~1e-3: the fit's cost then has a rounding
+    floor (6e-7 at the 128² sphere's float64 optimum) above the weakly observed depth scale,
+    and float32 stops at a depth error of 2–4e-4.  Measured from z₀ (u = log z/z₀, small), the
+    differences are g₀'s exact ones plus those of g − g₀, whose rounding scales with |u|."""
+    with jax.enable_x64(True):
+        z = jnp.asarray(np.asarray(depth, np.float64))
+        gu, gv = depth_gradients(differenced_depth(camera, z), jnp.asarray(mask))
+        gu, gv = np.asarray(gu), np.asarray(gv)
+    return tuple(jnp.asarray(a, dtype) for a in (np.asarray(depth), gu, gv))
+
+
+def depth_local_quantities(raw: dict, params: SceneParams, problem: Problem):
+    """:func:`local_quantities` at the raw variables: with a depth reference the differences
+    are g₀'s plus those of g − g₀ = z₀·(e^u − 1) (orthographic) or (e^−u − 1)/z₀ (1/z)."""
+    if problem.depth_ref is None or "depth" not in raw:
+        return local_quantities(params.depth, problem.mask, problem.camera)
+    z0, gu0, gv0 = problem.depth_ref
+    u = jnp.where(problem.mask, raw["depth"], 0.0)
+    dg = z0 * jnp.expm1(u) if problem.camera.orthographic else jnp.expm1(-u) * _safe_reciprocal(z0)
+    du, dv = depth_gradients(dg, problem.mask)
+    return params.depth, gu0 + du, gv0 + dv
 
 
 def local_normals(camera, z, gu, gv):
@@ -315,7 +355,7 @@ def residuals(free: dict, problem: Problem):
     (data (K, H, W[, C]), *priors)."""
     raw = {**problem.init_raw, **free}
     params = to_physical(raw, problem)
-    z, zu, zv = local_quantities(params.depth, problem.mask, problem.camera)
+    z, zu, zv = depth_local_quantities(raw, params, problem)
     data = data_residuals_local(z, zu, zv, params, problem)
     return (data,) + prior_residuals(params, problem, free)
 

@@ -35,6 +35,7 @@ from .energy import (
     PIXEL_FIELDS,
     LossWeights,
     Problem,
+    depth_reference,
     gauge_anchors,
     residuals,
     to_physical,
@@ -814,6 +815,10 @@ def build_problem(scene: Scene, cfg: Config, template: SceneParams, names) -> Pr
     init_raw = to_raw(template, names, cfg.fit.log_depth)
     if "albedo" in init_raw and not albedo_per_pixel:
         init_raw["albedo"] = uniform_albedo_raw(template.material.albedo, jnp.asarray(scene.mask))
+    depth_ref = None
+    if "depth" in init_raw and relative_depth(cfg):
+        depth_ref = depth_reference(scene.camera, template.depth, scene.mask, dtype)
+        init_raw["depth"] = jnp.zeros_like(init_raw["depth"])
     return Problem(
         images=jnp.asarray(scene.images, dtype),
         mask=jnp.asarray(scene.mask),
@@ -831,7 +836,17 @@ def build_problem(scene: Scene, cfg: Config, template: SceneParams, names) -> Pr
         # known depths fix the depth offset the images do not observe; no gauge residual then
         gauge_depth=ortho_directional and known_depth is None,
         anchors=gauge_anchors(names),
+        depth_ref=depth_ref,
     )
+
+
+def relative_depth(cfg: Config) -> bool:
+    """Whether the depth variable is measured from the start, u = log(z/z₀)
+    (:func:`sfs_jax.energy.depth_reference`): with log depth, where every stage runs the
+    structured LM, whose step test measures u's steps against log z.  The other solvers'
+    stopping rules are their own (relative to |u| ≈ 0 they would not fire): they keep log z."""
+    solvers = {cfg.fit.solver, *(st.solver or cfg.fit.solver for st in cfg.fit.stages or [])}
+    return cfg.fit.log_depth and solvers == {"lm"}
 
 
 def _mask_box(mask, margin: int = 2) -> tuple[slice, slice]:

@@ -48,18 +48,79 @@ def test_float64_fit_starts_from_the_near_light_baseline(sphere32):
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
 @pytest.mark.parametrize("scene", ["sphere", "heightfield"])
-def test_float64_meets_the_depth_accuracy_target_at_128(scene):
+def test_the_fit_meets_the_depth_accuracy_target_at_128(scene, dtype):
     """Issue 3's acceptance: noise-free 128², 8 near point lights, Lambert, albedo free, from the
     least-squares start: ≤ 0.05° against the true depth map's normals and depth relative RMSE
-    ≤ 1e-4.  float64 meets it (measured 1.9e-5 and 1.1e-5); float32's rendering rounding
-    leaves it at 2.4e-4 and 3.9e-4 (benchmarks/accuracy.py)."""
+    ≤ 1e-4.  Measured (benchmarks/accuracy.py) float32 1.7e-5 and 9.9e-6, float64 1.9e-5 and
+    1.1e-5; float32 with the depth held as log z stopped at 2.4e-4 and 3.9e-4."""
     with jax.enable_x64(True):  # the images correctly rounded to float32, as the benchmark's
         sc = make_scene(scene=scene, size=128, num_lights=8, albedo="blobs")
-        res = fit_scene(sc, config_from_dict({"data": {"size": 128, "scene": scene}, "fit": {"dtype": "float64"},
-                                              "loss": {"data": "l2"}}), log=None)
+    res = fit_scene(sc, config_from_dict({"data": {"size": 128, "scene": scene}, "fit": {"dtype": dtype},
+                                          "loss": {"data": "l2"}}), log=None)
     assert res.metrics["model_mean_angular_error_deg"] < 0.05
     assert res.metrics["depth_rel_rmse"] < 1e-4
+
+
+def _depth_problems(camera, dtype):
+    """The problem of a 16² sphere with the depth measured from a start z₀ (structured LM) and
+    with it held as log z (the generic LM), and raw depths of each for one depth z ≠ z₀."""
+    from sfs_jax.camera import OrthographicCamera
+    from sfs_jax.fit import _as_dtype
+
+    cam = OrthographicCamera(2.6 / 16, 7.5, 7.5) if camera == "orthographic" else None
+    with jax.enable_x64(True):
+        sc = make_scene(scene="sphere", size=16, num_lights=4, albedo="blobs", camera=cam,
+                        light="directional" if cam else "point", dtype=np.float64)
+    out = []
+    for solver in ("lm", "lm_generic"):
+        cfg = _cfg(data={"size": 16}, fit={"solver": solver, "init": "truth", "dtype": dtype})
+        tmpl, _ = initial_params(sc, cfg, sc.lights)
+        z0 = np.asarray(sc.depth, np.float64) * (1 + 0.02 * np.cos(np.arange(16) / 3.0))[:, None]
+        tmpl = _as_dtype(eqx.tree_at(lambda p: p.depth, tmpl, jnp.asarray(z0)), jnp.dtype(dtype))
+        out.append(build_problem(sc, cfg, tmpl, ("depth", "albedo")))
+    rel, logz = out
+    m = np.asarray(sc.mask, bool)
+    z = np.where(m, np.asarray(sc.depth, np.float64), 1.0)  # the truth: the start is 2 % off it
+    u = np.where(m, np.log(z) - np.log(np.where(m, np.asarray(rel.depth_ref[0], np.float64), 1.0)), 0.0)
+    return rel, logz, u, np.log(z), sc
+
+
+@pytest.mark.parametrize("camera", ["pinhole", "orthographic"])
+def test_depth_measured_from_the_start_is_the_log_depth_energy_and_rounds_less(camera):
+    """u = log(z/z₀), with z₀'s differences taken in float64 (energy.depth_reference), gives the
+    residuals of log z (float64, to rounding); in float32 its residuals near z₀ carry far less
+    rounding than log z's, whose per-pixel quantum (1.2e-7) the normals' differences amplify."""
+    from sfs_jax.energy import residuals
+
+    with jax.enable_x64(True):
+        rel, logz, u, lz, _ = _depth_problems(camera, "float64")
+        assert rel.depth_ref is not None and logz.depth_ref is None
+        a = {"albedo": rel.init_raw["albedo"]}
+        r_rel = residuals({**a, "depth": jnp.asarray(u)}, rel)[0]
+        r_log = residuals({**a, "depth": jnp.asarray(lz)}, logz)[0]
+        np.testing.assert_allclose(np.asarray(r_rel), np.asarray(r_log), rtol=0, atol=1e-12)
+        truth = np.asarray(r_log)
+    rel, logz, u, lz, _ = _depth_problems(camera, "float32")
+    a = {"albedo": rel.init_raw["albedo"]}
+    err = lambda r: float(np.sqrt(np.mean((np.asarray(r, np.float64) - truth) ** 2)))  # noqa: E731
+    e_rel = err(residuals({**a, "depth": jnp.asarray(u, jnp.float32)}, rel)[0])
+    e_log = err(residuals({**a, "depth": jnp.asarray(lz, jnp.float32)}, logz)[0])
+    assert e_rel < 0.25 * e_log, (e_rel, e_log)  # measured 0.16 (pinhole), 0.13 (orthographic)
+
+
+def test_relative_depth_keeps_the_log_depth_fits_steps_and_result(sphere32, monkeypatch):
+    """The step test measures u's steps against log z (StructuredLevenbergMarquardt.y_offset):
+    in float64 the fit with u takes the steps the fit with log z takes, to the same depth."""
+    import sfs_jax.fit as F
+
+    cfg = _cfg(fit={"dtype": "float64"})
+    rel = fit_scene(sphere32, cfg, log=None)
+    monkeypatch.setattr(F, "relative_depth", lambda cfg: False)
+    logz = fit_scene(sphere32, cfg, log=None)
+    assert [s.steps for s in rel.stages] == [s.steps for s in logz.stages]
+    np.testing.assert_allclose(rel.depth, logz.depth, rtol=1e-6)
 
 
 def test_fit_improves_on_baseline_and_is_deterministic(sphere32):
@@ -143,16 +204,19 @@ def test_bad_free_variables(sphere32):
         fit_scene(sphere32, _cfg(fit={"stages": [{"free": ["albedo", "gain", "light_intensity"]}]}), log=None)
 
 
+@pytest.mark.parametrize("solver", ["lm", "lm_generic"], ids=["depth-from-start", "log-depth"])
 @pytest.mark.parametrize("robust", [False, True])
-def test_energy_gradients(robust):
-    """check_grads of the whole energy (data term, albedo prior, robust residuals)."""
+def test_energy_gradients(robust, solver):
+    """check_grads of the whole energy (data term, albedo prior, robust residuals), with the
+    depth measured from the start (the structured LM's) and held as log z (the others')."""
     with jax.enable_x64(True):
         sc = make_scene(scene="heightfield", size=8, num_lights=4, albedo="blobs", dtype=np.float64)
-        cfg = _cfg(data={"size": 8}, fit={"dtype": "float64", "init": "truth"})
+        cfg = _cfg(data={"size": 8}, fit={"dtype": "float64", "init": "truth", "solver": solver})
         tmpl, _ = initial_params(sc, cfg, sc.lights)
         tmpl = jax.tree.map(lambda x: x.astype(jnp.float64) if eqx_inexact(x) else x, tmpl)
         names = ("depth", "albedo", "light_position")
         prob = build_problem(sc, cfg, tmpl, names)
+        assert (prob.depth_ref is not None) == (solver == "lm")
         lw = LossWeights(eta=0.05 if robust else None, lambda_albedo=0.1, eta_albedo=0.1 if robust else None)
         import equinox as eqx
 
