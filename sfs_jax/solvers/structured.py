@@ -555,7 +555,6 @@ class StructuredDescent(optx.AbstractDescent):
         problem, layout = self.problem, self.layout
         y, S = state.y, state.stencil
         mask = problem.mask
-        F = layout.num_fields
         dt = S.dtype
         eps = jnp.finfo(dt).eps
         pred = step_size > eps
