@@ -12,10 +12,13 @@ float32 (the default) and float64.  Targets (issue 3): mean angular error ≤ 0.
 true depth map's own normals and depth relative RMSE ≤ 1e-4.
 
 Each float64 row also carries the *float32 evaluation floor*: the energy at the float64 optimum
-evaluated in float32 against the same energy in float64.  Rounding in the float32 rendering
-(normalisations, light vectors, differences of nearby depths) adds a residual of its own; where
-that floor is above the cost change along the weakly observed depth-scale direction, no float32
-solver can resolve that direction, and the float32 fit stops short of the float64 one.
+with its depth map rounded to float32 and evaluated in float32, against the same energy in
+float64.  Rounding every depth to float32 (or log z, as the fit once held it) roughens the
+normals, which are differences of nearby depths: that floor (4e-7 and 2e-7 at 128², against
+optima of 3e-8 and 1.5e-9) lay above the cost change along the weakly observed depth-scale
+direction, and float32 fits stopped at depth errors of 2.4e-4 and 3.9e-4.  The fit now holds
+the depth as u = log(z/z₀) from its start z₀, with z₀'s differences taken in float64
+(``sfs_jax.energy.depth_reference``), and float32 fits end at float64's cost.
 
 Writes ``benchmarks/results/accuracy.json`` (rows: scene, size, dtype, steps, fit and compile
 time, both angular errors, depth relative RMSE, final cost, whether the targets are met).
@@ -47,7 +50,8 @@ def make(data: dict):
 
 
 def evaluation_floor(scene, cfg, params) -> dict:
-    """The energy at ``params`` (a float64 optimum) evaluated in float32 and in float64."""
+    """The energy at ``params`` (a float64 optimum), its depth rounded to float32 and evaluated in
+    float32, and in float64."""
     import jax.numpy as jnp
 
     from sfs_jax.energy import energy

@@ -67,8 +67,9 @@ KNOWN = {
                  "start, default stages and tolerances, in float32 (the default) and in `fit.dtype: float64`, "
                  "noise-free and with 16-bit quantisation noise; targets 0.05° against the true depth map's normals "
                  "and depth relative RMSE 1e-4 (`python benchmarks/accuracy.py`). The float64 rows carry the energy "
-                 "at their optimum evaluated in float32: float32 rendering's own rounding, far above the float64 "
-                 "optimum, is what stops the float32 fit along the weakly observed depth-scale direction."),
+                 "at their optimum with the depth rounded to float32 and evaluated in float32: far above the "
+                 "optimum, which is why the fit holds the depth as u = log(z/z₀) from its start, z₀'s differences "
+                 "taken in float64 (with log z, float32 fits stopped at 2.4e-4 and 3.9e-4)."),
     "forward": ("Forward model", "Forward and forward+VJP render time (benchmarks/forward.py)."),
     "real_data": ("Real data", "Least squares against the fit on the shared real captures (benchmarks/real_data.py)."),
 }
