@@ -75,7 +75,9 @@ class LossWeights(eqx.Module):
     """Weights of the energy terms.
 
     The values are dynamic (annealing them does not recompile); which terms exist and which
-    are robust is static: a term with weight 0 is left out, ``eta=None`` means L2."""
+    are robust is static: a term with weight 0 is left out, ``eta=None`` means L2.  ``dtype``
+    the problem's (default: JAX's float): a float32 fit run with x64 enabled must not have its
+    residuals promoted to float64 by its weights."""
 
     eta: Array | None
     lambda_albedo: Array
@@ -87,9 +89,10 @@ class LossWeights(eqx.Module):
     terms: tuple = eqx.field(static=True)
 
     def __init__(self, eta=None, lambda_albedo=0.0, eta_albedo=None, lambda_specular=0.0, eta_specular=None,
-                 lambda_depth=0.0, depth_prior_weight=1.0):
+                 lambda_depth=0.0, depth_prior_weight=1.0, dtype=None):
         # host arrays: a device array per weight cost a dispatch each, most of a rung's scoring
-        f = lambda x: None if x is None else np.asarray(x, jnp.result_type(float))
+        dt = jnp.result_type(float) if dtype is None else dtype
+        f = lambda x: None if x is None else np.asarray(x, dt)  # noqa: E731
         for name, val in (("eta", eta), ("eta_albedo", eta_albedo), ("eta_specular", eta_specular)):
             if val is not None and not val > 0:
                 raise ValueError(f"loss.{name} must be > 0 (or null for L2), got {val}")

@@ -535,7 +535,7 @@ def gnc_stages(stage: StageConfig, raw: dict, problem: Problem, cfg: Config, sca
     return pre + [stage], frac
 
 
-def _loss_weights(stage: StageConfig, cfg: Config, scale: float) -> LossWeights:
+def _loss_weights(stage: StageConfig, cfg: Config, scale: float, dtype=None) -> LossWeights:
     lc = cfg.loss
     rel = scale if lc.relative_eta else 1.0
     eta = None
@@ -545,7 +545,8 @@ def _loss_weights(stage: StageConfig, cfg: Config, scale: float) -> LossWeights:
     lam_s = lc.lambda_specular if stage.lambda_specular is None else stage.lambda_specular
     prior_w = cfg.depth_prior.weight if cfg.depth_prior is not None else DepthPriorConfig.model_fields["weight"].default
     return LossWeights(eta=eta, lambda_albedo=lam_a, eta_albedo=lc.eta_albedo, lambda_specular=lam_s,
-                       eta_specular=lc.eta_specular, lambda_depth=lc.lambda_depth, depth_prior_weight=prior_w)
+                       eta_specular=lc.eta_specular, lambda_depth=lc.lambda_depth, depth_prior_weight=prior_w,
+                       dtype=dtype)
 
 
 def _check_free(names, template: SceneParams):
@@ -720,7 +721,7 @@ def run_stage(stage: StageConfig, raw: dict, base_problem: Problem, cfg: Config,
               log: Callable | None = None, verbose: bool = False) -> tuple[dict, StageReport]:
     """One stage: the variables in ``stage.free`` are solved, the others held at ``raw``."""
     names = tuple(stage.free)
-    lw = _loss_weights(stage, cfg, scale)
+    lw = _loss_weights(stage, cfg, scale, base_problem.images.dtype)
     problem = eqx.tree_at(lambda p: p.loss, base_problem, lw)
     problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
     kind = stage.solver or cfg.fit.solver
@@ -829,7 +830,7 @@ def build_problem(scene: Scene, cfg: Config, template: SceneParams, names) -> Pr
         visibility=None,
         known_depth=known_depth,
         known_weight=known_weight,
-        loss=LossWeights(),
+        loss=LossWeights(dtype=dtype),
         log_depth=cfg.fit.log_depth,
         specular_per_pixel=cfg.model.specular == "per_pixel",
         albedo_per_pixel=albedo_per_pixel,

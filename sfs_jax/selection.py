@@ -351,7 +351,7 @@ class _Ladder:
 
         # the last stage's loss weights (or the squared residuals, ``l2``)
         last = StageConfig(name="score", free=["depth"], loss="l2" if l2 else self.cfg.loss.data)
-        problem = eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale))
+        problem = eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale, problem.images.dtype))
         cost = float(energy_jit(free, problem))
         # residuals: the observations that carry one, times the colour channels
         n = int(np.sum(np.asarray(problem.weights) > 0)) * (problem.images.shape[-1] if problem.images.ndim == 4 else 1)
@@ -390,7 +390,7 @@ class _Ladder:
         cfg = _config_for(self.cfg, model)
         problem = build_problem(self.train, cfg, template, tuple(dict.fromkeys(names)))
         last = StageConfig(name="probe", free=list(names) or ["depth"], loss=self.cfg.loss.data)  # (its loss weights)
-        return eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale))
+        return eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale, problem.images.dtype))
 
     def projected(self, model: dict, params: SceneParams, note: str = "", l2: bool = False) -> Rung:
         """``model`` scored at ``params`` with the albedo projected (per pixel or uniform, as the

@@ -57,8 +57,9 @@ def test_the_fit_meets_the_depth_accuracy_target_at_128(scene, dtype):
     1.1e-5; float32 with the depth held as log z stopped at 2.4e-4 and 3.9e-4."""
     with jax.enable_x64(True):  # the images correctly rounded to float32, as the benchmark's
         sc = make_scene(scene=scene, size=128, num_lights=8, albedo="blobs")
-    res = fit_scene(sc, config_from_dict({"data": {"size": 128, "scene": scene}, "fit": {"dtype": dtype},
-                                          "loss": {"data": "l2"}}), log=None)
+    with jax.enable_x64(dtype == "float64"):  # (a float64 fit turns x64 on for the process)
+        res = fit_scene(sc, config_from_dict({"data": {"size": 128, "scene": scene}, "fit": {"dtype": dtype},
+                                              "loss": {"data": "l2"}}), log=None)
     assert res.metrics["model_mean_angular_error_deg"] < 0.05
     assert res.metrics["depth_rel_rmse"] < 1e-4
 
@@ -116,11 +117,23 @@ def test_relative_depth_keeps_the_log_depth_fits_steps_and_result(sphere32, monk
     import sfs_jax.fit as F
 
     cfg = _cfg(fit={"dtype": "float64"})
-    rel = fit_scene(sphere32, cfg, log=None)
-    monkeypatch.setattr(F, "relative_depth", lambda cfg: False)
-    logz = fit_scene(sphere32, cfg, log=None)
+    with jax.enable_x64(True):
+        rel = fit_scene(sphere32, cfg, log=None)
+        monkeypatch.setattr(F, "relative_depth", lambda cfg: False)
+        logz = fit_scene(sphere32, cfg, log=None)
     assert [s.steps for s in rel.stages] == [s.steps for s in logz.stages]
     np.testing.assert_allclose(rel.depth, logz.depth, rtol=1e-6)
+
+
+def test_float32_robust_fit_with_x64_enabled_stays_float32(sphere32):
+    """A float32 fit in a process with x64 on (a float64 fit turns it on): the loss weights take
+    the problem's dtype, where float64 weights had promoted the Geman–McClure residuals and
+    optimistix refused the mixed types (a TypeError in every robust float32 fit after one)."""
+    with jax.enable_x64(True):
+        res = fit_scene(sphere32, _cfg(fit={"max_steps": 5}, loss={"data": "geman_mcclure", "lambda_albedo": 0.1}),
+                        log=None)
+    assert res.params.depth.dtype == jnp.float32
+    assert res.metrics["model_mean_angular_error_deg"] < 1.0
 
 
 def test_fit_improves_on_baseline_and_is_deterministic(sphere32):
