@@ -535,7 +535,13 @@ def gnc_stages(stage: StageConfig, raw: dict, problem: Problem, cfg: Config, sca
     return pre + [stage], frac
 
 
-def _loss_weights(stage: StageConfig, cfg: Config, scale: float, dtype=None) -> LossWeights:
+def with_stage_loss(problem: Problem, stage: StageConfig, cfg: Config, scale: float) -> Problem:
+    """``problem`` with ``stage``'s loss weights, in the problem's dtype (float64 weights would
+    promote a float32 fit's residuals when x64 is on)."""
+    return eqx.tree_at(lambda p: p.loss, problem, _loss_weights(stage, cfg, scale, problem.images.dtype))
+
+
+def _loss_weights(stage: StageConfig, cfg: Config, scale: float, dtype) -> LossWeights:
     lc = cfg.loss
     rel = scale if lc.relative_eta else 1.0
     eta = None
@@ -721,8 +727,7 @@ def run_stage(stage: StageConfig, raw: dict, base_problem: Problem, cfg: Config,
               log: Callable | None = None, verbose: bool = False) -> tuple[dict, StageReport]:
     """One stage: the variables in ``stage.free`` are solved, the others held at ``raw``."""
     names = tuple(stage.free)
-    lw = _loss_weights(stage, cfg, scale, base_problem.images.dtype)
-    problem = eqx.tree_at(lambda p: p.loss, base_problem, lw)
+    problem = with_stage_loss(base_problem, stage, cfg, scale)
     problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
     kind = stage.solver or cfg.fit.solver
     max_steps = stage.max_steps or cfg.fit.max_steps

@@ -347,11 +347,11 @@ class _Ladder:
         self._references: dict = {}
 
     def _score(self, model, params, problem, free, extra_parameters: int | None = None, l2: bool = False):
-        from .fit import _loss_weights
+        from .fit import with_stage_loss
 
         # the last stage's loss weights (or the squared residuals, ``l2``)
         last = StageConfig(name="score", free=["depth"], loss="l2" if l2 else self.cfg.loss.data)
-        problem = eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale, problem.images.dtype))
+        problem = with_stage_loss(problem, last, self.cfg, self.scale)
         cost = float(energy_jit(free, problem))
         # residuals: the observations that carry one, times the colour channels
         n = int(np.sum(np.asarray(problem.weights) > 0)) * (problem.images.shape[-1] if problem.images.ndim == 4 else 1)
@@ -385,12 +385,12 @@ class _Ladder:
         return params, Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
 
     def _problem(self, model, template, names):
-        from .fit import _loss_weights, build_problem
+        from .fit import build_problem, with_stage_loss
 
         cfg = _config_for(self.cfg, model)
         problem = build_problem(self.train, cfg, template, tuple(dict.fromkeys(names)))
         last = StageConfig(name="probe", free=list(names) or ["depth"], loss=self.cfg.loss.data)  # (its loss weights)
-        return eqx.tree_at(lambda p: p.loss, problem, _loss_weights(last, self.cfg, self.scale, problem.images.dtype))
+        return with_stage_loss(problem, last, self.cfg, self.scale)
 
     def projected(self, model: dict, params: SceneParams, note: str = "", l2: bool = False) -> Rung:
         """``model`` scored at ``params`` with the albedo projected (per pixel or uniform, as the

@@ -60,12 +60,9 @@ def test_shipped_real_data_config_makes_an_albedo_runaway_cost_more_than_the_dat
     (downsample 2) a few albedos ran away to ~1e25 and the metrics went inf.  The shipped configs'
     weak albedo prior must make such a runaway cost more than the data term could ever save at
     that pixel (checked on the energy at the least-squares start, downsample 4; no LM solve)."""
-    import equinox as eqx
-    import jax.numpy as jnp
-
     from sfs_jax.config import load_config
-    from sfs_jax.energy import energy, to_raw
-    from sfs_jax.fit import _image_scale, _loss_weights, build_problem, crop_to_mask, default_stages, initial_params, model_lights
+    from sfs_jax.energy import energy
+    from sfs_jax.fit import _image_scale, build_problem, crop_to_mask, default_stages, initial_params, model_lights, with_stage_loss
 
     shared_data_dir()
     cfg = load_config(REPO / "configs" / config, ["data.downsample=4"])
@@ -74,8 +71,8 @@ def test_shipped_real_data_config_makes_an_albedo_runaway_cost_more_than_the_dat
     template, _ = initial_params(scene, cfg, lights)
     robust = [s for s in default_stages(cfg) if s.loss == "geman_mcclure"][-1]
     problem = build_problem(scene, cfg, template, robust.free)
-    problem = eqx.tree_at(lambda p: p.loss, problem, _loss_weights(robust, cfg, _image_scale(scene)))
-    raw = to_raw(template, robust.free, cfg.fit.log_depth)
+    problem = with_stage_loss(problem, robust, cfg, _image_scale(scene))
+    raw = {n: problem.init_raw[n] for n in robust.free}  # (the depth as the problem holds it)
     v, u = (int(np.median(x)) for x in np.nonzero(scene.mask))  # a pixel inside the object
     assert scene.mask[v, u]
     runaway = dict(raw, albedo=raw["albedo"].at[v, u].add(np.log(1e6)))
