@@ -40,6 +40,7 @@ __all__ = [
     "residuals",
     "local_images",
     "local_quantities",
+    "depth_from_raw",
     "depth_reference",
     "depth_local_quantities",
     "local_normals",
@@ -269,11 +270,10 @@ def depth_reference(camera, depth, mask, dtype) -> tuple:
     are differences of neighbours that differ by ~1e-3: the fit's cost then has a rounding
     floor (6e-7 at the 128² sphere's float64 optimum) above the weakly observed depth scale,
     and float32 stops at a depth error of 2–4e-4.  Measured from z₀ (u = log z/z₀, small), the
-    differences are g₀'s exact ones plus those of g − g₀, whose rounding scales with |u|."""
-    with jax.enable_x64(True):
-        z = jnp.asarray(np.asarray(depth, np.float64))
-        gu, gv = depth_gradients(differenced_depth(camera, z), jnp.asarray(mask))
-        gu, gv = np.asarray(gu), np.asarray(gv)
+    differences are g₀'s exact ones plus those of g − g₀, whose rounding scales with |u|.
+    The differences run in NumPy (:mod:`sfs_jax.geometry` takes NumPy arrays as they are)."""
+    z = np.asarray(depth, np.float64)
+    gu, gv = depth_gradients(differenced_depth(camera, z), np.asarray(mask, bool))
     return tuple(jnp.asarray(a, dtype) for a in (np.asarray(depth), gu, gv))
 
 

@@ -3,11 +3,14 @@
 A depth map z (H, W) over a mask becomes points X = z·d (camera.py) and normals
 n ∝ -(∂X/∂u × ∂X/∂v), oriented towards the camera (n·X < 0, DESIGN.md "Normal").
 Gradients are central differences inside the mask and one-sided at image and mask borders.
+The differences run in NumPy on NumPy arrays (float64 on the host, no JAX dispatch), in JAX
+otherwise.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from ._math import safe_normalize
 from .camera import backproject, pixel_grid
@@ -21,11 +24,16 @@ __all__ = [
 ]
 
 
+def _np(*arrays):
+    """The array module of ``arrays``: NumPy when all are NumPy arrays, else jax.numpy."""
+    return np if all(isinstance(a, np.ndarray) for a in arrays) else jnp
+
+
 def shift(x, du: int = 0, dv: int = 0, fill=0):
     """y[v, u] = x[v + dv, u + du] on the first two axes, ``fill`` where that leaves the image."""
     h, w = x.shape[:2]
     pad = [(max(-dv, 0), max(dv, 0)), (max(-du, 0), max(du, 0))] + [(0, 0)] * (x.ndim - 2)
-    xp = jnp.pad(x, pad, constant_values=fill)
+    xp = _np(x).pad(x, pad, constant_values=fill)
     v0, u0 = max(dv, 0), max(du, 0)
     return xp[v0 : v0 + h, u0 : u0 + w]
 
@@ -36,13 +44,14 @@ def _axis_difference(z, mask, du, dv):
     bwd_ok = mask & shift(mask, -du, -dv, False)
     zf, zb = shift(z, du, dv), shift(z, -du, -dv)
     central = 0.5 * (zf - zb)
-    return jnp.where(fwd_ok & bwd_ok, central, jnp.where(fwd_ok, zf - z, jnp.where(bwd_ok, z - zb, 0.0)))
+    where = _np(z, mask).where
+    return where(fwd_ok & bwd_ok, central, where(fwd_ok, zf - z, where(bwd_ok, z - zb, 0.0)))
 
 
 def depth_gradients(depth, mask=None):
     """(∂z/∂u, ∂z/∂v), each (H, W); a linear function of z for a fixed mask."""
     if mask is None:
-        mask = jnp.ones(depth.shape, bool)
+        mask = _np(depth).ones(depth.shape, bool)
     return _axis_difference(depth, mask, 1, 0), _axis_difference(depth, mask, 0, 1)
 
 
@@ -68,7 +77,8 @@ def normals_from_gradients(camera, depth, zu, zv):
 def _safe_reciprocal(z):
     """1/z, with 0 (and a zero derivative) where z = 0 (pixels that carry no depth)."""
     ok = z != 0
-    return jnp.where(ok, 1.0 / jnp.where(ok, z, 1.0), 0.0)
+    where = _np(z).where
+    return where(ok, 1.0 / where(ok, z, 1.0), 0.0)
 
 
 def normals_from_depth(camera, depth, mask=None):

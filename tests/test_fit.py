@@ -112,7 +112,7 @@ def test_depth_measured_from_the_start_is_the_log_depth_energy_and_rounds_less(c
 
 
 def test_relative_depth_keeps_the_log_depth_fits_steps_and_result(sphere32, monkeypatch):
-    """The step test measures u's steps against log z (StructuredLevenbergMarquardt.y_offset):
+    """The step test measures u's steps against log z (StructuredLevenbergMarquardt._step_scale):
     in float64 the fit with u takes the steps the fit with log z takes, to the same depth."""
     import sfs_jax.fit as F
 

@@ -44,7 +44,8 @@ from jaxtyping import Array
 
 from jax.flatten_util import ravel_pytree
 
-from ..energy import Problem, data_residuals_local, depth_local_quantities, prior_terms, residuals, to_physical
+from ..energy import (Problem, data_residuals_local, depth_from_raw, depth_local_quantities, prior_terms, residuals,
+                      to_physical)
 from ..geometry import depth_gradients
 from .multigrid import (OFFSETS, apply_blocks, apply_stencil, block_inverse, build_hierarchy, coarse_shape, shift_plane,
                         stencil_mask, v_cycle)
@@ -98,10 +99,8 @@ class PixelLayout(eqx.Module):
 
 def _phys_derivative(name, raw, problem: Problem):
     """d(physical)/d(raw) of one pixel field, elementwise."""
-    if name == "depth":
-        if problem.depth_ref is not None:
-            return problem.depth_ref[0] * jnp.exp(raw)
-        return jnp.exp(raw) if problem.log_depth else jnp.ones_like(raw)
+    if name == "depth":  # z = z₀·e^u or e^u: dz/du = z
+        return depth_from_raw(raw, problem) if problem.log_depth else jnp.ones_like(raw)
     if name == "albedo":
         return jnp.exp(raw)
     if name == "specular":
@@ -640,15 +639,10 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
     descent: StructuredDescent
     search: optx.ClassicalTrustRegion
     verbose: Callable
-    #: added to y in the step test's rtol·|y|: log z₀ for a depth measured from z₀, so the
-    #: test is the one log z gets (the relative variable u itself is near 0)
-    y_offset: dict
 
     def __init__(self, problem, layout, rtol=1e-5, atol=1e-6, lambda0=1e-3, cg_steps=20, cg_rtol=3e-3,
                  multigrid=6, verbose=None, norm=optx.rms_norm):
         self.rtol, self.atol, self.norm = rtol, atol, norm
-        z0 = None if problem.depth_ref is None else problem.depth_ref[0]
-        self.y_offset = {} if z0 is None else {"depth": jnp.log(jnp.where(z0 > 0, z0, 1.0))}
         self.descent = StructuredDescent(problem, layout, lambda0, cg_steps, cg_rtol, multigrid)
         self.search = optx.ClassicalTrustRegion(high_cutoff=0.5, low_cutoff=0.01, high_constant=4.0, low_constant=0.25)
         self.verbose = verbose if verbose is not None else _quiet
@@ -663,8 +657,17 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
         per step, and a 512² depth fit whose error was final by step 10 ran 34 steps."""
         y_new, new_state, aux = super().step(fn, y, args, options, state, tags)
         accepted = new_state.num_accepted_steps > state.num_accepted_steps
-        ref = {n: a + self.y_offset[n] if n in self.y_offset else a for n, a in y_new.items()}
-        moved = self.norm(jax.tree.map(lambda a, b, r: jnp.abs(a - b) / (self.atol + self.rtol * jnp.abs(r)), y_new, y, ref))
+        moved = self.norm(jax.tree.map(lambda a, b, r: jnp.abs(a - b) / (self.atol + self.rtol * jnp.abs(r)), y_new, y,
+                                       self._step_scale(y_new)))
         small = accepted & ~state.first_step & (moved < 1)  # the first step only evaluates y
         new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | small)
         return y_new, new_state, aux
+
+    def _step_scale(self, y):
+        """What rtol scales in the step test: y, with a depth measured from z₀ (u near 0) as
+        log z = u + log z₀, so it is the test log z gets."""
+        ref = self.descent.problem.depth_ref
+        if ref is None or "depth" not in y:
+            return y
+        z0 = ref[0]
+        return {**y, "depth": y["depth"] + jnp.log(jnp.where(z0 > 0, z0, 1.0))}
