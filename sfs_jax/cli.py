@@ -54,7 +54,7 @@ def _check_out(out: Path, overwrite: bool):
 def cmd_fit(args) -> int:
     import numpy as np
 
-    from .fit import fit_scene
+    from .fit import fit_scene, termination
     from .io.load import load_scene
     from .outputs import write_outputs
 
@@ -84,7 +84,10 @@ def cmd_fit(args) -> int:
     print(f"model fitted: light={result.model['light']} reflectance={result.model['reflectance']}"
           f" albedo={result.model.get('albedo')}" + (f" ambient={amb:.4g}" if amb else "")
           + (" (chosen by model: auto)" if result.model.get("selected") else ""))
-    print(f"outputs in {path}")
+    term = termination(result.stages)
+    state = ("converged: every stage met its tolerance" if term["converged"] else
+             f"not converged: stage(s) {', '.join(term['stages'])} ended with {term['result']}")
+    print(f"{state}; outputs in {path}")
     return 0
 
 
@@ -107,14 +110,15 @@ def cmd_render(args) -> int:
                              "use render.geometry: ground_truth to render loaded data")
         images = scene.images
     else:
-        if scene.depth is None or scene.albedo is None:
+        truth = scene.truth
+        if truth is None or truth.depth is None or truth.albedo is None:
             raise ValueError(f"render.geometry: ground_truth needs true depth and albedo, which {scene.name} lacks")
         lights = model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init)
-        mat = _material(scene, cfg, jnp.asarray(scene.albedo))
-        if scene.material is not None and cfg.model.reflectance == "lambert":
-            mat = scene.material if scene.material.lobe == "none" else mat
-        params = SceneParams(jnp.asarray(scene.depth), mat, lights, jnp.ones(scene.num_images))
-        vis = None if scene.visibility is None else jnp.asarray(scene.visibility)
+        mat = _material(scene, cfg, jnp.asarray(truth.albedo))
+        if truth.material is not None and cfg.model.reflectance == "lambert":
+            mat = truth.material if truth.material.lobe == "none" else mat
+        params = SceneParams(jnp.asarray(truth.depth), mat, lights, jnp.ones(scene.num_images))
+        vis = None if truth.visibility is None else jnp.asarray(truth.visibility)
         images = np.asarray(render(params, scene.camera, jnp.asarray(scene.mask), vis))
     path = write_images_npy(np.asarray(images, np.float32), out, overwrite=cfg.output.overwrite)
     print(f"rendered {images.shape} ({cfg.render.geometry}, light model {cfg.model.light}) to {path}/images.npy")

@@ -55,6 +55,13 @@ class DataConfig(_Strict):
     shadows: bool = False
     seed: int = 0
     channels: int | None = Field(None, ge=1)
+    #: the camera-to-object distance along the optical axis, roughly (e.g. measured with a
+    #: ruler), in the lights' units; none: estimated from the images under near lights
+    working_distance: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+    #: Mitsuba renders: the renderer's ground-truth shadow.npy / coverage.npy leave shadowed /
+    #: partly covered pixels out of the fit (forward-model checks only: a capture has neither)
+    truth_shadow_mask: bool = False
+    truth_coverage_mask: bool = False
     # loaded data
     object: str | None = None
     skip: list[int | str] = []
@@ -98,6 +105,9 @@ class DataConfig(_Strict):
             raise ValueError("give data.gamma or data.response, not both (each undoes the camera response)")
         if self.format == "synthetic" and (self.gamma is not None or self.response is not None):
             raise ValueError("data.gamma/data.response apply to loaded data; synthetic images are rendered linear")
+        if self.format != "mitsuba" and (self.truth_shadow_mask or self.truth_coverage_mask):
+            raise ValueError("data.truth_shadow_mask/truth_coverage_mask read a Mitsuba render's ground truth; "
+                             "they apply to format mitsuba only")
         return self
 
 

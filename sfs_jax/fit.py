@@ -31,6 +31,7 @@ import optimistix as optx
 
 from . import lights as L
 from .config import Config, DepthPriorConfig, StageConfig
+from .distance import working_distance
 from .energy import (
     PIXEL_FIELDS,
     LossWeights,
@@ -46,10 +47,10 @@ from .geometry import normals_from_depth
 from .losses import robust_residual
 from .reflectance import Material
 from .render import SceneParams
-from .scene import DataError, Scene
+from .scene import DataError, Scene, Truth
 from .solvers.structured import PixelLayout, StructuredLevenbergMarquardt
 
-__all__ = ["FitError", "FitResult", "fit_scene", "initial_params", "model_lights", "default_stages", "metrics", "angular_error_deg",
+__all__ = ["FitError", "FitResult", "fit_scene", "termination", "truth_start", "start_distance", "initial_params", "model_lights", "default_stages", "metrics", "angular_error_deg",
            "attach_depth_prior", "depth_prior_report"]
 
 
@@ -79,28 +80,30 @@ def angular_error_deg(n_est, n_true, mask):
 
 
 def metrics(scene: Scene, depth, normals, albedo, images_pred=None) -> dict:
-    """DESIGN.md metrics against whatever ground truth the scene has."""
+    """Errors against whatever ground truth ``scene.truth`` holds (docs/model.md, metrics), and
+    the image RMSE of ``images_pred``.  The only place a fit's result meets the truth."""
     m = np.asarray(scene.mask, bool)
     out = {}
-    if scene.normals is not None:
-        err = angular_error_deg(normals, scene.normals, m)
+    t = scene.truth if scene.truth is not None else Truth()
+    if t.normals is not None:
+        err = angular_error_deg(normals, t.normals, m)
         out["mean_angular_error_deg"] = float(np.mean(err))
         out["median_angular_error_deg"] = float(np.median(err))
-    if scene.depth is not None and scene.normals is not None:
+    if t.depth is not None and t.normals is not None:
         # against the normals of the true depth map as the model discretises them: what a
         # perfect fit reaches (the analytic normals differ at silhouettes by the discretisation)
-        n_model = normals_from_depth(scene.camera, jnp.asarray(scene.depth, jnp.float32), jnp.asarray(m))
+        n_model = normals_from_depth(scene.camera, jnp.asarray(t.depth, jnp.float32), jnp.asarray(m))
         err_m = angular_error_deg(normals, np.asarray(n_model), m)
         out["model_mean_angular_error_deg"] = float(np.mean(err_m))
         out["model_median_angular_error_deg"] = float(np.median(err_m))
-    if scene.depth is not None:
-        d, g = np.asarray(depth, np.float64)[m], np.asarray(scene.depth, np.float64)[m]
+    if t.depth is not None:
+        d, g = np.asarray(depth, np.float64)[m], np.asarray(t.depth, np.float64)[m]
         out["depth_rmse"] = float(np.sqrt(np.mean((d - g) ** 2)))
         out["depth_rel_rmse"] = float(np.sqrt(np.mean(((d - g) / g) ** 2)))
         shift = np.mean(g - d)
         out["depth_rmse_after_shift"] = float(np.sqrt(np.mean((d + shift - g) ** 2)))
-    if scene.albedo is not None and albedo is not None:
-        a, g = np.asarray(albedo, np.float64), np.asarray(scene.albedo, np.float64)
+    if t.albedo is not None and albedo is not None:
+        a, g = np.asarray(albedo, np.float64), np.asarray(t.albedo, np.float64)
         if a.ndim == 3 and g.ndim == 2:
             a = a.mean(-1)
         if g.ndim == 3 and a.ndim == 2:
@@ -118,26 +121,6 @@ def metrics(scene: Scene, depth, normals, albedo, images_pred=None) -> dict:
 
 
 # --------------------------------------------------------------------------- model
-
-
-def _object_centre(scene: Scene):
-    cam = scene.camera
-    h, w = scene.shape
-    if scene.depth is not None:
-        z = float(np.median(np.asarray(scene.depth)[scene.mask]))
-    elif "working_distance" in scene.meta:
-        z = float(scene.meta["working_distance"])
-    elif cam.orthographic:
-        # depth is known only up to a shift: put the object two fields of view away, so that
-        # any relief the image can show stays at z > 0 (log depth needs it)
-        z = 2.0 * float(cam.scale) * max(h, w)
-    else:
-        z = 1.0
-    v, u = np.nonzero(scene.mask)
-    uc, vc = u.mean(), v.mean()
-    if cam.orthographic:
-        return np.array([float(cam.scale) * (uc - float(cam.cx)), float(cam.scale) * (vc - float(cam.cy)), z])
-    return np.array([(uc - float(cam.cx)) / float(cam.fx) * z, (vc - float(cam.cy)) / float(cam.fy) * z, z])
 
 
 def model_lights(lights, kind: str, radius_init: float = 0.1):
@@ -218,15 +201,15 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
     images = jnp.asarray(scene.images)
     k = scene.num_images
     valid = jnp.asarray(_valid_weights(scene, cfg) > 0)
-    z0 = cfg.fit.init_depth or float(_object_centre(scene)[2])
-    info = {"init": cfg.fit.init, "init_depth": z0}
+    if scene.truth is not None:
+        raise ValueError("initial_params reads a capture's inputs only: pass scene.inputs()")
+    wd = working_distance(scene, cfg, lights, _without_highlights(images, valid, cfg))
+    z0 = wd["value"]
+    info = {"init": cfg.fit.init, "init_depth": z0, "working_distance": wd}
     mode = cfg.fit.init
     lobe_at_start = None  # (s, α) the specular-compensated rounds estimated at the start's depth
     if mode == "truth":
-        if scene.depth is None:
-            raise DataError("fit.init: truth needs ground-truth depth in the data; use baseline or plane")
-        depth = jnp.asarray(scene.depth)
-        albedo = jnp.asarray(scene.albedo) if scene.albedo is not None else jnp.full(scene.shape, 0.5)
+        raise ValueError("fit.init: truth is built by fit_scene from Scene.truth (truth_start), not here")
     elif mode == "plane":
         depth = jnp.full(scene.shape, z0)
         albedo = None
@@ -274,7 +257,7 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
         depth = jnp.where(mask, depth, z0)
         info["normals"] = normals  # the least-squares normals: fit.method baseline's result
     depth = jnp.where(mask & jnp.isfinite(depth) & (depth > 0), depth, z0)
-    if mode != "truth" and scene.known_depth is not None:
+    if scene.known_depth is not None:
         depth, info["depth_prior_alignment"] = _align_to_known_depth(depth, scene)
     if albedo is None:
         # a plane start: the uniform albedo that best matches the images at the starting depth
@@ -288,16 +271,8 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
         albedo = jnp.full(scene.shape, a)
         if images.ndim == 4:
             albedo = jnp.repeat(albedo[..., None], images.shape[-1], -1)
-    albedo = jnp.where(jnp.isfinite(albedo) & (albedo > 1e-4), albedo, 1e-4)
-    if cfg.model.albedo_colour == "grey" and albedo.ndim == 3:
-        # one albedo for every channel: the least-squares value over the channels of a pixel
-        # is the mean of the per-channel ones weighted by their shading, ≈ their mean
-        albedo = jnp.mean(albedo, -1)
-    if cfg.model.albedo == "uniform":
-        am = jnp.where(mask if albedo.ndim == 2 else mask[..., None], albedo, jnp.nan)
-        albedo = jnp.broadcast_to(jnp.nanmedian(am, axis=(0, 1)), albedo.shape)
-    material = _material(scene, cfg, albedo)
-    if material.lobe != "none" and mode != "truth":
+    material = _start_material(scene, cfg, albedo)
+    if material.lobe != "none":
         est = lobe_at_start or _estimate_lobe(scene, cfg, depth, albedo, lights, valid)
         if est is not None:
             spec, shin = est
@@ -307,6 +282,32 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
                                    (spec, jnp.asarray(shin, material.albedo.dtype)))
     params = SceneParams(depth, material, lights, jnp.ones(k))
     return params, info
+
+
+def _start_material(scene: Scene, cfg: Config, albedo) -> Material:
+    """The start's material from an albedo map: positive and finite, one value per pixel for a
+    grey albedo of colour images, the median for a uniform albedo; the lobe at its initial values."""
+    mask = jnp.asarray(scene.mask)
+    albedo = jnp.where(jnp.isfinite(albedo) & (albedo > 1e-4), albedo, 1e-4)
+    if cfg.model.albedo_colour == "grey" and albedo.ndim == 3:
+        # one albedo for every channel: the least-squares value over the channels of a pixel
+        # is the mean of the per-channel ones weighted by their shading, ≈ their mean
+        albedo = jnp.mean(albedo, -1)
+    if cfg.model.albedo == "uniform":
+        am = jnp.where(mask if albedo.ndim == 2 else mask[..., None], albedo, jnp.nan)
+        albedo = jnp.broadcast_to(jnp.nanmedian(am, axis=(0, 1)), albedo.shape)
+    return _material(scene, cfg, albedo)
+
+
+def truth_start(scene: Scene, cfg: Config) -> SceneParams:
+    """``fit.init: truth``, an explicit opt-in for solver tests: the true depth and albedo (0.5
+    where the truth has none) with the configured light model.  The report names it truth-derived."""
+    t = scene.truth
+    if t is None or t.depth is None:
+        raise DataError("fit.init: truth needs ground-truth depth in the data; use baseline or plane")
+    albedo = jnp.asarray(t.albedo) if t.albedo is not None else jnp.full(scene.shape, 0.5)
+    lights = model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init)
+    return SceneParams(jnp.asarray(t.depth), _start_material(scene, cfg, albedo), lights, jnp.ones(scene.num_images))
 
 
 def _align_to_known_depth(depth, scene: Scene):
@@ -791,6 +792,17 @@ class FitResult:
     depth_prior: dict | None = None
 
 
+def termination(stages) -> dict:
+    """The fit's termination: the worst of its stages'.  ``converged`` is true when every stage
+    met its tolerances (optimistix's ``successful``); otherwise ``result`` is the first other
+    result and ``stages`` names the stages that ended so."""
+    if not stages:
+        return {"converged": True, "result": "baseline (no solver stages)", "stages": []}
+    bad = [s for s in stages if s.result != "successful"]
+    return {"converged": not bad, "result": bad[0].result if bad else "successful",
+            "stages": [s.name for s in bad]}
+
+
 def _image_scale(scene: Scene) -> float:
     im = scene.images if scene.images.ndim == 3 else scene.images.mean(-1)
     vals = im[:, scene.mask]
@@ -872,11 +884,10 @@ def crop_to_mask(scene: Scene, margin: int = 2) -> tuple[Scene, tuple[slice, sli
     cut = lambda a, lead=0: None if a is None else np.asarray(a)[(slice(None),) * lead + (rows, cols)]
     cam = scene.camera
     cam = eqx.tree_at(lambda c: (c.cx, c.cy), cam, (cam.cx - cols.start, cam.cy - rows.start))
+    truth = None if scene.truth is None else scene.truth.map(cut, lambda a: cut(a, 1))
     return dataclasses.replace(
         scene, images=cut(scene.images, 1), mask=cut(scene.mask), camera=cam, valid=cut(scene.valid, 1),
-        depth=cut(scene.depth), normals=cut(scene.normals), albedo=cut(scene.albedo),
-        specular=cut(scene.specular), visibility=cut(scene.visibility, 1), material=None,
-        known_depth=cut(scene.known_depth), known_weight=cut(scene.known_weight)), (rows, cols)
+        truth=truth, known_depth=cut(scene.known_depth), known_weight=cut(scene.known_weight)), (rows, cols)
 
 
 def _uncrop(a, box, shape, lead: int = 0, fill=0.0):
@@ -1064,7 +1075,9 @@ def _prior_from_file(scene: Scene, dp) -> tuple[np.ndarray, np.ndarray | None, d
 
 
 def _prior_from_truth(scene: Scene, dp) -> tuple[np.ndarray, None, dict]:
-    if scene.depth is None:
+    """Samples of the true depth: the explicit opt-in ``depth_prior.fraction`` (for demos and
+    tests), named truth-derived in the report."""
+    if scene.truth is None or scene.truth.depth is None:
         raise DataError(f"depth_prior.fraction samples the true depth, which {scene.name!r} has none of (loaded data "
                         "without ground truth): give depth_prior.path, a .npy depth map, instead")
     m = np.asarray(scene.mask, bool)
@@ -1073,8 +1086,9 @@ def _prior_from_truth(scene: Scene, dp) -> tuple[np.ndarray, None, dict]:
     rng = np.random.default_rng(dp.seed)
     pick = rng.choice(idx, size=n, replace=False)
     z = np.full(m.shape, np.nan)
-    z.flat[pick] = np.asarray(scene.depth, np.float64).flat[pick] + dp.noise * rng.standard_normal(n)
-    return z, None, {"source": f"fraction {dp.fraction} of the true depth", "noise": dp.noise, "seed": dp.seed}
+    z.flat[pick] = np.asarray(scene.truth.depth, np.float64).flat[pick] + dp.noise * rng.standard_normal(n)
+    return z, None, {"source": f"fraction {dp.fraction} of the true depth", "truth_derived": True,
+                     "noise": dp.noise, "seed": dp.seed}
 
 
 def attach_depth_prior(scene: Scene, cfg: Config) -> Scene:
@@ -1116,6 +1130,38 @@ def depth_prior_report(scene: Scene, depth, start_depth=None) -> dict | None:
     return out
 
 
+#: the working-distance trials: the least-squares estimate times these (its minimum lies below
+#: the true distance, at 0.45–1.25× it on independent renders, and a start at half the distance
+#: can settle in a flattened shape at that depth)
+DISTANCE_TRIALS = (1.0, 2.0**0.5, 2.0)
+
+
+def start_distance(scene: Scene, cfg: Config, lights, log: Callable | None = None) -> tuple[dict, Config]:
+    """The working distance of the start (:func:`sfs_jax.distance.working_distance`) and the
+    config that starts there.  An estimated one is refined by fits: from z₀·:data:`DISTANCE_TRIALS`
+    the first (L2) stage is run, and the trial that ends at the lowest cost gives z₀, its fitted
+    median depth (the near lights' 1/r² and directions fix the scale there)."""
+    valid = jnp.asarray(_valid_weights(scene, cfg) > 0)
+    wd = working_distance(scene, cfg, lights, _without_highlights(jnp.asarray(scene.images), valid, cfg))
+    if wd["source"] == "estimated" and cfg.fit.method == "lm":
+        first = (cfg.fit.stages or default_stages(cfg))[0].model_copy(update={"name": "distance"})
+        trials = []
+        for f in DISTANCE_TRIALS:
+            c = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"init_depth": wd["value"] * f})})
+            template, _ = initial_params(scene, c, lights)
+            dtype = jnp.float64 if cfg.fit.dtype == "float64" else jnp.float32
+            params, reps = _fit_level(scene, c, _as_dtype(template, dtype), [first], None, False)
+            z = np.asarray(params.depth)[np.asarray(scene.mask, bool)]
+            cost = reps[-1].cost if np.isfinite(reps[-1].cost) else np.inf
+            trials.append({"start": wd["value"] * f, "cost": float(cost), "median_depth": float(np.median(z))})
+        best = min(trials, key=lambda t: t["cost"])
+        wd = {"value": best["median_depth"], "source": "estimated", "least_squares": wd["value"], "trials": trials}
+        if log:
+            log(f"  working distance {wd['value']:.4g} (estimated: least squares {wd['least_squares']:.4g}, "
+                + ", ".join(f"{t['start']:.3g} → {t['median_depth']:.3g} cost {t['cost']:.4g}" for t in trials) + ")")
+    return wd, cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"init_depth": wd["value"]})})
+
+
 def _fit_level(scene: Scene, cfg: Config, template: SceneParams, stage_cfgs, log, verbose, tag: str = ""):
     """Every stage on one scene from ``template``: the fitted parameters and stage reports."""
     names = _all_names(stage_cfgs)
@@ -1142,15 +1188,40 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
     """Fit ``scene`` as ``cfg`` says; ``log`` receives one line per stage.  The fit runs on the
     mask's bounding box (:func:`crop_to_mask`); the results are on the whole image grid.
 
+    The fit reads the scene's inputs only (:meth:`Scene.inputs`); ``scene.truth`` meets the
+    result in :func:`metrics` alone.  Two config options read the truth, each an explicit
+    opt-in named in ``init['truth_inputs']``: ``fit.init: truth`` and ``depth_prior.fraction``
+    (as does a loader's ground-truth option, e.g. the Mitsuba loader's shadow mask).
+
     ``fit.coarse_to_fine: L`` fits the scene at 1/2^L, …, 1/2 resolution first, each level
     started from the one below (:func:`pyramid`, :func:`upsample_field`).  ``init_params``
     (whole-grid parameters, e.g. an earlier fit's) replaces the configured start."""
     scene = attach_depth_prior(scene, cfg)
+    truth_inputs = list(scene.meta.get("truth_inputs", []))
+    if (scene.meta.get("depth_prior") or {}).get("truth_derived"):
+        truth_inputs.append("depth_prior.fraction")
+    if init_params is None and cfg.fit.init == "truth":
+        init_params = truth_start(scene, cfg)
+        truth_inputs.append("fit.init: truth")
+    inputs = scene.inputs()
     if init_params is None and "auto" in (cfg.model.light, cfg.model.reflectance, cfg.model.albedo,
                                           cfg.model.albedo_colour):
         from .selection import select_model
 
-        return select_model(scene, cfg, log=log)
+        result = select_model(inputs, cfg, log=log)
+    else:
+        result = _fit_inputs(inputs, cfg, log, verbose, init_params)
+    init = dict(result.init)
+    if cfg.fit.init == "truth":
+        init["init"] = "truth"
+    if truth_inputs:
+        init["truth_inputs"] = truth_inputs
+    scores = metrics(scene, result.depth, result.normals, result.albedo, result.images)
+    return dataclasses.replace(result, metrics=scores, init=init)
+
+
+def _fit_inputs(scene: Scene, cfg: Config, log, verbose, init_params) -> FitResult:
+    """:func:`fit_scene` on a scene without ground truth (its metrics: the image RMSE only)."""
     full_shape = scene.shape
     scene, box = crop_to_mask(scene)
     t_start = time.perf_counter()
@@ -1167,8 +1238,10 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
         init = {"init": "given"}
     else:
         lights = _as_dtype(model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
-        template, init = initial_params(levels[0], cfg, lights)
+        wd, cfg_start = start_distance(levels[0], cfg, lights, log)
+        template, init = initial_params(levels[0], cfg_start, lights)
         template = _as_dtype(template, dtype)
+        init["working_distance"] = wd
     init["seconds"] = time.perf_counter() - t0
     init["levels"] = [list(s.shape) for s in levels]
     start_depth = np.asarray(template.depth) if len(levels) == 1 else None

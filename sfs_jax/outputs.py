@@ -35,6 +35,8 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from .fit import termination
+
 __all__ = [
     "write_outputs",
     "write_images_npy",
@@ -395,7 +397,9 @@ def build_report(result, scene, extra_report: dict | None = None) -> dict:
         "steps": steps,
         "total_steps": int(sum(s["steps"] for s in steps)),
         "final_cost": steps[-1]["cost"] if steps else None,
-        "termination": steps[-1]["result"] if steps else "baseline (no solver stages)",
+        "termination": termination(result.stages),
+        "start": {"working_distance": result.init.get("working_distance"),
+                  "truth_inputs": list(result.init.get("truth_inputs", []))},
         "model": {k: v for k, v in result.model.items() if k != "ladder"},
         "model_ladder": list(result.model.get("ladder", [])),
         "init": dict(result.init),
@@ -429,11 +433,11 @@ def _write_pngs(d: Path, result, scene, mask):
                      f"per-pixel RMS of predicted − observed over {k} images\n"
                      "(linear image intensity, the units of the input images)",
                      "RMS residual (image intensity)")
-    if scene.normals is not None:
+    if scene.truth is not None and scene.truth.normals is not None:
         from .fit import angular_error_deg
 
         err = np.full(mask.shape, np.nan)
-        err[mask] = angular_error_deg(result.normals, scene.normals, mask)
+        err[mask] = angular_error_deg(result.normals, scene.truth.normals, mask)
         _save_figure_map(d / "angular_error.png", err,
                          f"normal angular error vs ground truth (degrees)\nmean {np.nanmean(err):.2f}°, median {np.nanmedian(err):.2f}°",
                          "angular error (degrees)")

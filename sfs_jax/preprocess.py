@@ -119,14 +119,15 @@ def downsample(scene: Scene, factor: int) -> Scene:
     if not mask.any():
         raise DataError(f"downsample: no block of {factor}×{factor} pixels lies wholly in the mask; use a smaller factor")
 
-    def opt(x, fn):
-        return None if x is None else fn(x)
+    def normals(n):
+        n = block_mean(n, factor)
+        return np.where(mask[..., None], n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12),
+                        0.0).astype(np.float32)
 
-    normals = None
-    if scene.normals is not None:
-        n = block_mean(scene.normals, factor)
-        length = np.linalg.norm(n, axis=-1, keepdims=True)
-        normals = np.where(mask[..., None], n / np.maximum(length, 1e-12), 0.0).astype(np.float32)
+    truth = None
+    if scene.truth is not None:
+        truth = scene.truth.map(lambda a: block_mean(a, factor).astype(np.float32),
+                                lambda v: block_mean(v, factor, (1, 2)).astype(np.float32), normals)
     known_depth, known_weight = None, None
     if scene.known_depth is not None:
         known_depth, known_weight = downsample_known_depth(scene.known_depth, scene.known_weight, factor)
@@ -135,12 +136,8 @@ def downsample(scene: Scene, factor: int) -> Scene:
         images=block_mean(scene.images, factor, (1, 2)).astype(np.float32),
         mask=mask,
         camera=_downsampled_camera(scene.camera, factor),
-        valid=opt(scene.valid, lambda v: _block_all(v, factor, (1, 2))),
-        depth=opt(scene.depth, lambda d: block_mean(d, factor).astype(np.float32)),
-        normals=normals,
-        albedo=opt(scene.albedo, lambda a: block_mean(a, factor).astype(np.float32)),
-        specular=opt(scene.specular, lambda a: block_mean(a, factor).astype(np.float32)),
-        visibility=opt(scene.visibility, lambda v: block_mean(v, factor, (1, 2)).astype(np.float32)),
+        valid=None if scene.valid is None else _block_all(scene.valid, factor, (1, 2)),
+        truth=truth,
         known_depth=known_depth,
         known_weight=known_weight,
         meta={**scene.meta, "downsample": scene.meta.get("downsample", 1) * factor},
@@ -165,7 +162,6 @@ def undistort_scene(scene: Scene) -> Scene:
 
     images = np.stack([undistort_image(cam, im, order=1) for im in scene.images])
     valid = None if scene.valid is None else np.stack([nearest(v) for v in scene.valid])
-    vis = None if scene.visibility is None else np.stack([lin(v) for v in scene.visibility])
     mask = nearest(scene.mask)
     known_depth, known_weight = None, None
     if scene.known_depth is not None:
@@ -175,20 +171,18 @@ def undistort_scene(scene: Scene) -> Scene:
         known_depth = np.where(known, undistort_image(cam, np.nan_to_num(kd, nan=0.0), order=0), np.nan)
         if scene.known_weight is not None:
             known_weight = undistort_image(cam, np.asarray(scene.known_weight, np.float32), order=0)
-    normals = lin(scene.normals)
-    if normals is not None:
-        normals = np.where(mask[..., None], normals / np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12), 0.0)
+    def normals(n):
+        n = lin(n)
+        return np.where(mask[..., None], n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12), 0.0)
+
+    truth = None if scene.truth is None else scene.truth.map(lin, normals_fn=normals)
     return dataclasses.replace(
         scene,
         images=images.astype(np.float32),
         mask=mask,
         camera=PinholeCamera(cam.fx, cam.fy, cam.cx, cam.cy, Distortion()),
         valid=valid,
-        depth=lin(scene.depth),
-        normals=normals,
-        albedo=lin(scene.albedo),
-        specular=lin(scene.specular),
-        visibility=vis,
+        truth=truth,
         known_depth=known_depth,
         known_weight=known_weight,
         meta={**scene.meta, "undistorted": True},

@@ -455,7 +455,7 @@ def rig_fit_scene(rig: RigConfig, data_lights: list, model_lights: list | None =
     depth and albedo free, Lambert, L2, ``analysis.solver`` / ``max_steps``, from the near-light
     least-squares start.  Returns (scene, config)."""
     from .config import config_from_dict
-    from .scene import Scene
+    from .scene import Scene, Truth
 
     surf, cam, images, s = rendered if rendered is not None else render_rig_sphere(rig, data_lights)
     model = [naive_point_light(l) for l in data_lights] if model_lights is None else model_lights
@@ -466,9 +466,9 @@ def rig_fit_scene(rig: RigConfig, data_lights: list, model_lights: list | None =
     cfg = config_from_dict({"model": {"light": "data", "reflectance": "lambert"},
                             "fit": {"solver": a.solver, "max_steps": a.max_steps, "multigrid": 0},
                             "loss": {"data": "l2"}}, "rig analysis")
-    scene = Scene(images=images, mask=surf.mask, camera=cam, lights=stacked, depth=surf.depth.astype(np.float32),
-                  normals=surf.normals.astype(np.float32),
-                  albedo=np.full(surf.mask.shape, a.albedo, np.float32), name="rig_sphere").validate()
+    truth = Truth(depth=surf.depth.astype(np.float32), normals=surf.normals.astype(np.float32),
+                  albedo=np.full(surf.mask.shape, a.albedo, np.float32))
+    scene = Scene(images=images, mask=surf.mask, camera=cam, lights=stacked, truth=truth, name="rig_sphere").validate()
     return scene, cfg
 
 

@@ -7,11 +7,50 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Scene", "DataError"]
+__all__ = ["Scene", "Truth", "DataError", "TRUTH_FIELDS"]
+
+#: what a renderer or generator knows about a scene and a capture does not
+TRUTH_FIELDS = ("depth", "normals", "albedo", "specular", "visibility", "coverage", "material")
 
 
 class DataError(ValueError):
     """Bad input data: the message names the file or array and says how to fix it."""
+
+
+@dataclasses.dataclass
+class Truth:
+    """Ground truth of a scene: for metrics, outputs and forward-model checks only.
+
+    Nothing the fit, its start, model selection or preprocessing reads comes from here;
+    :func:`sfs_jax.fit.fit_scene` fits :meth:`Scene.inputs`, the scene without it.
+
+    depth:      (H, W) camera-frame z
+    normals:    (H, W, 3) unit normals in the camera frame (x right, y down, z forward), facing
+                the camera
+    albedo:     (H, W) or (H, W, C); specular: (H, W) specular strength
+    visibility: (K, H, W) cast-shadow factor (1 lit, 0 in shadow) the images were rendered with
+    coverage:   (H, W) fraction of each pixel's footprint the object covers (silhouette pixels < 1)
+    material:   the :class:`~sfs_jax.reflectance.Material` the images were rendered with
+    """
+
+    depth: np.ndarray | None = None
+    normals: np.ndarray | None = None
+    albedo: np.ndarray | None = None
+    specular: np.ndarray | None = None
+    visibility: np.ndarray | None = None
+    coverage: np.ndarray | None = None
+    material: Any = None
+
+    def map(self, pixel_fn, stack_fn=None, normals_fn=None) -> "Truth":
+        """Each map transformed: ``pixel_fn`` on (H, W[, C]) maps, ``stack_fn`` on the (K, H, W)
+        visibility, ``normals_fn`` (default ``pixel_fn``) on the normals; the material is
+        dropped (its per-pixel maps would need the same transform)."""
+        stack_fn = stack_fn or (lambda a: np.stack([pixel_fn(x) for x in a]))
+        normals_fn = normals_fn or pixel_fn
+        opt = lambda a, fn: None if a is None else fn(a)  # noqa: E731
+        return Truth(depth=opt(self.depth, pixel_fn), normals=opt(self.normals, normals_fn),
+                     albedo=opt(self.albedo, pixel_fn), specular=opt(self.specular, pixel_fn),
+                     visibility=opt(self.visibility, stack_fn), coverage=opt(self.coverage, pixel_fn))
 
 
 @dataclasses.dataclass
@@ -23,15 +62,14 @@ class Scene:
     camera:   a :class:`~sfs_jax.camera.PinholeCamera` or :class:`~sfs_jax.camera.OrthographicCamera`
     lights:   one stacked light module with leading axis K (see :func:`sfs_jax.lights.stack`)
     valid:    optional (K, H, W) bool, pixels that carry a residual (unsaturated, not known-bad)
-    depth, normals, albedo, specular: optional ground truth; normals (H, W, 3) in the camera
-              frame (x right, y down, z forward), facing the camera
-    visibility: optional (K, H, W) float cast-shadow factor used when rendering ground truth
-    material: optional ground-truth :class:`~sfs_jax.reflectance.Material`
     known_depth: optional (H, W) float, sparse known depths for the partial-depth prior (e.g.
               from a depth sensor; camera-frame z in the fit's units), NaN where unknown
     known_weight: optional (H, W) float >= 0, the per-pixel confidence of ``known_depth``
               (None: 1 at every known pixel)
+    truth:    optional :class:`Truth` (ground truth: metrics and checks only, never a fit input)
     meta:     free-form facts (source, units, light model the data were made with, ...)
+
+    Everything but ``truth`` is an input: what a capture has, or what the user gives.
     """
 
     images: np.ndarray
@@ -39,16 +77,15 @@ class Scene:
     camera: Any
     lights: Any
     valid: np.ndarray | None = None
-    depth: np.ndarray | None = None
-    normals: np.ndarray | None = None
-    albedo: np.ndarray | None = None
-    specular: np.ndarray | None = None
-    visibility: np.ndarray | None = None
-    material: Any = None
     known_depth: np.ndarray | None = None
     known_weight: np.ndarray | None = None
     name: str = "scene"
+    truth: Truth | None = None
     meta: dict = dataclasses.field(default_factory=dict)
+
+    def inputs(self) -> "Scene":
+        """The scene as a capture has it: everything but the ground truth."""
+        return dataclasses.replace(self, truth=None)
 
     @property
     def num_images(self) -> int:
@@ -77,8 +114,8 @@ class Scene:
         k = num_lights(self.lights)
         if k != im.shape[0]:
             raise DataError(f"{im.shape[0]} images but {k} lights: give one light per image")
-        for name in ("depth", "albedo"):
-            a = getattr(self, name)
+        for name in ("depth", "normals", "albedo", "coverage"):
+            a = None if self.truth is None else getattr(self.truth, name)
             if a is not None and a.shape[:2] != self.mask.shape:
                 raise DataError(f"ground-truth {name} has shape {a.shape}, expected {self.mask.shape}")
         for name in ("known_depth", "known_weight"):

@@ -520,7 +520,7 @@ def _rung_globals(model: dict) -> tuple:
 def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     """Climb the model ladder on ``scene`` (see the module docstring) and fit the chosen model
     on all images; returns the :class:`~sfs_jax.fit.FitResult` with ``model['ladder']``."""
-    from .fit import _as_dtype, crop_to_mask, initial_params, light_model_name, model_lights
+    from .fit import _as_dtype, crop_to_mask, initial_params, light_model_name, model_lights, start_distance
 
     t_start = time.perf_counter()
     sc, box = crop_to_mask(scene)
@@ -549,6 +549,8 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     if colour:
         model["albedo_colour"] = "rgb" if colour_auto else cfg.model.albedo_colour
     cfg0 = _config_for(cfg, model)
+    wd, cfg0 = start_distance(sc, cfg0, lights, log)
+    cfg = cfg.model_copy(update={"fit": cfg0.fit})  # every later start at that distance
     template, _ = initial_params(sc, cfg0, lights)
     template = _as_dtype(template, dtype)
 
@@ -768,6 +770,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     result.model.update({"selected": True, "ladder": [dataclasses.asdict(r) for r in lad.rungs],
                          "held_out_images": [int(i) for i in np.nonzero(lad.held)[0]],
                          "selection_s": t_sel})
+    result.init["working_distance"] = wd
     result.timing["selection_s"] = t_sel
     result.timing["total_s"] = time.perf_counter() - t_start
     return result

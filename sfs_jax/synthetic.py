@@ -34,7 +34,7 @@ from .camera import OrthographicCamera, PinholeCamera
 from .lights import DirectionalLight, PointLight, PowerFalloff, stack
 from .reflectance import Material
 from .render import SceneParams, render
-from .scene import Scene
+from .scene import Scene, Truth
 
 __all__ = [
     "Surface",
@@ -604,12 +604,9 @@ def make_scene(
         camera=camera,
         lights=lights,
         valid=None,
-        depth=cast(surf.depth),
-        normals=cast(surf.normals),
-        albedo=cast(a_map),
-        specular=None if lobe == "none" else np.full((h, w), specular, dtype),
-        visibility=cast(visibility),
-        material=material,
+        truth=Truth(depth=cast(surf.depth), normals=cast(surf.normals), albedo=cast(a_map),
+                    specular=None if lobe == "none" else np.full((h, w), specular, dtype),
+                    visibility=cast(visibility), material=material),
         name=f"synthetic_{scene}",
         meta=meta,
     )

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..camera import OrthographicCamera
 from ..lights import DirectionalLight, stack
-from ..scene import DataError, Scene
+from ..scene import DataError, Scene, Truth
 from ._common import read_mask, read_matrix, require_file, stack_images, unit_directions, y_up_to_opencv
 from .images import apply_response, raw_valid, read_image
 
@@ -125,8 +125,8 @@ def load_diligent(path, skip=(), flip_normals: bool = False, normalize_intensity
         mask=mask,
         camera=OrthographicCamera(1.0, (w - 1) / 2.0, (h - 1) / 2.0),
         lights=lights,
-        normals=normals,
         valid=valid,
+        truth=None if normals is None else Truth(normals=normals),
         name=folder.name,
         meta={
             "source": "DiLiGenT",

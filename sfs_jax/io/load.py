@@ -65,7 +65,8 @@ def load_scene(cfg) -> Scene:
         if d.format == "mitsuba":
             from .mitsuba import load_mitsuba
 
-            scene = load_mitsuba(path, channels=d.channels_mode, **cam_response)
+            scene = load_mitsuba(path, channels=d.channels_mode, use_shadow_mask=d.truth_shadow_mask,
+                                 full_coverage_only=d.truth_coverage_mask, **cam_response)
         elif d.format == "diligent":
             from .diligent import load_diligent
 

@@ -8,9 +8,10 @@ camera); everything here is returned in the OpenCV frame (x right, y down, z for
 ``world_to_cam``, then flipped) and spot axes.  Depth (the camera-z distance) is the same in both.
 
 Radiometry: a Lambertian pixel is ``rho/pi · I · f(θ) · max(n·l, 0)/r²`` (I the radiant intensity
-in W/sr).  The loader folds the 1/π into the **light intensity** (I/π), so ``Scene.albedo`` stays
+in W/sr).  The loader folds the 1/π into the **light intensity** (I/π), so ``Scene.truth.albedo`` stays
 Mitsuba's reflectance rho in [0, 1] and rendering the true depth, albedo and lights with
 :func:`sfs_jax.render.render` reproduces the images.  ``meta['intensity_scale']`` records the 1/π.
+The true maps are returned as ``Scene.truth`` (metrics and checks only: a capture has none).
 
 Emitters: ``point`` → :class:`~sfs_jax.lights.PointLight`; ``spot`` → a point light with
 :class:`~sfs_jax.lights.BeamFalloff` (``profile='mitsuba'``: 1 up to the beam width, linear in θ
@@ -28,7 +29,7 @@ import numpy as np
 from ..camera import PinholeCamera
 from ..lights import BeamFalloff, PointLight, stack
 from ..reflectance import Material
-from ..scene import DataError, Scene
+from ..scene import DataError, Scene, Truth
 from ._common import require_file, y_up_to_opencv
 from .images import apply_response, raw_valid
 
@@ -137,7 +138,7 @@ def _to_channels(a: np.ndarray, channels: str, name: str, path: Path, grey_ndim:
     return a.mean(-1) if channels == "mean" else a
 
 
-def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = True, full_coverage_only: bool = True,
+def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = False, full_coverage_only: bool = False,
                  point_lights: bool = False, gamma=None, response=None, saturation: float | None = None) -> Scene:
     """Load one Mitsuba scene folder as a validated :class:`~sfs_jax.scene.Scene` (OpenCV frame).
 
@@ -146,18 +147,23 @@ def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = True, ful
     path : folder with ``scene.json`` and the ``.npy`` files.
     channels : ``'mean'`` (grey; the channel mean of colour data, exact for white lights and a
         direct integrator since images are linear in albedo) or ``'rgb'`` (keep 3 channels).
-    use_shadow_mask : leave pixels whose light centre is occluded (``shadow.npy``) out of
-        ``valid``; ``visibility`` (K, H, W) is 1 - shadow either way when the file exists.
-    full_coverage_only : leave silhouette pixels (``coverage.npy`` < 1, where the pixel mixes
-        object and background) out of ``valid``.
+    use_shadow_mask : ground truth as an input, for forward-model checks only: leave pixels
+        whose light centre is occluded (the renderer's ``shadow.npy``) out of ``valid``.  Off by
+        default: a capture has no shadow map, and the fit finds shadows in the images (the
+        robust loss, ``fit.shadow_threshold``).
+    full_coverage_only : ground truth as an input, likewise: leave silhouette pixels (the
+        renderer's ``coverage.npy`` < 1, where the pixel mixes object and background) out of
+        ``valid``.  Off by default.
+    Either option is recorded in ``meta['truth_inputs']`` (and so in ``report.json``).
     point_lights : load sphere emitters as point lights at their centres (the R = 0 model).
     gamma, response : a camera response to undo (:func:`sfs_jax.io.images.linearize`; the renders
         are linear, so this is for images re-encoded by the user); ``saturation``: values ≥ it
         (any channel, before the response is undone) are left out of ``valid``.
 
-    ``valid`` = mask [& ~shadow] [& coverage == 1].  Ground truth: ``depth`` (camera z),
-    ``normals`` (OpenCV frame, facing the camera), ``albedo`` (rho), ``material``
-    (Lambertian with that albedo).
+    ``valid`` = mask [& ~shadow] [& coverage == 1] [& unsaturated].  ``Scene.truth``: ``depth``
+    (camera z), ``normals`` (OpenCV frame, facing the camera), ``albedo`` (rho), ``visibility``
+    (1 − shadow), ``coverage`` and ``material`` (Lambertian with that albedo), each where its
+    file exists.
     """
     if channels not in CHANNELS:
         raise ValueError(f"channels must be one of {CHANNELS}, got {channels!r}")
@@ -198,16 +204,19 @@ def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = True, ful
         albedo = _to_channels(albedo.astype(np.float32), channels, "albedo.npy", folder, 2)
 
     valid = np.broadcast_to(mask, (k, h, w)).copy()
+    truth_inputs = []
     if use_shadow_mask:
         if shadow is None:
             raise DataError(f"{folder / 'shadow.npy'} not found; load with use_shadow_mask=False to use every masked pixel")
         valid &= ~shadow.astype(bool)
+        truth_inputs.append("shadow.npy (valid)")
     if unsaturated is not None:
         valid &= unsaturated
     if full_coverage_only:
         if coverage is None:
             raise DataError(f"{folder / 'coverage.npy'} not found; load with full_coverage_only=False to keep silhouette pixels")
         valid &= (coverage >= 1.0)[None]
+        truth_inputs.append("coverage.npy (valid)")
 
     emitters = J["lights"]
     meta = {
@@ -229,17 +238,23 @@ def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = True, ful
         "gamma": gamma,
         "response": None if response is None else "table",
     }
+    if truth_inputs:
+        meta["truth_inputs"] = truth_inputs
+    truth = Truth(
+        depth=None if depth is None else depth.astype(np.float32),
+        normals=normals,
+        albedo=albedo,
+        visibility=None if shadow is None else (~shadow.astype(bool)).astype(np.float32),
+        coverage=None if coverage is None else coverage.astype(np.float32),
+        material=None if albedo is None else Material(albedo),
+    )
     scene = Scene(
         images=images,
         mask=mask,
         camera=camera,
         lights=lights,
         valid=valid,
-        depth=None if depth is None else depth.astype(np.float32),
-        normals=normals,
-        albedo=albedo,
-        visibility=None if shadow is None else (~shadow.astype(bool)).astype(np.float32),
-        material=None if albedo is None else Material(albedo),
+        truth=truth,
         name=str(J.get("name", folder.name)),
         meta=meta,
     )

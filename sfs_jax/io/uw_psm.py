@@ -19,7 +19,7 @@ import numpy as np
 from ..calibration import fit_circle_to_mask, sphere_normals_from_mask
 from ..camera import OrthographicCamera
 from ..lights import DirectionalLight, stack
-from ..scene import DataError, Scene
+from ..scene import DataError, Scene, Truth
 from ._common import read_mask, read_matrix, require_file, stack_images, unit_directions, y_up_to_opencv
 from .images import apply_response, raw_valid, read_image
 
@@ -91,8 +91,8 @@ def load_uw_psm(path, object: str = "cat", lights_file: str = "lights.txt", gamm
         mask=mask,
         camera=OrthographicCamera(1.0, (w - 1) / 2.0, (h - 1) / 2.0),
         lights=stack([DirectionalLight(d) for d in dirs]),
-        normals=normals,
         valid=valid,
+        truth=None if normals is None else Truth(normals=normals),
         name=object,
         meta={"source": "UW PSM (Seitz)", "path": str(root), "filenames": [str(p) for p in image_paths],
               "frame": "OpenCV (converted from x right, y up, z towards the camera)",
