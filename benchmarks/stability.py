@@ -135,6 +135,11 @@ def init(quick):
     for z0 in grid(quick, [4.0], [3.0, 4.0, 4.5, 5.0, 5.5, 6.0, 8.0]):
         yield Cell("init", "plane start", "plane depth", z0, "start", "plane", dict(BASE), {},
                    {"init": "plane", "init_depth": z0}, L2)
+    # a working distance the user measured roughly (the object's centre is 5 away): the fit's
+    # distance trials around it (fit.start_distance) must find the basin from ×0.5 to ×2
+    for f in grid(quick, [0.5, 2.0], [0.5, 0.7, 0.85, 1.0, 1.2, 1.5, 2.0]):
+        yield Cell("init", "LS start, data.working_distance × factor", "working distance (× true)", f,
+                   "start", "given distance", {**BASE, "working_distance": 5.0 * f}, {}, {}, L2)
 
 
 def _displace_lights(sigma, seed=1):
@@ -175,14 +180,15 @@ def _albedo_contrast(contrast, noise=0.01, seed=2):
         from sfs_jax.synthetic import add_noise
 
         m = np.asarray(scene.mask, bool)
-        a = np.asarray(scene.albedo, np.float64)
+        a = np.asarray(scene.truth.albedo, np.float64)
         mean = a[m].mean()
         dev = (a - mean) / max(np.abs(a[m] - mean).max(), 1e-12)
         new = np.where(m, mean * (1.0 + contrast * dev), a)
         ratio = np.where(m, new / np.maximum(a, 1e-12), 0.0)
         images = np.asarray(scene.images, np.float64) * ratio[None]
         images = add_noise(images, noise, "gaussian", np.random.default_rng(seed)).astype(scene.images.dtype)
-        return dataclasses.replace(scene, images=images, albedo=new.astype(np.asarray(scene.albedo).dtype))
+        truth = dataclasses.replace(scene.truth, albedo=new.astype(np.asarray(scene.truth.albedo).dtype))
+        return dataclasses.replace(scene, images=images, truth=truth)
 
     return hook
 
@@ -205,9 +211,9 @@ def _shadow_fraction(data):
     from sfs_jax.synthetic import make_scene
 
     sc = make_scene(**{k: v for k, v in data.items()})
-    if sc.visibility is None:
+    if sc.truth is None or sc.truth.visibility is None:
         return None
-    v = np.asarray(sc.visibility)[:, np.asarray(sc.mask, bool)]
+    v = np.asarray(sc.truth.visibility)[:, np.asarray(sc.mask, bool)]
     return float(1.0 - v.mean())
 
 

@@ -25,6 +25,15 @@ __all__ = ["woodham", "near_light_ps", "light_rows"]
 
 FALLBACK_NORMAL = (0.0, 0.0, -1.0)  # facing the camera
 
+#: near-light least squares integrates its normals with the slope clamp n·d ≤ -GRAZING
+#: (:func:`~sfs_jax.integration.gradients_from_normals`; d the pixel's ray): a normal solved at
+#: the wrong points of the first rounds can come out grazing or back-facing at a silhouette, and
+#: the integrator's default 1e-3 turns it into a log-depth step of up to 1/(f·1e-3) per pixel
+#: (4.2 at f = 239 px, against ≤ 0.26 on the true sphere of ``mitsuba_dev/sphere_spot_narrow``):
+#: the rim is thrown to 10-100x the working distance, out of the cones of narrow spots, whose
+#: rows are then 0 there, and the rounds diverge (23° mean error instead of 1.9°)
+GRAZING = 1e-2
+
 
 # --------------------------------------------------------------------------- Woodham
 
@@ -99,7 +108,7 @@ def woodham(images, light_dirs, mask=None, valid=None, intensities=None, rcond: 
     mask : (H, W) bool; outside it the normal is (0, 0, -1) and the albedo 0.
     valid : (K, H, W) bool, the observations to use (not shadowed, not saturated).
     intensities : (K,) or (K, C); images are divided by them first (as DiLiGenT prescribes).
-    rcond : a pixel is solved when it has ≥ 3 valid observations and
+    rcond : a pixel is solved when it has ≥ 3 valid observations with non-zero rows and
         det(LᵀWL) > rcond·(tr(LᵀWL)/3)³; elsewhere it falls back to n = (0, 0, -1) (facing the
         camera) with the least-squares albedo for that normal.
     return_flags : also return the (H, W) bool map of pixels solved (not fallen back).
@@ -127,7 +136,10 @@ def woodham(images, light_dirs, mask=None, valid=None, intensities=None, rcond: 
 
     grey = images if images.ndim == 3 else jnp.mean(images, axis=-1)
     A, b = _normal_equations(rows, grey, weights)
-    ok = mask & _well_posed(A, jnp.sum(weights, axis=0), rcond)
+    # an observation with a zero row (a spot whose cone misses the point: E' = 0) carries no
+    # information about n and does not count towards the 3 a pixel needs
+    informative = weights * (jnp.sum(rows * rows, axis=-1) > 0)
+    ok = mask & _well_posed(A, jnp.sum(informative, axis=0), rcond)
     G = _solve_pixels(A, b, ok)
     fallback = jnp.array(FALLBACK_NORMAL, dtype)
     normals = jnp.where(ok[..., None], safe_normalize(G, fallback=fallback), fallback)
@@ -155,7 +167,7 @@ def _near_light_iterations(images, lights, camera, mask, valid, depth0, median_d
         z, _, _ = carry
         rows = _near_light_rows(lights, backproject(camera, z))
         n, a = woodham(images, rows, mask, valid)
-        z = integrate_normals(n, mask, camera, method=method, median_depth=median_depth, solver="cg")
+        z = integrate_normals(n, mask, camera, method=method, median_depth=median_depth, solver="cg", eps=GRAZING)
         return z, n, a
 
     h, w = mask.shape
@@ -170,7 +182,7 @@ def near_light_ps(images, lights, camera, mask, depth_init, iterations: int = 5,
     Each iteration: back-project the current depth to points X; evaluate each light's rows
     E'_k(X)·l_k(X) (``light.specular_source``, vmapped over the rig); solve :func:`woodham`
     per pixel; integrate the normals to depth (:func:`~sfs_jax.integration.integrate_normals`,
-    perspective log-depth for a pinhole); fix the unknown scale (shift, orthographic) by setting
+    perspective log-depth for a pinhole, grazing normals clamped at n·d = -:data:`GRAZING`); fix the unknown scale (shift, orthographic) by setting
     the median depth over the mask to that of ``depth_init`` — the known working distance.
 
     Parameters

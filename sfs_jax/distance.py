@@ -4,8 +4,9 @@ A pinhole camera under near lights observes the absolute scale of the scene: the
 falls as 1/r² and the direction to each light turns across the object, and both depend on where
 the surface is, not only on its shape.  A capture rarely says the distance precisely, so:
 
-* ``data.working_distance`` (or ``fit.init_depth``), a rough figure the user measured, is used
-  as given (source ``config``);
+* ``data.working_distance``, a rough figure the user measured (source ``config``), is the centre
+  of the trials that refine it (:func:`sfs_jax.fit.start_distance`); ``fit.init_depth`` is the
+  start's median depth exactly, unrefined;
 * otherwise, under near lights, it is **estimated** (:func:`estimate_working_distance`): a 1-D
   search over z₀ of the near-light least-squares residual (the images re-rendered from the
   least-squares normals, albedo and integrated depth at median depth z₀), whose shallow minimum
@@ -98,9 +99,10 @@ def estimate_working_distance(scene: Scene, lights, valid=None) -> dict:
 
 def working_distance(scene: Scene, cfg, lights, valid=None) -> dict:
     """The start's working distance, ``{'value': z₀, 'source': ...}`` (see the module docstring)."""
-    given = cfg.fit.init_depth or cfg.data.working_distance
-    if given:
-        return {"value": float(given), "source": "config"}
+    if cfg.fit.init_depth:
+        return {"value": float(cfg.fit.init_depth), "source": "config", "key": "fit.init_depth"}
+    if cfg.data.working_distance:
+        return {"value": float(cfg.data.working_distance), "source": "config", "key": "data.working_distance"}
     if scene.camera.orthographic:
         # depth is known only up to a shift: put the object two fields of view away, so that
         # any relief the image can show stays at z > 0 (log depth needs it)

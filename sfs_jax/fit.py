@@ -31,7 +31,7 @@ import optimistix as optx
 
 from . import lights as L
 from .config import Config, DepthPriorConfig, StageConfig
-from .distance import working_distance
+from .distance import observes_scale, working_distance
 from .energy import (
     PIXEL_FIELDS,
     LossWeights,
@@ -155,10 +155,11 @@ def model_lights(lights, kind: str, radius_init: float = 0.1):
 
 
 def light_model_name(lights) -> str:
-    """The light model's name as the config spells it: a point light with a power falloff is
-    ``spot``."""
+    """The light model's name as the config spells it: a point light with an emission profile
+    (a :class:`~sfs_jax.lights.PowerFalloff` lobe or a :class:`~sfs_jax.lights.BeamFalloff`
+    beam, e.g. Mitsuba's spot emitters) is ``spot``, as :func:`model_lights` reads it."""
     name = type(lights).__name__.replace("Light", "").lower()
-    if name == "point" and isinstance(lights.falloff, L.PowerFalloff):
+    if name == "point" and not isinstance(lights.falloff, L.Isotropic):
         return "spot"
     return name
 
@@ -1132,21 +1133,28 @@ def depth_prior_report(scene: Scene, depth, start_depth=None) -> dict | None:
 
 #: the working-distance trials: the least-squares estimate times these (its minimum lies below
 #: the true distance, at 0.45–1.25× it on independent renders, and a start at half the distance
-#: can settle in a flattened shape at that depth)
+#: can settle in a flattened shape at that depth) ...
 DISTANCE_TRIALS = (1.0, 2.0**0.5, 2.0)
+#: ... and a distance the user measured roughly (``data.working_distance``) times these: a
+#: figure off by ×0.5 to ×2 still has a trial in the fit's basin
+GIVEN_DISTANCE_TRIALS = (0.5, 2.0**-0.5, 1.0, 2.0**0.5, 2.0)
 
 
 def start_distance(scene: Scene, cfg: Config, lights, log: Callable | None = None) -> tuple[dict, Config]:
     """The working distance of the start (:func:`sfs_jax.distance.working_distance`) and the
-    config that starts there.  An estimated one is refined by fits: from z₀·:data:`DISTANCE_TRIALS`
+    config that starts there.  Where the images observe the scale (a pinhole camera, near
+    lights), an estimated or roughly given distance z₀ is refined by fits: from z₀ times each of
+    :data:`DISTANCE_TRIALS` (estimated) or :data:`GIVEN_DISTANCE_TRIALS` (``data.working_distance``)
     the first (L2) stage is run, and the trial that ends at the lowest cost gives z₀, its fitted
     median depth (the near lights' 1/r² and directions fix the scale there)."""
     valid = jnp.asarray(_valid_weights(scene, cfg) > 0)
     wd = working_distance(scene, cfg, lights, _without_highlights(jnp.asarray(scene.images), valid, cfg))
-    if wd["source"] == "estimated" and cfg.fit.method == "lm":
+    factors = {"estimated": DISTANCE_TRIALS, "data.working_distance": GIVEN_DISTANCE_TRIALS}.get(
+        wd.get("key", wd["source"]))
+    if factors and cfg.fit.method == "lm" and observes_scale(scene, lights):
         first = (cfg.fit.stages or default_stages(cfg))[0].model_copy(update={"name": "distance"})
         trials = []
-        for f in DISTANCE_TRIALS:
+        for f in factors:
             c = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"init_depth": wd["value"] * f})})
             template, _ = initial_params(scene, c, lights)
             dtype = jnp.float64 if cfg.fit.dtype == "float64" else jnp.float32
@@ -1155,9 +1163,11 @@ def start_distance(scene: Scene, cfg: Config, lights, log: Callable | None = Non
             cost = reps[-1].cost if np.isfinite(reps[-1].cost) else np.inf
             trials.append({"start": wd["value"] * f, "cost": float(cost), "median_depth": float(np.median(z))})
         best = min(trials, key=lambda t: t["cost"])
-        wd = {"value": best["median_depth"], "source": "estimated", "least_squares": wd["value"], "trials": trials}
+        first_guess = "least_squares" if wd["source"] == "estimated" else "given"
+        wd = {**wd, "value": best["median_depth"], first_guess: wd["value"], "trials": trials}
         if log:
-            log(f"  working distance {wd['value']:.4g} (estimated: least squares {wd['least_squares']:.4g}, "
+            log(f"  working distance {wd['value']:.4g} ({wd['source']}: {first_guess.replace('_', ' ')} "
+                f"{wd[first_guess]:.4g}, refined by trials "
                 + ", ".join(f"{t['start']:.3g} → {t['median_depth']:.3g} cost {t['cost']:.4g}" for t in trials) + ")")
     return wd, cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"init_depth": wd["value"]})})
 

@@ -178,8 +178,16 @@ class PowerFalloff(Falloff):
 class BeamFalloff(Falloff):
     """The theatrical spot profile of Mitsuba (``profile='mitsuba'``: linear in θ) and pbrt
     (``'pbrt'``: smoothstep in cos θ): 1 for θ ≤ beam, 0 for θ ≥ cutoff, θ the angle between
-    the axis S and -l.  Mitsuba's corners are rounded over ``corner`` radians (a C1 quadratic
-    blend, default 5 % of cutoff - beam) so the profile has gradients everywhere; pbrt's
+    the axis S and -l.  Mitsuba 3 (``src/emitters/spot.cpp``, ``falloff_curve``):
+
+        f = 1                                  for cos θ ≥ cos(beam),
+        f = (cutoff - acos(cos θ))/(cutoff - beam)   in between,
+        f = 0                                  for cos θ ≤ cos(cutoff).
+
+    Its corners are rounded here over ``corner`` radians (a C1 quadratic blend, default 5 % of
+    cutoff - beam; f departs from Mitsuba's by at most corner/(4·(cutoff - beam)), 0.0125 by
+    default, and only within ``corner`` of the beam edge and the cutoff) so the profile has
+    finite gradients everywhere, also at and beyond the cutoff (f = 0 there, slope 0); pbrt's
     smoothstep already has zero slope at both ends.  Angles in radians, 0 ≤ beam < cutoff ≤ π.
     """
 

@@ -541,7 +541,10 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         lights = _as_dtype(model_lights(sc.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
     refl0 = "lambert" if refl_auto else cfg.model.reflectance
     albedo_auto = cfg.model.albedo == "auto"
-    model = {"light": "point" if area_declared else light_model_name(lights), "reflectance": refl0,
+    # the ladder's spot rung frees a PowerFalloff's axis and exponent (RUNG_VARIABLES): lights
+    # with a given beam profile (BeamFalloff, which has neither) climb it as point lights do
+    beam = isinstance(getattr(lights, "falloff", None), L.BeamFalloff)
+    model = {"light": "point" if area_declared or beam else light_model_name(lights), "reflectance": refl0,
              "specular": cfg.model.specular if refl0 != "lambert" else None,
              "albedo": "per_pixel" if albedo_auto else cfg.model.albedo, "ambient": False}
     colour = sc.images.ndim == 4

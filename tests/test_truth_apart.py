@@ -117,7 +117,8 @@ def test_truth_options_are_mitsuba_only():
 def test_working_distance_sources():
     scene = make_scene(size=16)
     cfg = config_from_dict({"data": {"size": 16, "working_distance": 4.0}})
-    assert working_distance(scene.inputs(), cfg, scene.lights) == {"value": 4.0, "source": "config"}
+    assert working_distance(scene.inputs(), cfg, scene.lights) == {"value": 4.0, "source": "config",
+                                                                   "key": "data.working_distance"}
     d = make_scene(size=16, light="directional")
     cfg = config_from_dict({"data": {"size": 16}})
     assert working_distance(d.inputs(), cfg, d.lights)["source"].startswith("default")
@@ -144,6 +145,20 @@ def test_working_distance_estimate_on_synthetic_scenes(light_distance):
     z_true = float(np.median(scene.truth.depth[scene.mask]))
     assert wd["source"] == "estimated"
     assert abs(wd["value"] / z_true - 1) < 0.15, wd
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("factor", [0.5, 2.0])
+def test_a_rough_working_distance_off_by_half_or_double_still_converges(factor):
+    """data.working_distance ×0.5 or ×2 the object's distance: the trials around it find the
+    basin, and the fit ends where the estimate's fit does."""
+    scene = make_scene(size=48)
+    cfg = config_from_dict({"data": {"size": 48, "working_distance": 5.0 * factor}, "fit": {"max_steps": 30}})
+    res = fit_scene(scene, cfg, log=None)
+    z_true = float(np.median(scene.truth.depth[scene.mask]))
+    assert res.init["working_distance"]["given"] == 5.0 * factor
+    assert abs(np.median(res.depth[scene.mask]) / z_true - 1) < 0.02
+    assert res.metrics["mean_angular_error_deg"] < 1.0
 
 
 @pytest.mark.slow
