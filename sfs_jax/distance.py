@@ -27,8 +27,13 @@ from .reflectance import Material
 from .render import SceneParams, render
 from .scene import Scene
 
-__all__ = ["working_distance", "estimate_working_distance", "least_squares_residual", "object_centre",
-           "observes_scale"]
+__all__ = [
+    "estimate_working_distance",
+    "least_squares_residual",
+    "object_centre",
+    "observes_scale",
+    "working_distance",
+]
 
 #: the search grid, relative to the lights' median distance from the camera: 1/8 to 8, 2^(1/4) apart
 SEARCH_OCTAVES = (-3.0, 3.0)
@@ -57,7 +62,7 @@ def least_squares_residual(scene: Scene, lights, z0: float, valid=None, iteratio
     the near-light least-squares solution (normals, albedo, integrated depth) at median depth z₀."""
     mask = jnp.asarray(scene.mask)
     images = jnp.asarray(scene.images)
-    n, a, z = near_light_ps(images, lights, scene.camera, mask, z0, iterations=iterations, valid=valid)
+    _, a, z = near_light_ps(images, lights, scene.camera, mask, z0, iterations=iterations, valid=valid)
     z = jnp.where(mask & jnp.isfinite(z) & (z > 0), z, z0)
     a = jnp.where(mask if a.ndim == 2 else mask[..., None], jnp.nan_to_num(a), 0.0)
     pred = render(SceneParams(z, Material(a, lobe="none"), lights, jnp.ones(scene.num_images, z.dtype)),
@@ -70,8 +75,12 @@ def least_squares_residual(scene: Scene, lights, z0: float, valid=None, iteratio
 
 
 def _light_distance(scene: Scene, lights) -> float:
-    """The lights' median distance from the camera centre (the search grid's unit)."""
-    pos = np.asarray(getattr(lights, "position"), np.float64).reshape(-1, 3)
+    """The lights' median distance from the camera centre (the search grid's unit; a polygon's
+    vertex mean stands for its position)."""
+    if isinstance(lights, L.PolygonLight):
+        pos = np.asarray(lights.vertices, np.float64).mean(-2).reshape(-1, 3)
+    else:
+        pos = np.asarray(lights.position, np.float64).reshape(-1, 3)
     d = float(np.median(np.linalg.norm(pos, axis=-1)))
     return d if np.isfinite(d) and d > 0 else 1.0
 

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Scene", "Truth", "DataError", "TRUTH_FIELDS"]
+__all__ = ["TRUTH_FIELDS", "DataError", "Scene", "Truth"]
 
 #: what a renderer or generator knows about a scene and a capture does not
 TRUTH_FIELDS = ("depth", "normals", "albedo", "specular", "visibility", "coverage", "material")
@@ -41,13 +41,13 @@ class Truth:
     coverage: np.ndarray | None = None
     material: Any = None
 
-    def map(self, pixel_fn, stack_fn=None, normals_fn=None) -> "Truth":
+    def map(self, pixel_fn, stack_fn=None, normals_fn=None) -> Truth:
         """Each map transformed: ``pixel_fn`` on (H, W[, C]) maps, ``stack_fn`` on the (K, H, W)
         visibility, ``normals_fn`` (default ``pixel_fn``) on the normals; the material is
         dropped (its per-pixel maps would need the same transform)."""
         stack_fn = stack_fn or (lambda a: np.stack([pixel_fn(x) for x in a]))
         normals_fn = normals_fn or pixel_fn
-        opt = lambda a, fn: None if a is None else fn(a)  # noqa: E731
+        opt = lambda a, fn: None if a is None else fn(a)
         return Truth(depth=opt(self.depth, pixel_fn), normals=opt(self.normals, normals_fn),
                      albedo=opt(self.albedo, pixel_fn), specular=opt(self.specular, pixel_fn),
                      visibility=opt(self.visibility, stack_fn), coverage=opt(self.coverage, pixel_fn))
@@ -83,7 +83,7 @@ class Scene:
     truth: Truth | None = None
     meta: dict = dataclasses.field(default_factory=dict)
 
-    def inputs(self) -> "Scene":
+    def inputs(self) -> Scene:
         """The scene as a capture has it: everything but the ground truth."""
         return dataclasses.replace(self, truth=None)
 
@@ -95,7 +95,7 @@ class Scene:
     def shape(self) -> tuple[int, int]:
         return tuple(self.mask.shape)
 
-    def validate(self) -> "Scene":
+    def validate(self) -> Scene:
         """Check shapes and values; raise :class:`DataError` naming the problem and the fix."""
         im = self.images
         if im.ndim not in (3, 4):
