@@ -31,7 +31,9 @@ FALLBACK_NORMAL = (0.0, 0.0, -1.0)  # facing the camera
 #: the integrator's default 1e-3 turns it into a log-depth step of up to 1/(f·1e-3) per pixel
 #: (4.2 at f = 239 px, against ≤ 0.26 on the true sphere of ``mitsuba_dev/sphere_spot_narrow``):
 #: the rim is thrown to 10-100x the working distance, out of the cones of narrow spots, whose
-#: rows are then 0 there, and the rounds diverge (23° mean error instead of 1.9°)
+#: rows are then 0 there, and the rounds diverge (that scene with its shadow and coverage maps
+#: as the valid mask, at the true median depth: 23.3° mean error and depths up to 148 instead
+#: of 1.89° and ≤ 4.68; the slope bound 1/(f·GRAZING) = 0.42 per pixel stays above the true 0.26)
 GRAZING = 1e-2
 
 
@@ -182,8 +184,9 @@ def near_light_ps(images, lights, camera, mask, depth_init, iterations: int = 5,
     Each iteration: back-project the current depth to points X; evaluate each light's rows
     E'_k(X)·l_k(X) (``light.specular_source``, vmapped over the rig); solve :func:`woodham`
     per pixel; integrate the normals to depth (:func:`~sfs_jax.integration.integrate_normals`,
-    perspective log-depth for a pinhole, grazing normals clamped at n·d = -:data:`GRAZING`); fix the unknown scale (shift, orthographic) by setting
-    the median depth over the mask to that of ``depth_init`` — the known working distance.
+    perspective log-depth for a pinhole, grazing normals clamped at n·d = -:data:`GRAZING`); fix
+    the unknown scale (shift, orthographic) by setting the median depth over the mask to that of
+    ``depth_init`` — the known working distance.
 
     Parameters
     ----------

@@ -165,7 +165,8 @@ def test_a_rough_working_distance_off_by_half_or_double_still_converges(factor):
 @pytest.mark.shared_data
 @pytest.mark.parametrize("name, light, max_error", [("sphere_point_diffuse", "data", 0.5),
                                                      ("heightfield_point_diffuse", "data", 0.5),
-                                                     ("sphere_area_r0.3", "sphere", 1.0)])
+                                                     ("sphere_area_r0.3", "sphere", 1.0),
+                                                     ("sphere_spot_narrow", "spot", 1.0)])
 def test_dev_scene_as_a_capture_comes(name, light, max_error, tmp_path):
     """Fitted from images, mask and scene.json alone with the default settings: the estimated
     working distance within ±15 % of the true median depth, and the normals within the target."""
