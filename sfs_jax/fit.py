@@ -1161,7 +1161,8 @@ def start_distance(scene: Scene, cfg: Config, lights, log: Callable | None = Non
             params, reps = _fit_level(scene, c, _as_dtype(template, dtype), [first], None, False)
             z = np.asarray(params.depth)[np.asarray(scene.mask, bool)]
             cost = reps[-1].cost if np.isfinite(reps[-1].cost) else np.inf
-            trials.append({"start": wd["value"] * f, "cost": float(cost), "median_depth": float(np.median(z))})
+            trials.append({"start": wd["value"] * f, "cost": float(cost), "median_depth": float(np.median(z)),
+                           "fit_s": reps[-1].seconds, "compile_s": reps[-1].compile_seconds})
         best = min(trials, key=lambda t: t["cost"])
         first_guess = "least_squares" if wd["source"] == "estimated" else "given"
         wd = {**wd, "value": best["median_depth"], first_guess: wd["value"], "trials": trials}
@@ -1291,9 +1292,11 @@ def _fit_inputs(scene: Scene, cfg: Config, log, verbose, init_params) -> FitResu
     spec = None
     if lobe != "none":
         spec = np.asarray(jnp.broadcast_to(params.material.specular, scene.shape), np.float32)
-    fit_s = sum(r.seconds for r in reports)
-    comp_s = sum(r.compile_seconds for r in reports)
-    timing = {"init_s": init["seconds"], "fit_s": fit_s, "compile_s": comp_s,
+    trials = (init.get("working_distance") or {}).get("trials", [])  # the distance trials' solves
+    fit_s = sum(r.seconds for r in reports) + sum(t["fit_s"] for t in trials)
+    comp_s = sum(r.compile_seconds for r in reports) + sum(t["compile_s"] for t in trials)
+    trial_s = sum(t["fit_s"] + t["compile_s"] for t in trials)
+    timing = {"init_s": init["seconds"] - trial_s, "fit_s": fit_s, "compile_s": comp_s,
               "total_s": time.perf_counter() - t_start}
     model = {"light": light_model_name(params.lights),
              "reflectance": "lambert" if lobe == "none" else lobe,
