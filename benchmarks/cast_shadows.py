@@ -39,7 +39,7 @@ def fractions(scene) -> tuple[float, float]:
     """(pixels of the mask shadowed in at least one image, shadowed observations)."""
     import numpy as np
 
-    vis = np.asarray(scene.visibility)[:, np.asarray(scene.mask, bool)]
+    vis = np.asarray(scene.truth.visibility)[:, np.asarray(scene.mask, bool)]
     return float((vis.min(0) < 1).mean()), float(1.0 - vis.mean())
 
 

@@ -53,12 +53,12 @@ def one(size, solver, problem_kind, max_steps=40, seed=0, tol=None, repeats=1):
         fit.update(rtol=tol[0], atol=tol[1])
     cfg = config_from_dict({"data": {"size": size, "seed": seed}, "fit": fit, "loss": {"data": "l2"}})
     lights = sc.lights
-    template, _ = initial_params(sc, cfg, lights)
+    template, _ = initial_params(sc.inputs(), cfg, lights)
     names = ("depth", "albedo") if problem_kind == "depth+albedo" else ("depth",)
     if problem_kind == "depth":
         import equinox as eqx
 
-        template = eqx.tree_at(lambda p: p.material.albedo, template, jnp.asarray(sc.albedo))
+        template = eqx.tree_at(lambda p: p.material.albedo, template, jnp.asarray(sc.truth.albedo))
     problem = build_problem(sc, cfg, template, names)
     stage = cfg.fit.stages or None
     from sfs_jax.config import StageConfig

@@ -43,7 +43,7 @@ def problem_of(data: dict, model: dict):
     scene, cfg, _ = common.scene_and_config(data, model, {}, {"data": "l2"})
     scene, _ = crop_to_mask(scene)
     lights = _as_dtype(model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init), jnp.float32)
-    template, _ = initial_params(scene, cfg, lights)
+    template, _ = initial_params(scene.inputs(), cfg, lights)
     template = _as_dtype(template, jnp.float32)
     names = ("depth", "albedo")
     problem = build_problem(scene, cfg, template, names)

@@ -132,7 +132,7 @@ def test_chrome_calibration_against_uw_lights():
     assert naive.mean() > 3 * err.mean()
     # relative intensities from the grey sphere: the course's lights are close to equal
     g = load_uw_psm(UW, "gray")
-    E = light_intensities_from_reference(g.images.mean(-1), g.normals, g.mask, np.asarray(g.lights.direction))
+    E = light_intensities_from_reference(g.images.mean(-1), g.truth.normals, g.mask, np.asarray(g.lights.direction))
     assert E.shape == (12,) and np.all(E > 0) and E.std() / E.mean() < 0.05
 
 

@@ -26,7 +26,7 @@ def _with_known(scene, every: int = 3, weight=None):
     m = scene.mask
     idx = np.flatnonzero(m)[::every]
     kd = np.full(m.shape, np.nan, np.float32)
-    kd.flat[idx] = scene.depth.flat[idx]
+    kd.flat[idx] = scene.truth.depth.flat[idx]
     return dataclasses.replace(scene, known_depth=kd, known_weight=weight)
 
 
@@ -94,7 +94,7 @@ def test_file_errors_are_one_line(tmp_path, sphere16):
     fails("outside the mask", tmp_path / "outside.npy")
     np.save(tmp_path / "neg.npy", np.where(sphere16.mask, -1.0, np.nan))
     fails("negative or infinite", tmp_path / "neg.npy")
-    np.save(tmp_path / "z.npy", np.where(sphere16.mask, sphere16.depth, np.nan))
+    np.save(tmp_path / "z.npy", np.where(sphere16.mask, sphere16.truth.depth, np.nan))
     np.save(tmp_path / "wneg.npy", -np.ones((h, w)))
     fails("negative or not finite", tmp_path / "z.npy", weights=str(tmp_path / "wneg.npy"))
     np.save(tmp_path / "wsmall.npy", np.ones((4, 4)))
@@ -102,7 +102,7 @@ def test_file_errors_are_one_line(tmp_path, sphere16):
     (tmp_path / "text.npy").write_text("not numpy")
     fails("not a readable .npy", tmp_path / "text.npy")
     # fraction needs ground truth
-    loaded = dataclasses.replace(sphere16, depth=None)
+    loaded = dataclasses.replace(sphere16, truth=dataclasses.replace(sphere16.truth, depth=None))
     with pytest.raises(DataError, match="give depth_prior.path"):
         F.attach_depth_prior(loaded, config_from_dict({"depth_prior": {"fraction": 0.1}}))
 
@@ -111,7 +111,7 @@ def test_file_at_full_resolution_follows_data_downsample(tmp_path, sphere16):
     """A sensor map at the files' resolution (0 = unknown) is block-averaged as data.downsample
     did the images; a map already at the fit's resolution is taken as it is."""
     rng = np.random.default_rng(0)
-    z = np.where(rng.random(sphere16.shape) < 0.3, sphere16.depth, 0.0)
+    z = np.where(rng.random(sphere16.shape) < 0.3, sphere16.truth.depth, 0.0)
     wts = rng.uniform(0.5, 2.0, sphere16.shape)
     np.save(tmp_path / "z.npy", z)
     np.save(tmp_path / "w.npy", wts)
@@ -132,10 +132,10 @@ def test_fraction_samples_the_truth(sphere16):
     s = F.attach_depth_prior(sphere16, cfg)
     known = np.isfinite(s.known_depth)
     assert known.sum() == round(0.1 * sphere16.mask.sum()) and not np.any(known & ~sphere16.mask)
-    np.testing.assert_array_equal(s.known_depth[known], sphere16.depth[known])
+    np.testing.assert_array_equal(s.known_depth[known], sphere16.truth.depth[known])
     noisy = F.attach_depth_prior(sphere16, config_from_dict({"depth_prior": {"fraction": 0.1, "seed": 3, "noise": 0.01}}))
     np.testing.assert_array_equal(np.isfinite(noisy.known_depth), known)
-    assert 0 < np.std(noisy.known_depth[known] - sphere16.depth[known]) < 0.03
+    assert 0 < np.std(noisy.known_depth[known] - sphere16.truth.depth[known]) < 0.03
     # a scene that already carries known depths keeps them
     assert F.attach_depth_prior(s, config_from_dict({"depth_prior": {"fraction": 0.5}})) is s
 
@@ -181,8 +181,7 @@ def test_problem_holds_the_prior_without_nans():
     cam = OrthographicCamera(2.6 / 16, 7.5, 7.5)
     sc = make_scene("sphere", size=16, num_lights=4, light="directional", camera=cam)
     cfg = config_from_dict({"fit": {"init": "truth"}})
-    lights = F.model_lights(sc.lights, cfg.model.light)
-    template, _ = F.initial_params(sc, cfg, lights)
+    template = F.truth_start(sc, cfg)
     plain = F.build_problem(sc, cfg, template, ("depth",))
     assert plain.known_depth is None and plain.gauge_depth
     s = _with_known(sc)
@@ -211,7 +210,7 @@ def _scale_fit(scene, init_depth=None, prior=None, init_scale=None):
         # the energy alone: start at the truth × init_scale (no start alignment)
         raw["fit"]["init"] = "truth"
         start = F.attach_depth_prior(scene, config_from_dict(raw))
-        start = dataclasses.replace(start, depth=(init_scale * scene.depth).astype(np.float32))
+        start = dataclasses.replace(start, truth=dataclasses.replace(start.truth, depth=(init_scale * scene.truth.depth).astype(np.float32)))
         res = F.fit_scene(start, config_from_dict(raw), log=None)
         return F.metrics(scene, res.depth, res.normals, res.albedo), res
     res = F.fit_scene(scene, config_from_dict(raw), log=None)
@@ -225,7 +224,7 @@ def test_known_depths_fix_the_scale_directional_lights_do_not_observe():
     true scale.  The prior's energy term does it alone too: from the truth × 1.2 (no start
     alignment) the plain fit stays 20 % off and the prior's fit lands on the truth."""
     sc = make_scene("sphere", size=24, num_lights=6, light="directional", albedo="blobs")
-    zmed = float(np.median(sc.depth[sc.mask]))
+    zmed = float(np.median(sc.truth.depth[sc.mask]))
     prior = {"fraction": 0.01}
     plain, _ = _scale_fit(sc, init_depth=1.25 * zmed)
     known, res = _scale_fit(sc, init_depth=1.25 * zmed, prior=prior)

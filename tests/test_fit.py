@@ -9,7 +9,7 @@ from jax.test_util import check_grads
 
 from sfs_jax.config import config_from_dict
 from sfs_jax.energy import LossWeights, residuals
-from sfs_jax.fit import build_problem, fit_scene, initial_params
+from sfs_jax.fit import build_problem, fit_scene, initial_params, truth_start
 from sfs_jax.scene import DataError
 from sfs_jax.synthetic import make_scene
 
@@ -77,13 +77,13 @@ def _depth_problems(camera, dtype):
     out = []
     for solver in ("lm", "lm_generic"):
         cfg = _cfg(data={"size": 16}, fit={"solver": solver, "init": "truth", "dtype": dtype})
-        tmpl, _ = initial_params(sc, cfg, sc.lights)
-        z0 = np.asarray(sc.depth, np.float64) * (1 + 0.02 * np.cos(np.arange(16) / 3.0))[:, None]
+        tmpl = truth_start(sc, cfg)
+        z0 = np.asarray(sc.truth.depth, np.float64) * (1 + 0.02 * np.cos(np.arange(16) / 3.0))[:, None]
         tmpl = _as_dtype(eqx.tree_at(lambda p: p.depth, tmpl, jnp.asarray(z0)), jnp.dtype(dtype))
         out.append(build_problem(sc, cfg, tmpl, ("depth", "albedo")))
     rel, logz = out
     m = np.asarray(sc.mask, bool)
-    z = np.where(m, np.asarray(sc.depth, np.float64), 1.0)  # the truth: the start is 2 % off it
+    z = np.where(m, np.asarray(sc.truth.depth, np.float64), 1.0)  # the truth: the start is 2 % off it
     u = np.where(m, np.log(z) - np.log(np.where(m, np.asarray(rel.depth_ref[0], np.float64), 1.0)), 0.0)
     return rel, logz, u, np.log(z), sc
 
@@ -150,7 +150,7 @@ def test_robust_loss_resists_cast_shadows():
     them (~7.7° measured), Geman–McClure after an L2 warm start is not (~1.1°)."""
     sc = make_scene(scene="heightfield", size=32, num_lights=8, albedo="uniform", shadows=True, noise=0.01, seed=1,
                     light_polar_deg=70.0)
-    assert 1 - sc.visibility[:, sc.mask].mean() > 0.05
+    assert 1 - sc.truth.visibility[:, sc.mask].mean() > 0.05
     l2 = fit_scene(sc, _cfg(), log=None).metrics["model_mean_angular_error_deg"]
     gm = fit_scene(sc, _cfg(loss={"data": "geman_mcclure", "eta": 0.05}), log=None).metrics["model_mean_angular_error_deg"]
     assert gm < 0.5 * l2 and gm < 2.0
@@ -225,7 +225,7 @@ def test_energy_gradients(robust, solver):
     with jax.enable_x64(True):
         sc = make_scene(scene="heightfield", size=8, num_lights=4, albedo="blobs", dtype=np.float64)
         cfg = _cfg(data={"size": 8}, fit={"dtype": "float64", "init": "truth", "solver": solver})
-        tmpl, _ = initial_params(sc, cfg, sc.lights)
+        tmpl = truth_start(sc, cfg)
         tmpl = jax.tree.map(lambda x: x.astype(jnp.float64) if eqx_inexact(x) else x, tmpl)
         names = ("depth", "albedo", "light_position")
         prob = build_problem(sc, cfg, tmpl, names)
@@ -256,7 +256,7 @@ def test_grey_albedo_of_colour_images_gradients_and_fit():
     with jax.enable_x64(True):
         sc = make_scene(scene="heightfield", size=8, num_lights=4, albedo="blobs", channels=3, dtype=np.float64)
         cfg = _cfg(data={"size": 8}, model={"albedo_colour": "grey"}, fit={"dtype": "float64", "init": "truth"})
-        tmpl, _ = initial_params(sc, cfg, sc.lights)
+        tmpl = truth_start(sc, cfg)
         tmpl = jax.tree.map(lambda x: x.astype(jnp.float64) if eqx_inexact(x) else x, tmpl)
         assert tmpl.material.albedo.shape == (8, 8)
         prob = build_problem(sc, cfg, tmpl, ("depth", "albedo"))
@@ -288,7 +288,7 @@ def test_uniform_albedo_energy_gradients_and_fit():
     with jax.enable_x64(True):
         sc = make_scene(scene="heightfield", size=8, num_lights=4, albedo="uniform", ambient=0.03, dtype=np.float64)
         cfg = _cfg(data={"size": 8}, model={"albedo": "uniform"}, fit={"dtype": "float64", "init": "truth"})
-        tmpl, _ = initial_params(sc, cfg, sc.lights)
+        tmpl = truth_start(sc, cfg)
         tmpl = jax.tree.map(lambda x: x.astype(jnp.float64) if eqx_inexact(x) else x, tmpl)
         names = ("depth", "albedo", "ambient")
         prob = build_problem(sc, cfg, tmpl, names)
@@ -343,7 +343,7 @@ def _border_normal_error(scene, depth):
     m = np.asarray(scene.mask, bool)
     border = m & ~ndimage.binary_erosion(m)
     n = lambda z: np.asarray(normals_from_depth(scene.camera, jnp.asarray(z, jnp.float32), jnp.asarray(m)))  # noqa: E731
-    cos = np.clip(np.sum(n(depth) * n(scene.depth), -1), -1, 1)
+    cos = np.clip(np.sum(n(depth) * n(scene.truth.depth), -1), -1, 1)
     return float(np.degrees(np.arccos(cos[border])).mean())
 
 
@@ -355,7 +355,7 @@ def test_prolonged_depth_keeps_its_slope_at_the_silhouette():
 
     scene = make_scene(scene="sphere", size=64, num_lights=8)
     coarse, fine = pyramid(scene, 1)
-    up = lambda **kw: upsample_field(coarse.depth, coarse.mask, fine.shape, **kw)  # noqa: E731
+    up = lambda **kw: upsample_field(coarse.truth.depth, coarse.mask, fine.shape, **kw)  # noqa: E731
     flat, kept = _border_normal_error(fine, up()), _border_normal_error(fine, up(extrapolate=True))
     assert kept < 0.5 * flat, (kept, flat)
     # inside, where no coarse pixel outside the mask is read, nothing changes
@@ -408,12 +408,12 @@ def test_specular_start_estimates_the_lobe(highlights32):
     cfg = _cfg(model={"reflectance": "blinn_phong"})
     from sfs_jax.fit import model_lights
 
-    params, info = initial_params(highlights32, cfg, model_lights(highlights32.lights, "point"))
+    params, info = initial_params(highlights32.inputs(), cfg, model_lights(highlights32.lights, "point"))
     assert abs(float(np.mean(params.material.specular)) - 0.5) < 0.025
     assert abs(float(params.material.shininess) - 30.0) < 1.5
     # a value the config sets is kept
     cfg = _cfg(model={"reflectance": "blinn_phong", "specular_init": 0.1, "shininess_init": 20.0})
-    params, _ = initial_params(highlights32, cfg, model_lights(highlights32.lights, "point"))
+    params, _ = initial_params(highlights32.inputs(), cfg, model_lights(highlights32.lights, "point"))
     assert float(np.mean(params.material.specular)) == pytest.approx(0.1)
     assert float(params.material.shininess) == pytest.approx(20.0)
 
@@ -444,9 +444,9 @@ def test_specular_start_keeps_a_round_only_while_it_explains_the_images_better()
 
     cfg = config_from_dict({"data": {"size": 64}, "model": {"reflectance": "blinn_phong"}, "loss": {"data": "l2"}})
     cropped, _ = crop_to_mask(sc)
-    params, info = initial_params(cropped, cfg, model_lights(cropped.lights, "point"))
+    params, info = initial_params(cropped.inputs(), cfg, model_lights(cropped.lights, "point"))
     z = np.asarray(params.depth)[np.asarray(cropped.mask, bool)]
-    true = np.asarray(cropped.depth)[np.asarray(cropped.mask, bool)]
+    true = np.asarray(cropped.truth.depth)[np.asarray(cropped.mask, bool)]
     assert np.all(np.isfinite(z))
     assert np.max(np.abs(z / true - 1.0)) < 0.2, (z.min(), z.max())  # the start: within 5 % here
     res = fit_scene(sc, cfg, log=None)

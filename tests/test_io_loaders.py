@@ -194,13 +194,13 @@ def test_diligent_ball_layout_and_frame(ball):
     L = np.asarray(ball.lights.direction)
     np.testing.assert_allclose(np.linalg.norm(L, axis=1), 1.0, atol=1e-6)
     assert np.all(L[:, 2] < 0)  # lights on the camera side: -z in OpenCV
-    n = ball.normals[ball.mask]
+    n = ball.truth.normals[ball.mask]
     np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-5)
     assert np.all(n[:, 2] <= 0) and np.mean(n[:, 2] < -0.05) > 0.99  # facing the camera (rim: n_z = 0)
     # centre of the ball faces the camera, and the normals point away from the centre in the image
     v, u = np.nonzero(ball.mask)
     cu, cv = u.mean(), v.mean()
-    centre = ball.normals[int(round(cv)), int(round(cu))]
+    centre = ball.truth.normals[int(round(cv)), int(round(cu))]
     assert centre[2] < -0.99
     assert np.corrcoef(u - cu, n[:, 0])[0, 1] > 0.95  # x right
     assert np.corrcoef(v - cv, n[:, 1])[0, 1] > 0.95  # y down
@@ -218,7 +218,7 @@ def test_diligent_ball_least_squares_error_16_vs_8_bit(ball):
     """The loader's integrity test: LS photometric stereo on the 16-bit images gets near the
     published 4.10°; the same images truncated to 8 bits (what an 8-bit reader returns) are worse."""
     L = np.asarray(ball.lights.direction)
-    gt = ball.normals[ball.mask]
+    gt = ball.truth.normals[ball.mask]
     err16 = _angular_error_deg(_least_squares_normals(ball.images, L, ball.mask), gt).mean()
     intens = ball.meta["light_intensities"][:, None, None, :].astype(np.float32)
     raw16 = np.round(ball.images * intens * 65535.0)
@@ -269,7 +269,7 @@ def test_diligent_layout_synthetic_loads(tmp_path):
     s = load_diligent(f)
     raw = read_image(f / "002.png")
     np.testing.assert_allclose(s.images[1], raw / np.array([1.0, 2.0, 4.0], np.float32), rtol=1e-6)
-    assert s.normals is None and s.mask.sum() == 20
+    assert (s.truth is None or s.truth.normals is None) and s.mask.sum() == 20
 
 
 @pytest.mark.parametrize(
@@ -320,20 +320,20 @@ def test_uw_gray_least_squares_against_fitted_sphere():
     assert np.all(L[:, 2] < 0)
     cx, cy, r = s.meta["sphere_circle"]
     assert abs(np.pi * r * r - s.mask.sum()) < 0.01 * s.mask.sum()
-    assert s.normals[int(round(cy)), int(round(cx)), 2] < -0.999
-    err = _angular_error_deg(_least_squares_normals(s.images, L, s.mask), s.normals[s.mask])
+    assert s.truth.normals[int(round(cy)), int(round(cx)), 2] < -0.999
+    err = _angular_error_deg(_least_squares_normals(s.images, L, s.mask), s.truth.normals[s.mask])
     # an axis mix-up (y or z not flipped) gives tens of degrees; shadows and the 8-bit images
     # leave a few degrees
     assert err.mean() < 7.0, err.mean()
     flipped = L * [1, -1, 1]
-    err_wrong = _angular_error_deg(_least_squares_normals(s.images, flipped, s.mask), s.normals[s.mask])
+    err_wrong = _angular_error_deg(_least_squares_normals(s.images, flipped, s.mask), s.truth.normals[s.mask])
     assert err_wrong.mean() > 3 * err.mean()
 
 
 @pytest.mark.shared_data
 def test_uw_cat_loads_and_bad_listing(tmp_path):
     s = load_uw_psm(need(UW), "cat")
-    assert s.images.shape[0] == 12 and s.normals is None and s.mask.any()
+    assert s.images.shape[0] == 12 and (s.truth is None or s.truth.normals is None) and s.mask.any()
     root = tmp_path / "uw"
     shutil.copytree(UW / "owl", root / "owl")
     shutil.copy(UW / "owl.txt", root / "owl.txt")

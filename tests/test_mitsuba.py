@@ -33,12 +33,12 @@ def mitsuba_dir(name):
 def predictions(scene):
     """(images rendered from the depth map, images shaded with the true normals), (K, H, W)."""
     k = scene.num_images
-    params = SceneParams(jnp.asarray(scene.depth), scene.material, scene.lights, jnp.ones(k))
-    vis = jnp.asarray(scene.visibility)
+    params = SceneParams(jnp.asarray(scene.truth.depth), scene.truth.material, scene.lights, jnp.ones(k))
+    vis = jnp.asarray(scene.truth.visibility)
     from_depth = render(params, scene.camera, jnp.asarray(scene.mask), vis)
-    X = backproject(scene.camera, jnp.asarray(scene.depth))
-    from_normals, _ = shade_images(X, jnp.asarray(scene.normals), view_directions(scene.camera, X),
-                                   scene.material, scene.lights, jnp.ones(k), vis)
+    X = backproject(scene.camera, jnp.asarray(scene.truth.depth))
+    from_normals, _ = shade_images(X, jnp.asarray(scene.truth.normals), view_directions(scene.camera, X),
+                                   scene.truth.material, scene.lights, jnp.ones(k), vis)
     return np.asarray(from_depth), np.asarray(from_normals)
 
 
@@ -84,9 +84,9 @@ def write_mitsuba(folder, scene, kind="point", c2w_rot=None, centre=(0.3, -0.2, 
     (folder / "scene.json").write_text(json.dumps(J))
     np.save(folder / "images.npy", scene.images.astype(np.float32))
     np.save(folder / "mask.npy", scene.mask)
-    np.save(folder / "depth.npy", scene.depth.astype(np.float32))
-    np.save(folder / "normal.npy", (scene.normals @ GL_TO_CV.T).astype(np.float32))
-    np.save(folder / "albedo.npy", scene.albedo.astype(np.float32))
+    np.save(folder / "depth.npy", scene.truth.depth.astype(np.float32))
+    np.save(folder / "normal.npy", (scene.truth.normals @ GL_TO_CV.T).astype(np.float32))
+    np.save(folder / "albedo.npy", scene.truth.albedo.astype(np.float32))
     np.save(folder / "shadow.npy", np.zeros((k, h, w), bool))
     np.save(folder / "coverage.npy", scene.mask.astype(np.float32))
     return folder
@@ -105,8 +105,8 @@ def test_round_trip_through_a_rotated_camera(written):
     got = load_mitsuba(folder)
     np.testing.assert_allclose(np.asarray(got.lights.position), np.asarray(scene.lights.position), atol=1e-5)
     np.testing.assert_allclose(np.asarray(got.lights.intensity), np.asarray(scene.lights.intensity), rtol=1e-6)
-    np.testing.assert_allclose(got.normals, scene.normals, atol=1e-6)
-    np.testing.assert_array_equal(got.albedo, scene.albedo)
+    np.testing.assert_allclose(got.truth.normals, scene.truth.normals, atol=1e-6)
+    np.testing.assert_array_equal(got.truth.albedo, scene.truth.albedo)
     assert got.valid.shape == (3, 24, 24) and (got.valid == got.mask[None]).all()
     assert got.meta["generator"] == "mitsuba" and got.meta["light"] == "point"
     assert got.meta["intensity_scale"] == pytest.approx(1 / np.pi)
@@ -143,8 +143,8 @@ def test_bad_input_names_the_file_and_the_fix(written, tmp_path):
         load_mitsuba(folder, channels="rgb")
     (folder / "shadow.npy").unlink()
     with pytest.raises(DataError, match="shadow.npy.*use_shadow_mask=False"):
-        load_mitsuba(folder)
-    assert load_mitsuba(folder, use_shadow_mask=False).visibility is None
+        load_mitsuba(folder, use_shadow_mask=True)
+    assert load_mitsuba(folder, use_shadow_mask=False).truth.visibility is None
     (folder / "images.npy").unlink()
     with pytest.raises(DataError, match="images.npy"):
         load_mitsuba(folder)
@@ -157,11 +157,11 @@ def test_colour_images_mean_or_rgb(written):
     scene, folder = written
     rgb = np.stack([scene.images, 0.5 * scene.images, 0.25 * scene.images], -1)
     np.save(folder / "images.npy", rgb.astype(np.float32))
-    np.save(folder / "albedo.npy", np.stack([scene.albedo] * 3, -1).astype(np.float32))
+    np.save(folder / "albedo.npy", np.stack([scene.truth.albedo] * 3, -1).astype(np.float32))
     grey = load_mitsuba(folder)
     np.testing.assert_allclose(grey.images, rgb.mean(-1), rtol=1e-6)
     colour = load_mitsuba(folder, channels="rgb")
-    assert colour.images.shape == (3, 24, 24, 3) and colour.albedo.shape == (24, 24, 3)
+    assert colour.images.shape == (3, 24, 24, 3) and colour.truth.albedo.shape == (24, 24, 3)
 
 
 # --------------------------------------------------------------------------- the oracle data
@@ -170,20 +170,20 @@ def test_colour_images_mean_or_rgb(written):
 @pytest.mark.shared_data
 def test_frames_of_the_oracle_data():
     folder = mitsuba_dir("sphere_point_diffuse")
-    s = load_mitsuba(folder)
+    s = load_mitsuba(folder, use_shadow_mask=True, full_coverage_only=True)
     J = json.loads((folder / "scene.json").read_text())
-    X = np.asarray(backproject(s.camera, jnp.asarray(s.depth)))
+    X = np.asarray(backproject(s.camera, jnp.asarray(s.truth.depth)))
     w2c = np.asarray(J["camera"]["world_to_cam"])
     pos = np.load(folder / "position.npy")
     X_from_world = (pos @ w2c[:3, :3].T + w2c[:3, 3]) @ GL_TO_CV.T
     np.testing.assert_allclose(X[s.mask], X_from_world[s.mask], atol=2e-5)
-    assert (np.sum(s.normals[s.mask] * X[s.mask], -1) < 0).all()  # facing the camera
-    np.testing.assert_allclose(np.linalg.norm(s.normals[s.mask], axis=-1), 1.0, atol=1e-5)
+    assert (np.sum(s.truth.normals[s.mask] * X[s.mask], -1) < 0).all()  # facing the camera
+    np.testing.assert_allclose(np.linalg.norm(s.truth.normals[s.mask], axis=-1), 1.0, atol=1e-5)
     np.testing.assert_allclose(np.asarray(s.lights.position)[0], GL_TO_CV @ J["lights"][0]["position_cam"], atol=1e-6)
     shadow, cov = np.load(folder / "shadow.npy"), np.load(folder / "coverage.npy")
     assert not (s.valid & shadow).any() and not (s.valid & (cov < 1)[None]).any()
     assert s.valid.sum() > 0.8 * (s.mask[None] & ~shadow).sum()
-    np.testing.assert_allclose(s.albedo[s.mask], 0.6, atol=1e-6)
+    np.testing.assert_allclose(s.truth.albedo[s.mask], 0.6, atol=1e-6)
 
 
 @pytest.mark.shared_data
@@ -191,7 +191,7 @@ def test_frames_of_the_oracle_data():
 def test_point_and_spot_model_reproduces_mitsuba(name):
     """Relative L2 ≤ 1% over the valid pixels; Mitsuba's pixel averaging (64 spp box filter
     against our pixel-centre model) accounts for 0.2–0.7%."""
-    s = load_mitsuba(mitsuba_dir(name))
+    s = load_mitsuba(mitsuba_dir(name), use_shadow_mask=True, full_coverage_only=True)
     from_depth, from_normals = predictions(s)
     e_depth, e_normals = rel_l2(from_depth, s.images, s.valid), rel_l2(from_normals, s.images, s.valid)
     print(f"\n{name}: relative L2 {e_depth:.4f} (normals from depth), {e_normals:.4f} (true normals), {int(s.valid.sum())} values")
@@ -207,12 +207,13 @@ def test_sphere_light_beats_the_point_model_in_the_terminator_band():
     if not hasattr(L, "SphereLight"):
         pytest.skip("lights.SphereLight not in this version")
     folder = mitsuba_dir("sphere_area_r0.3")
-    sphere, point = load_mitsuba(folder), load_mitsuba(folder, point_lights=True)
+    truth_masks = dict(use_shadow_mask=True, full_coverage_only=True)  # the renderer's valid pixels
+    sphere, point = load_mitsuba(folder, **truth_masks), load_mitsuba(folder, point_lights=True, **truth_masks)
     img = sphere.images
-    X = np.asarray(backproject(sphere.camera, jnp.asarray(sphere.depth)), np.float64)
+    X = np.asarray(backproject(sphere.camera, jnp.asarray(sphere.truth.depth)), np.float64)
     d = np.asarray(sphere.lights.position, np.float64)[:, None, None] - X[None]
     r = np.linalg.norm(d, axis=-1)
-    cos_w = np.sum(d / r[..., None] * sphere.normals[None], -1)
+    cos_w = np.sum(d / r[..., None] * sphere.truth.normals[None], -1)
     R = np.asarray(sphere.lights.radius)[:, None, None]
     band = sphere.valid & (cos_w < R / r)
     above = sphere.valid & (cos_w >= R / r)

@@ -8,7 +8,7 @@ import pytest
 from sfs_jax.camera import Distortion, OrthographicCamera, PinholeCamera, backproject, undistort_points
 from sfs_jax.lights import DirectionalLight, stack
 from sfs_jax.preprocess import auto_mask, block_mean, downsample, separate_direct_global, undistort_scene
-from sfs_jax.scene import DataError, Scene
+from sfs_jax.scene import DataError, Scene, Truth
 
 
 def disc(h, w, cx, cy, r):
@@ -28,9 +28,9 @@ def _scene(camera, h=32, w=40, k=2, depth=None):
         camera=camera,
         lights=stack([DirectionalLight([0, 0, -1.0]) for _ in range(k)]),
         valid=rng.random((k, h, w)) > 0.1,
-        depth=depth if depth is not None else np.full((h, w), 2.0, np.float32),
-        normals=n.astype(np.float32),
-        albedo=rng.random((h, w)).astype(np.float32),
+        truth=Truth(depth=depth if depth is not None else np.full((h, w), 2.0, np.float32),
+                    normals=n.astype(np.float32),
+                    albedo=rng.random((h, w)).astype(np.float32)),
     ).validate()
 
 
@@ -66,11 +66,11 @@ def test_downsample_orthographic_keeps_geometry(factor):
     d = downsample(s, factor)
     hh, ww = h // factor, w // factor
     assert d.images.shape == (2, hh, ww, 3) and d.mask.shape == (hh, ww) and d.valid.shape == (2, hh, ww)
-    pts_new = np.asarray(backproject(d.camera, d.depth))
-    pts_old = block_mean(np.asarray(backproject(cam, s.depth)), factor)
+    pts_new = np.asarray(backproject(d.camera, d.truth.depth))
+    pts_old = block_mean(np.asarray(backproject(cam, s.truth.depth)), factor)
     np.testing.assert_allclose(pts_new, pts_old, atol=1e-5)
     np.testing.assert_allclose(d.images[1], block_mean(s.images[1], factor), rtol=1e-6)
-    np.testing.assert_allclose(np.linalg.norm(d.normals[d.mask], axis=-1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(np.linalg.norm(d.truth.normals[d.mask], axis=-1), 1.0, atol=1e-5)
     # a downsampled pixel is in the mask / valid only where its whole block is
     assert not np.any(d.mask & ~(block_mean(s.mask.astype(float), factor) == 1))
     assert d.mask.sum() > 0.5 * s.mask.sum() / factor**2
@@ -87,8 +87,8 @@ def test_downsample_pinhole_projects_consistently():
     np.testing.assert_allclose(v2, (v - 0.5) / 2, atol=1e-5)
     assert float(d.camera.distortion.k1) == 0.01
     # constant depth: back-projected points are the block means of the old ones
-    np.testing.assert_allclose(np.asarray(backproject(d.camera, d.depth)),
-                               block_mean(np.asarray(backproject(cam, s.depth)), 2), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(backproject(d.camera, d.truth.depth)),
+                               block_mean(np.asarray(backproject(cam, s.truth.depth)), 2), atol=1e-5)
     assert downsample(s, 1) is s
     with pytest.raises(ValueError, match="factor"):
         downsample(s, 1.5)

@@ -28,8 +28,8 @@ def test_held_out_images_every_fourth_from_one_none_below_four():
 
 
 def _points(scene):
-    X = np.asarray(backproject(scene.camera, jnp.asarray(scene.depth)))[scene.mask]
-    return jnp.asarray(X), jnp.asarray(scene.normals[scene.mask])
+    X = np.asarray(backproject(scene.camera, jnp.asarray(scene.truth.depth)))[scene.mask]
+    return jnp.asarray(X), jnp.asarray(scene.truth.normals[scene.mask])
 
 
 def test_richer_lights_start_at_their_nesting_values():
@@ -61,8 +61,8 @@ def test_richer_lights_start_at_their_nesting_values():
 def test_directional_deviation_small_for_far_lights_large_for_near():
     sc = make_scene(scene="sphere", size=24, num_lights=4)
     far = eqx_replace_positions(sc.lights, 1e4)
-    near = directional_deviation(sc.lights, sc.camera, sc.depth, sc.mask)
-    dev_far = directional_deviation(far, sc.camera, sc.depth, sc.mask)
+    near = directional_deviation(sc.lights, sc.camera, sc.truth.depth, sc.mask)
+    dev_far = directional_deviation(far, sc.camera, sc.truth.depth, sc.mask)
     assert near["max_angle_deg"] > 5.0 and near["max_irradiance_spread"] > 0.2
     assert dev_far["max_angle_deg"] < 0.02 and dev_far["max_irradiance_spread"] < 1e-3
 
@@ -100,13 +100,13 @@ def test_count_parameters_counts_pixels_and_rung_globals():
 def test_projected_albedo_is_the_least_squares_value_per_pixel_or_for_the_object():
     import equinox as eqx
 
-    from sfs_jax.fit import build_problem, initial_params
+    from sfs_jax.fit import build_problem, truth_start
     from sfs_jax.selection import project_albedo
 
     sc = make_scene(scene="sphere", size=16, num_lights=6, albedo="blobs", ambient=0.02, noise=0.01, seed=3)
     for kind in ("per_pixel", "uniform"):
         cfg = config_from_dict({"data": {"size": 16}, "model": {"albedo": kind}, "fit": {"init": "truth"}})
-        tmpl, _ = initial_params(sc, cfg, sc.lights)
+        tmpl = truth_start(sc, cfg)
         tmpl = eqx.tree_at(lambda p: p.material.ambient, tmpl, jnp.asarray(0.02, jnp.float32))
         prob = build_problem(sc, cfg, tmpl, ("depth",))
         a, A, B = project_albedo(tmpl, prob)
@@ -125,14 +125,14 @@ def test_relief_scale_flattens_the_shape_about_its_mean_depth_and_has_exact_grad
     import equinox as eqx
     from jax.test_util import check_grads
 
-    from sfs_jax.fit import build_problem, initial_params
+    from sfs_jax.fit import build_problem, truth_start
     from sfs_jax.geometry import normals_from_depth
     from sfs_jax.selection import projected_residuals, with_relief
 
     with jax.enable_x64(True):
         sc = make_scene(scene="sphere", size=16, num_lights=6, albedo="blobs", seed=3)
         cfg = config_from_dict({"data": {"size": 16}, "fit": {"init": "truth", "dtype": "float64"}})
-        tmpl, _ = initial_params(sc, cfg, sc.lights)
+        tmpl = truth_start(sc, cfg)
         tmpl = jax.tree.map(lambda x: x.astype(jnp.float64) if eqx.is_inexact_array(x) else x, tmpl)
         m = jnp.asarray(sc.mask)
         z = np.asarray(tmpl.depth)[sc.mask]

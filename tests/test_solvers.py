@@ -40,8 +40,7 @@ def _problem(scene, names, lambda_albedo=0.0, reflectance="lambert", dtype=jnp.f
     """The problem ``fit_scene`` builds (truth as the template), with an albedo prior."""
     cfg = config_from_dict({"fit": {"init": "truth", "dtype": "float64" if dtype == jnp.float64 else "float32"},
                             "model": {"reflectance": reflectance}})
-    lights = F._as_dtype(F.model_lights(scene.lights, cfg.model.light), dtype)
-    template, _ = F.initial_params(scene, cfg, lights)
+    template = F.truth_start(scene, cfg)
     template = F._as_dtype(template, dtype)
     problem = F.build_problem(scene, cfg, template, names)
     return eqx.tree_at(lambda p: p.loss, problem, LossWeights(lambda_albedo=lambda_albedo))
@@ -205,8 +204,9 @@ def tiny_fit_scene():
     h, w = scene.shape
     v, u = np.mgrid[0:h, 0:w] / (h - 1)
     bump = 0.03 * np.sin(np.pi * u) * np.cos(np.pi * v)
-    start = dataclasses.replace(scene, depth=np.where(scene.mask, scene.depth + bump, scene.depth).astype(np.float32),
-                                albedo=(1.2 * scene.albedo).astype(np.float32))
+    start = dataclasses.replace(scene, truth=dataclasses.replace(
+        scene.truth, depth=np.where(scene.mask, scene.truth.depth + bump, scene.truth.depth).astype(np.float32),
+        albedo=(1.2 * scene.truth.albedo).astype(np.float32)))
     return scene, start
 
 
@@ -233,8 +233,8 @@ def _fitted(scenes, solver, log_depth=False):
 def test_every_solver_fits_a_tiny_scene(tiny_fit_scene, solver, log_depth):
     scene, start = tiny_fit_scene
     m = scene.mask
-    n_start = normals_from_depth(scene.camera, jnp.asarray(start.depth), jnp.asarray(m))
-    before = F.metrics(scene, start.depth, n_start, start.albedo)["model_mean_angular_error_deg"]
+    n_start = normals_from_depth(scene.camera, jnp.asarray(start.truth.depth), jnp.asarray(m))
+    before = F.metrics(scene, start.truth.depth, n_start, start.truth.albedo)["model_mean_angular_error_deg"]
     res = _fitted(tiny_fit_scene, solver, log_depth)
     after = F.metrics(scene, res.depth, res.normals, res.albedo, res.images)
     assert before > 1.0
@@ -249,7 +249,7 @@ def test_structured_and_generic_lm_agree(tiny_fit_scene):
     a, b = _fitted(tiny_fit_scene, "lm"), _fitted(tiny_fit_scene, "lm_generic")
     # float32 fits of depth ≈ 4–5: a few ulps × the conditioning of the depth scale
     assert np.max(np.abs(a.depth - b.depth)[m]) < 5e-5
-    assert np.max(np.abs(a.albedo - b.albedo)[m] / scene.albedo[m]) < 5e-5
+    assert np.max(np.abs(a.albedo - b.albedo)[m] / scene.truth.albedo[m]) < 5e-5
 
 
 # --------------------------------------------------------------------------- closed-form stencils
@@ -483,15 +483,15 @@ def test_structured_lm_stops_once_its_step_is_small_though_residuals_still_move(
     sc, _ = crop_to_mask(make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", seed=0))
     cfg = config_from_dict({"data": {"size": 32}, "fit": {"solver": "lm", "max_steps": 30, "rtol": 1e-4, "atol": 1e-9},
                             "loss": {"data": "l2"}})
-    template, _ = initial_params(sc, cfg, sc.lights)
-    template = eqx.tree_at(lambda p: p.material.albedo, template, jnp.asarray(sc.albedo))
+    template, _ = initial_params(sc.inputs(), cfg, sc.lights)
+    template = eqx.tree_at(lambda p: p.material.albedo, template, jnp.asarray(sc.truth.albedo))
     problem = build_problem(sc, cfg, template, ("depth",))
     raw, rep = run_stage(StageConfig(name="depth", free=["depth"], loss="l2"), dict(problem.init_raw), problem, cfg,
                          _image_scale(sc))
     assert rep.result == "successful" and rep.steps <= 10
     depth = np.asarray(to_physical(raw, problem).depth)
     n = np.asarray(normals_from_depth(sc.camera, jnp.asarray(depth), jnp.asarray(sc.mask)))
-    m = metrics(sc, depth, n, np.asarray(sc.albedo))
+    m = metrics(sc, depth, n, np.asarray(sc.truth.albedo))
     assert m["depth_rel_rmse"] < 1e-5 and m["model_mean_angular_error_deg"] < 0.02
 
 

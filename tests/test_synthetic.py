@@ -158,9 +158,9 @@ def test_every_geometry_makes_a_valid_scene(scene):
     assert s.images.shape == (3, 32, 32) and s.images.dtype == np.float32
     assert np.isfinite(s.images).all() and (s.images[:, s.mask] >= 0).all()
     assert (s.images[:, ~s.mask] == 0).all() and s.images.max() > 0.1
-    assert s.depth.shape == (32, 32) and (s.depth[s.mask] > 0).all()
-    np.testing.assert_allclose(np.linalg.norm(s.normals[s.mask], axis=-1), 1.0, atol=1e-5)
-    assert s.valid is None and s.visibility is None
+    assert s.truth.depth.shape == (32, 32) and (s.truth.depth[s.mask] > 0).all()
+    np.testing.assert_allclose(np.linalg.norm(s.truth.normals[s.mask], axis=-1), 1.0, atol=1e-5)
+    assert s.valid is None and s.truth.visibility is None
     assert s.meta["generator"] == "synthetic" and s.meta["scene"] == scene and s.meta["light"] == "point"
     s.validate()
 
@@ -170,12 +170,12 @@ def test_every_geometry_makes_a_valid_scene(scene):
 def test_albedo_maps(albedo, channels):
     s = make_scene("sphere", size=32, num_lights=2, albedo=albedo, channels=channels)
     shape = (32, 32) if channels is None else (32, 32, 3)
-    assert s.albedo.shape == shape and s.images.shape == (2,) + shape
+    assert s.truth.albedo.shape == shape and s.images.shape == (2,) + shape
     assert np.isfinite(s.images).all()
-    assert 0 < s.albedo.min() and s.albedo.max() <= 1
+    assert 0 < s.truth.albedo.min() and s.truth.albedo.max() <= 1
     if albedo != "uniform":
-        assert s.albedo.std() > 0.05
-    np.testing.assert_array_equal(np.asarray(s.material.albedo), s.albedo)
+        assert s.truth.albedo.std() > 0.05
+    np.testing.assert_array_equal(np.asarray(s.truth.material.albedo), s.truth.albedo)
     s.validate()
 
 
@@ -195,7 +195,7 @@ def _has(name):
 )
 def test_every_rig_makes_finite_images(kind, radius):
     s = make_scene("sphere", size=32, num_lights=4, light=kind, light_radius=radius, shadows=True)
-    assert s.images.shape == (4, 32, 32) and s.visibility.shape == (4, 32, 32)
+    assert s.images.shape == (4, 32, 32) and s.truth.visibility.shape == (4, 32, 32)
     assert np.isfinite(s.images).all() and s.images.max() > 0.1
     assert s.meta["light"] == kind and s.meta["light_radius"] == radius
     s.validate()
@@ -220,7 +220,7 @@ def test_lambertian_sphere_matches_the_analytic_shading():
     directional light, up to the finite-difference error of the normals."""
     s = make_scene("sphere", size=64, num_lights=4, light="directional")
     l = np.asarray(s.lights.direction)
-    ref = 0.7 * np.maximum(np.einsum("hwc,kc->khw", s.normals, l), 0)
+    ref = 0.7 * np.maximum(np.einsum("hwc,kc->khw", s.truth.normals, l), 0)
     inner = binary_erosion(s.mask, iterations=2)
     err = np.abs(s.images - ref)[:, inner]
     print(f"directional sphere: max |rendered - analytic| = {err.max():.2e}")
@@ -230,9 +230,9 @@ def test_lambertian_sphere_matches_the_analytic_shading():
 def test_specular_scene_has_highlights():
     lam = make_scene("sphere", size=32, num_lights=2)
     spec = make_scene("sphere", size=32, num_lights=2, reflectance="blinn_phong", specular=0.5, shininess=30.0)
-    assert spec.material.lobe == "blinn_phong" and spec.meta["reflectance"] == "blinn_phong"
+    assert spec.truth.material.lobe == "blinn_phong" and spec.meta["reflectance"] == "blinn_phong"
     assert (spec.images >= lam.images - 1e-6).all() and (spec.images - lam.images).max() > 0.1
-    assert spec.specular.shape == (32, 32)
+    assert spec.truth.specular.shape == (32, 32)
 
 
 # --------------------------------------------------------------------------- shadows
@@ -306,7 +306,7 @@ def test_sphere_casts_no_shadow_on_itself():
 def test_shadowed_scene_renders_black_in_shadow():
     s = make_scene("ramp", size=32, num_lights=8, shadows=True)
     lit = make_scene("ramp", size=32, num_lights=8, shadows=False)
-    shadow = (s.visibility == 0) & s.mask[None]
+    shadow = (s.truth.visibility == 0) & s.mask[None]
     assert shadow.sum() > 0
     assert (s.images[shadow] == 0).all()
     np.testing.assert_array_equal(s.images[~shadow], lit.images[~shadow])
@@ -320,8 +320,9 @@ def test_same_seed_same_scene_other_seed_other_scene():
     kw = dict(scene="heightfield", size=32, num_lights=3, albedo="blobs", noise=0.02)
     a, b, c = make_scene(seed=3, **kw), make_scene(seed=3, **kw), make_scene(seed=4, **kw)
     for name in ("images", "depth", "albedo", "normals"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-        assert not np.array_equal(getattr(a, name), getattr(c, name))
+        get = lambda s: getattr(s if name == "images" else s.truth, name)  # noqa: E731
+        np.testing.assert_array_equal(get(a), get(b))
+        assert not np.array_equal(get(a), get(c))
 
 
 def test_gaussian_noise_statistics():

@@ -36,7 +36,7 @@ def capture_only(src, tmp_path):
 
 
 def _cfg(path, **fit):
-    return config_from_dict({"data": {"format": "mitsuba", "path": str(path), "downsample": 2},
+    return config_from_dict({"data": {"format": "mitsuba", "path": str(path), "downsample": 4},
                              "fit": {"max_steps": 6, **fit}})
 
 
