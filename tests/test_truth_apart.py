@@ -37,7 +37,7 @@ def capture_only(src, tmp_path):
 
 def _cfg(path, **fit):
     return config_from_dict({"data": {"format": "mitsuba", "path": str(path), "downsample": 4},
-                             "fit": {"max_steps": 6, **fit}})
+                             "fit": {"max_steps": 6, **fit}, "loss": {"data": "l2"}})
 
 
 def _assert_same_fit(a, b):
@@ -45,7 +45,9 @@ def _assert_same_fit(a, b):
     np.testing.assert_array_equal(a.albedo, b.albedo)
     for x, y in zip(jax.tree.leaves(a.params.lights), jax.tree.leaves(b.params.lights)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    assert a.init["working_distance"] == b.init["working_distance"]
+    untimed = lambda wd: {**wd, "trials": [{k: v for k, v in t.items() if not k.endswith("_s")}  # noqa: E731
+                                           for t in wd.get("trials", [])]}
+    assert untimed(a.init["working_distance"]) == untimed(b.init["working_distance"])
 
 
 @pytest.mark.slow
