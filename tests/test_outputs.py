@@ -14,7 +14,7 @@ from sfs_jax import lights as L
 from sfs_jax import outputs
 from sfs_jax.camera import backproject
 from sfs_jax.config import config_from_dict
-from sfs_jax.fit import fit_scene
+from sfs_jax.fit import StageReport, fit_scene, termination
 from sfs_jax.synthetic import make_scene
 
 ARRAYS = ("depth.npy", "normals.npy", "albedo.npy", "specular.npy")
@@ -185,7 +185,7 @@ def test_report_contents(out, fitted):
     assert set(rep["steps"][0]) == {"name", "free", "solver", "steps", "result", "cost", "seconds", "compile_seconds",
                                     "outliers"}
     assert rep["final_cost"] == pytest.approx(result.stages[-1].cost)
-    assert rep["termination"] == result.stages[-1].result
+    assert rep["termination"] == termination(result.stages)  # the worst stage's (test_termination_is_the_worst_stage)
     assert rep["model"]["light"] == "point" and rep["model"]["reflectance"] == "lambert"
     assert rep["init"]["init"] == "baseline"
     assert rep["machine"]["cpu_count"] >= 1 and rep["machine"]["versions"]["jax"] and rep["machine"]["versions"]["optimistix"]
@@ -300,3 +300,14 @@ def test_colour_specular_orthographic_without_ground_truth(tmp_path):
     lj = json.loads((d / "lights.json").read_text())["lights"]
     assert [e["type"] for e in lj] == ["DirectionalLight"] * k
     np.testing.assert_allclose(lj[0]["direction"], [np.sin(0.1), 0.0, -np.cos(0.1)], rtol=1e-6)
+
+
+def test_termination_is_the_worst_stage():
+    """A first stage that hit max steps is not reported as converged because the last one was."""
+    def stage(name, result):
+        return StageReport(name, ["depth"], "lm", 3, result, 1.0, 0.1, 0.0, 0.0)
+
+    ok = termination([stage("l2", "successful"), stage("robust", "successful")])
+    assert ok == {"converged": True, "result": "successful", "stages": []}
+    bad = termination([stage("l2", "nonlinear_max_steps_reached"), stage("robust", "successful")])
+    assert bad == {"converged": False, "result": "nonlinear_max_steps_reached", "stages": ["l2"]}
