@@ -11,7 +11,7 @@ from sfs_jax.config import config_from_dict
 from sfs_jax.energy import LossWeights, residuals
 from sfs_jax.fit import build_problem, fit_scene, initial_params, truth_start
 from sfs_jax.scene import DataError
-from sfs_jax.synthetic import make_scene
+from sfs_jax.synthetic import OBJECT_DEPTH, make_scene
 
 
 def _cfg(**sections):
@@ -151,8 +151,9 @@ def test_robust_loss_resists_cast_shadows():
     sc = make_scene(scene="heightfield", size=32, num_lights=8, albedo="uniform", shadows=True, noise=0.01, seed=1,
                     light_polar_deg=70.0)
     assert 1 - sc.truth.visibility[:, sc.mask].mean() > 0.05
-    l2 = fit_scene(sc, _cfg(), log=None).metrics["model_mean_angular_error_deg"]
-    gm = fit_scene(sc, _cfg(loss={"data": "geman_mcclure", "eta": 0.05}), log=None).metrics["model_mean_angular_error_deg"]
+    at = {"init_depth": OBJECT_DEPTH}  # the distance the generator placed the object at
+    l2 = fit_scene(sc, _cfg(fit=at), log=None).metrics["model_mean_angular_error_deg"]
+    gm = fit_scene(sc, _cfg(fit=at, loss={"data": "geman_mcclure", "eta": 0.05}), log=None).metrics["model_mean_angular_error_deg"]
     assert gm < 0.5 * l2 and gm < 2.0
 
 
@@ -376,8 +377,9 @@ def test_pyramid_halves_and_stops_before_the_mask_vanishes(sphere32):
 
 
 def test_coarse_to_fine_fit_reaches_the_plain_fits_accuracy(sphere32):
-    plain = fit_scene(sphere32, _cfg(), log=None)
-    c2f = fit_scene(sphere32, _cfg(fit={"coarse_to_fine": 1}), log=None)
+    at = {"init_depth": OBJECT_DEPTH}  # the distance the generator placed the object at
+    plain = fit_scene(sphere32, _cfg(fit=at), log=None)
+    c2f = fit_scene(sphere32, _cfg(fit={**at, "coarse_to_fine": 1}), log=None)
     assert [r.name for r in c2f.stages] == ["l2@1/2", "l2"]
     assert c2f.init["levels"] == [[s // 2 for s in c2f.init["levels"][1]], c2f.init["levels"][1]]
     assert c2f.metrics["model_mean_angular_error_deg"] < max(2.0 * plain.metrics["model_mean_angular_error_deg"], 0.05)
