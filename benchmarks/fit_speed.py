@@ -33,7 +33,7 @@ from sfs_jax.config import config_from_dict  # noqa: E402
 from sfs_jax.fit import build_problem, crop_to_mask, initial_params, metrics, run_stage, _image_scale  # noqa: E402
 from sfs_jax.energy import to_physical  # noqa: E402
 from sfs_jax.geometry import normals_from_depth  # noqa: E402
-from sfs_jax.synthetic import make_scene  # noqa: E402
+from sfs_jax.synthetic import OBJECT_DEPTH, make_scene  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -48,7 +48,8 @@ def machine():
 def one(size, solver, problem_kind, max_steps=40, seed=0, tol=None, repeats=1):
     sc = make_scene(scene="sphere", size=size, num_lights=8, albedo="blobs", seed=seed)
     sc, _ = crop_to_mask(sc)  # the mask's bounding box, as fit_scene fits it
-    fit = {"solver": solver, "max_steps": max_steps}
+    # the start at a stated working distance (the generator's object distance), never the truth's
+    fit = {"solver": solver, "max_steps": max_steps, "init_depth": OBJECT_DEPTH}
     if tol:
         fit.update(rtol=tol[0], atol=tol[1])
     cfg = config_from_dict({"data": {"size": size, "seed": seed}, "fit": fit, "loss": {"data": "l2"}})

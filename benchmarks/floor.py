@@ -39,8 +39,10 @@ def problem_of(data: dict, model: dict):
     import jax.numpy as jnp
 
     from sfs_jax.fit import _as_dtype, build_problem, crop_to_mask, initial_params, model_lights
+    from sfs_jax.synthetic import OBJECT_DEPTH
 
-    scene, cfg, _ = common.scene_and_config(data, model, {}, {"data": "l2"})
+    # the start at a stated working distance (the generator's object distance), never the truth's
+    scene, cfg, _ = common.scene_and_config(data, model, {"init_depth": OBJECT_DEPTH}, {"data": "l2"})
     scene, _ = crop_to_mask(scene)
     lights = _as_dtype(model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init), jnp.float32)
     template, _ = initial_params(scene.inputs(), cfg, lights)
