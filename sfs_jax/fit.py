@@ -204,7 +204,7 @@ def initial_params(scene: Scene, cfg: Config, lights) -> tuple[SceneParams, dict
     valid = jnp.asarray(_valid_weights(scene, cfg) > 0)
     if scene.truth is not None:
         raise ValueError("initial_params reads a capture's inputs only: pass scene.inputs()")
-    wd = working_distance(scene, cfg, lights, _without_highlights(images, valid, cfg))
+    wd, _ = start_distance(scene, cfg, lights)
     z0 = wd["value"]
     info = {"init": cfg.fit.init, "init_depth": z0, "working_distance": wd}
     mode = cfg.fit.init
@@ -308,7 +308,12 @@ def truth_start(scene: Scene, cfg: Config) -> SceneParams:
         raise DataError("fit.init: truth needs ground-truth depth in the data; use baseline or plane")
     albedo = jnp.asarray(t.albedo) if t.albedo is not None else jnp.full(scene.shape, 0.5)
     lights = model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init)
-    return SceneParams(jnp.asarray(t.depth), _start_material(scene, cfg, albedo), lights, jnp.ones(scene.num_images))
+    # outside the mask (and wherever the truth has no surface) the depth is the mask's median:
+    # log depth needs z > 0 at every pixel the stencil reads
+    z = jnp.asarray(t.depth)
+    mask = jnp.asarray(scene.mask)
+    z = jnp.where(mask & jnp.isfinite(z) & (z > 0), z, jnp.median(z[mask]))
+    return SceneParams(z, _start_material(scene, cfg, albedo), lights, jnp.ones(scene.num_images))
 
 
 def _align_to_known_depth(depth, scene: Scene):
@@ -1138,6 +1143,9 @@ DISTANCE_TRIALS = (1.0, 2.0**0.5, 2.0)
 #: ... and a distance the user measured roughly (``data.working_distance``) times these: a
 #: figure off by ×0.5 to ×2 still has a trial in the fit's basin
 GIVEN_DISTANCE_TRIALS = (0.5, 2.0**-0.5, 1.0, 2.0**0.5, 2.0)
+#: the fewest LM steps of a trial, whatever fit.max_steps says: a trial cut short ends short of
+#: the depth its start leads to (5 steps: 5 % off on the 32² sphere, 20: 4 %, converged)
+DISTANCE_TRIAL_STEPS = 20
 
 
 def start_distance(scene: Scene, cfg: Config, lights, log: Callable | None = None) -> tuple[dict, Config]:
@@ -1146,13 +1154,20 @@ def start_distance(scene: Scene, cfg: Config, lights, log: Callable | None = Non
     lights), an estimated or roughly given distance z₀ is refined by fits: from z₀ times each of
     :data:`DISTANCE_TRIALS` (estimated) or :data:`GIVEN_DISTANCE_TRIALS` (``data.working_distance``)
     the first (L2) stage is run, and the trial that ends at the lowest cost gives z₀, its fitted
-    median depth (the near lights' 1/r² and directions fix the scale there)."""
+    median depth (the near lights' 1/r² and directions fix the scale there).  The trials run at
+    least :data:`DISTANCE_TRIAL_STEPS` steps on the data term alone (no smoothness prior)."""
     valid = jnp.asarray(_valid_weights(scene, cfg) > 0)
     wd = working_distance(scene, cfg, lights, _without_highlights(jnp.asarray(scene.images), valid, cfg))
     factors = {"estimated": DISTANCE_TRIALS, "data.working_distance": GIVEN_DISTANCE_TRIALS}.get(
         wd.get("key", wd["source"]))
     if factors and cfg.fit.method == "lm" and observes_scale(scene, lights):
-        first = (cfg.fit.stages or default_stages(cfg))[0].model_copy(update={"name": "distance"})
+        first = (cfg.fit.stages or default_stages(cfg))[0]
+        steps = max(first.max_steps or cfg.fit.max_steps, DISTANCE_TRIAL_STEPS)
+        # the data term alone: a smoothness prior trades the depth scale for a smoother albedo
+        # (λ_albedo 0.1 put the 32² sphere 4 % too far); with the default λ = 0 the trials run
+        # the fit's own first-stage program
+        first = first.model_copy(update={"name": "distance", "max_steps": steps, "lambda_albedo": 0.0,
+                                         "lambda_specular": 0.0})
         trials = []
         for f in factors:
             c = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"init_depth": wd["value"] * f})})

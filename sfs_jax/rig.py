@@ -453,7 +453,8 @@ def rig_fit_scene(rig: RigConfig, data_lights: list, model_lights: list | None =
     :class:`~sfs_jax.scene.Scene` whose lights are ``model_lights`` (default: the naive point
     lights, :func:`naive_point_light`; one class), and the fit's config: the lights held fixed,
     depth and albedo free, Lambert, L2, ``analysis.solver`` / ``max_steps``, from the near-light
-    least-squares start.  Returns (scene, config)."""
+    least-squares start at the sphere's nearest point, ``object.distance − object.radius`` (the
+    rig's stated geometry; never its rendered depth).  Returns (scene, config)."""
     from .config import config_from_dict
     from .scene import Scene, Truth
 
@@ -464,7 +465,8 @@ def rig_fit_scene(rig: RigConfig, data_lights: list, model_lights: list | None =
     stacked = L.stack([_scaled(m, s) for m in model])
     a = rig.analysis
     cfg = config_from_dict({"model": {"light": "data", "reflectance": "lambert"},
-                            "fit": {"solver": a.solver, "max_steps": a.max_steps, "multigrid": 0},
+                            "fit": {"solver": a.solver, "max_steps": a.max_steps, "multigrid": 0,
+                                    "init_depth": rig.object.distance - rig.object.radius},
                             "loss": {"data": "l2"}}, "rig analysis")
     truth = Truth(depth=surf.depth.astype(np.float32), normals=surf.normals.astype(np.float32),
                   albedo=np.full(surf.mask.shape, a.albedo, np.float32))

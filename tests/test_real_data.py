@@ -45,8 +45,9 @@ def test_mitsuba_sphere_point_fit_beats_least_squares(mitsuba_sphere_point):
     """An independent renderer's images: the L2 fit from the near-light least-squares start
     gets the normals to within 1° and below the start (measured at 64x64: 0.79° vs 1.33°)."""
     data, scene = mitsuba_sphere_point
-    base = fit_scene(scene, _cfg(data, fit={"method": "baseline"}), log=None)
-    cfg = _cfg(data, loss={"data": "l2"}, fit={"max_steps": 40})
+    at = {"init_depth": 5.0}  # the distance the renderer placed the sphere at (scene.json args.cam_dist)
+    base = fit_scene(scene, _cfg(data, fit={**at, "method": "baseline"}), log=None)
+    cfg = _cfg(data, loss={"data": "l2"}, fit={**at, "max_steps": 40})
     res = fit_scene(scene, cfg, log=None)
     ls, fit = base.metrics["mean_angular_error_deg"], res.metrics["mean_angular_error_deg"]
     assert fit <= 1.0 and fit < ls, (fit, ls)
