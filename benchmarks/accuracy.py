@@ -55,13 +55,14 @@ def evaluation_floor(scene, cfg, params) -> dict:
     import jax.numpy as jnp
 
     from sfs_jax.energy import energy
-    from sfs_jax.fit import _as_dtype, _crop_params, build_problem, crop_to_mask
+    from sfs_jax.problem import as_dtype, build_problem
+    from sfs_jax.pyramid import crop_params, crop_to_mask
 
     cropped, box = crop_to_mask(scene)
     out = {}
     for name, dtype in (("float32", jnp.float32), ("float64", jnp.float64)):
         c = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"dtype": name})})
-        problem = build_problem(cropped, c, _as_dtype(_crop_params(params, box), dtype), ("depth", "albedo"))
+        problem = build_problem(cropped, c, as_dtype(crop_params(params, box), dtype), ("depth", "albedo"))
         free = {n: problem.init_raw[n] for n in ("depth", "albedo")}
         out[f"energy_at_float64_optimum_{name}"] = float(energy(free, problem))
     return out

@@ -45,8 +45,9 @@ def setup_jax(cache: bool = True):
     """Import sfs_jax first (its XLA:CPU workaround), then turn on JAX's persistent compilation
     cache (``$SFS_JAX_CACHE`` or ``~/.cache/sfs_jax/jax``, as the CLI): the fits compile for
     tens of seconds per distinct program, and the scripts share programs on purpose."""
-    import sfs_jax  # noqa: F401
     import jax
+
+    import sfs_jax  # noqa: F401
 
     if cache:
         from sfs_jax.cli import _setup_jax_cache
@@ -228,13 +229,14 @@ def scene_and_config(data: dict, model: dict | None = None, fit: dict | None = N
 @contextlib.contextmanager
 def init_transform(fn):
     """While active, ``fit_scene`` starts from ``fn(params, scene)`` instead of its own start
-    (``sfs_jax.fit.initial_params`` wrapped; nothing else of the fit changes)."""
+    (the driver's ``sfs_jax.fit.initial_params`` wrapped; the working-distance trials inside
+    :func:`sfs_jax.start.start_distance` start untransformed; nothing else of the fit changes)."""
     import sfs_jax.fit as F
 
     orig = F.initial_params
 
-    def wrapped(scene, cfg, lights):
-        params, info = orig(scene, cfg, lights)
+    def wrapped(scene, cfg, lights, log=None):
+        params, info = orig(scene, cfg, lights, log)
         return fn(params, scene), info
 
     F.initial_params = wrapped

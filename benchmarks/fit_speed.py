@@ -14,10 +14,8 @@ the machine, versions, config and seed; times are after compilation (compile tim
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,14 +23,17 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import sfs_jax  # noqa: E402,F401  (XLA:CPU workaround first)
-import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+import sfs_jax  # noqa: E402,F401  (XLA:CPU workaround first)
 from sfs_jax.config import config_from_dict  # noqa: E402
-from sfs_jax.fit import build_problem, crop_to_mask, initial_params, metrics, run_stage, _image_scale  # noqa: E402
 from sfs_jax.energy import to_physical  # noqa: E402
 from sfs_jax.geometry import normals_from_depth  # noqa: E402
+from sfs_jax.metrics import metrics  # noqa: E402
+from sfs_jax.problem import build_problem, image_scale  # noqa: E402
+from sfs_jax.pyramid import crop_to_mask  # noqa: E402
+from sfs_jax.stages import run_stage  # noqa: E402
+from sfs_jax.start import initial_params  # noqa: E402
 from sfs_jax.synthetic import OBJECT_DEPTH, make_scene  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
@@ -61,13 +62,12 @@ def one(size, solver, problem_kind, max_steps=40, seed=0, tol=None, repeats=1):
 
         template = eqx.tree_at(lambda p: p.material.albedo, template, jnp.asarray(sc.truth.albedo))
     problem = build_problem(sc, cfg, template, names)
-    stage = cfg.fit.stages or None
     from sfs_jax.config import StageConfig
 
     st = StageConfig(name=problem_kind, free=list(names), loss="l2")
     runs, compile_s = [], None
     for _ in range(repeats):  # the first run compiles (in-process cache): later runs time the fit alone
-        raw, rep = run_stage(st, dict(problem.init_raw), problem, cfg, _image_scale(sc), log=None)
+        raw, rep = run_stage(st, dict(problem.init_raw), problem, cfg, image_scale(sc), log=None)
         runs.append(rep.seconds)
         compile_s = rep.compile_seconds if compile_s is None else compile_s
     params = to_physical(raw, problem)

@@ -38,15 +38,18 @@ def problem_of(data: dict, model: dict):
     """The fit's own problem (cropped to the mask, LS start) and its free depth + albedo."""
     import jax.numpy as jnp
 
-    from sfs_jax.fit import _as_dtype, build_problem, crop_to_mask, initial_params, model_lights
+    from sfs_jax.light_model import model_lights
+    from sfs_jax.problem import as_dtype, build_problem
+    from sfs_jax.pyramid import crop_to_mask
+    from sfs_jax.start import initial_params
     from sfs_jax.synthetic import OBJECT_DEPTH
 
     # the start at a stated working distance (the generator's object distance), never the truth's
     scene, cfg, _ = common.scene_and_config(data, model, {"init_depth": OBJECT_DEPTH}, {"data": "l2"})
     scene, _ = crop_to_mask(scene)
-    lights = _as_dtype(model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init), jnp.float32)
+    lights = as_dtype(model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init), jnp.float32)
     template, _ = initial_params(scene.inputs(), cfg, lights)
-    template = _as_dtype(template, jnp.float32)
+    template = as_dtype(template, jnp.float32)
     names = ("depth", "albedo")
     problem = build_problem(scene, cfg, template, names)
     free = {n: problem.init_raw[n] for n in names}

@@ -71,19 +71,18 @@ def _stages(free, loss_data):
 
 
 def _fit(scene, cfg_raw, label):
-    from sfs_jax.config import config_from_dict
-    from sfs_jax.fit import fit_scene
-
     import jax
 
-    import sfs_jax.fit as F
+    from sfs_jax.config import config_from_dict
+    from sfs_jax.fit import fit_scene
+    from sfs_jax.stages import clear_compiled
 
     cfg = config_from_dict(cfg_raw)
     walls = []
     for _ in range(2):
         # as a new process with the persistent compile cache warm: the first run compiles (or
         # loads) its programs, the second is the one reported, so the three fits are charged alike
-        F._COMPILED.clear()
+        clear_compiled()
         # JAX's in-process caches too: one process holding every case's executables ran out of
         # memory maps (LLVM "Cannot allocate memory", then a segfault) in the full preset
         jax.clear_caches()
@@ -119,7 +118,7 @@ def _radius_unknown(scene):
     import dataclasses
 
     import sfs_jax.lights as L
-    from sfs_jax.fit import model_lights
+    from sfs_jax.light_model import model_lights
 
     if not isinstance(scene.lights, L.SphereLight):
         return scene

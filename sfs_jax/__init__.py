@@ -10,7 +10,7 @@ if "xla_cpu_experimental_ynn_fusion_type" not in _os.environ.get("XLA_FLAGS", ""
     _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type=").strip()
 
 from . import camera, geometry, lights, reflectance, render
-from .camera import OrthographicCamera, PinholeCamera, Distortion
+from .camera import Distortion, OrthographicCamera, PinholeCamera
 from .lights import (
     BeamFalloff,
     DirectionalLight,
@@ -23,7 +23,34 @@ from .lights import (
     SphereLight,
 )
 from .reflectance import Material
-from .render import SceneParams, checked_render, render as render_images
+from .render import SceneParams, checked_render
+from .render import render as render_images
 from .scene import DataError, Scene
 
 __version__ = "0.1.0"
+
+__all__ = [
+    "BeamFalloff",
+    "DataError",
+    "DirectionalLight",
+    "DiscLight",
+    "Distortion",
+    "HemisphereLight",
+    "Material",
+    "OrthographicCamera",
+    "PinholeCamera",
+    "PointLight",
+    "PolygonLight",
+    "PowerFalloff",
+    "SHLight",
+    "Scene",
+    "SceneParams",
+    "SphereLight",
+    "camera",
+    "checked_render",
+    "geometry",
+    "lights",
+    "reflectance",
+    "render",
+    "render_images",
+]

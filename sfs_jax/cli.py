@@ -54,9 +54,10 @@ def _check_out(out: Path, overwrite: bool):
 def cmd_fit(args) -> int:
     import numpy as np
 
-    from .fit import fit_scene, termination
+    from .fit import fit_scene
     from .io.load import load_scene
     from .outputs import write_outputs
+    from .stages import termination
 
     cfg = _load(args)
     out = Path(cfg.output.dir)
@@ -95,9 +96,10 @@ def cmd_render(args) -> int:
     import jax.numpy as jnp
     import numpy as np
 
-    from .fit import _material, model_lights
     from .io.load import load_scene
+    from .light_model import model_lights
     from .outputs import write_images_npy
+    from .problem import material_from_config
     from .render import SceneParams, render
 
     cfg = _load(args)
@@ -114,7 +116,7 @@ def cmd_render(args) -> int:
         if truth is None or truth.depth is None or truth.albedo is None:
             raise ValueError(f"render.geometry: ground_truth needs true depth and albedo, which {scene.name} lacks")
         lights = model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init)
-        mat = _material(scene, cfg, jnp.asarray(truth.albedo))
+        mat = material_from_config(scene, cfg, jnp.asarray(truth.albedo))
         if truth.material is not None and cfg.model.reflectance == "lambert":
             mat = truth.material if truth.material.lobe == "none" else mat
         params = SceneParams(jnp.asarray(truth.depth), mat, lights, jnp.ones(scene.num_images))
@@ -320,8 +322,8 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     _setup_jax_cache()
     from .config import ConfigError
-    from .fit import FitError
     from .scene import DataError
+    from .stages import FitError
 
     try:
         return args.fn(args)

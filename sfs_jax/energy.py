@@ -23,7 +23,12 @@ from jaxtyping import Array, Bool, Float
 
 from ._math import safe_normalize
 from .camera import backproject, view_directions
-from .geometry import _safe_reciprocal, depth_gradients, neighbour_distances, normals_from_gradients
+from .geometry import (
+    _safe_reciprocal,
+    depth_gradients,
+    neighbour_distances,
+    normals_from_gradients,
+)
 from .losses import robust_residual, smoothness_residuals
 from .render import SceneParams, as_channels, shade_images
 

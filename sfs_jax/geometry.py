@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._math import safe_normalize
-from .camera import backproject, pixel_grid
+from .camera import pixel_grid
 
 __all__ = [
     "shift",

@@ -30,7 +30,16 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._math import dot, eps_for, safe_acos, safe_norm, safe_normalize, safe_pow, safe_sqrt, smoothstep
+from ._math import (
+    dot,
+    eps_for,
+    safe_acos,
+    safe_norm,
+    safe_normalize,
+    safe_pow,
+    safe_sqrt,
+    smoothstep,
+)
 
 __all__ = [
     "Light",

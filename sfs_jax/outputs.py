@@ -35,7 +35,8 @@ import equinox as eqx
 import jax
 import numpy as np
 
-from .fit import termination
+from .metrics import angular_error_deg
+from .stages import termination
 
 __all__ = [
     "write_outputs",
@@ -434,8 +435,6 @@ def _write_pngs(d: Path, result, scene, mask):
                      "(linear image intensity, the units of the input images)",
                      "RMS residual (image intensity)")
     if scene.truth is not None and scene.truth.normals is not None:
-        from .fit import angular_error_deg
-
         err = np.full(mask.shape, np.nan)
         err[mask] = angular_error_deg(result.normals, scene.truth.normals, mask)
         _save_figure_map(d / "angular_error.png", err,

@@ -69,11 +69,16 @@ from . import lights as L
 from .camera import backproject
 from .config import Config, StageConfig
 from .energy import energy_jit, to_physical
-from .reflectance import Material
+from .light_model import light_model_name, model_lights
 from .losses import robust_residual
+from .problem import as_dtype, build_problem, image_scale, valid_weights
+from .pyramid import crop_params, crop_to_mask, uncrop_params
+from .reflectance import Material
 from .render import SceneParams, as_channels, render
 from .scene import Scene
 from .solvers.dense import dense_levenberg_marquardt
+from .stages import FitError, default_stages, with_stage_loss
+from .start import initial_params
 
 __all__ = ["Rung", "select_model", "held_out_images", "directional_deviation", "richer_lights",
            "held_out_error", "count_parameters"]
@@ -328,7 +333,6 @@ class _Ladder:
     """The state of one climb: the training scene, the kept fit and every rung's score."""
 
     def __init__(self, whole: Scene, scene: Scene, box, cfg: Config, log):
-        from .fit import _image_scale, _valid_weights
 
         self.whole, self.box = whole, box  # the uncropped scene (fit_scene crops it again)
         self.last_result = None
@@ -336,8 +340,8 @@ class _Ladder:
         self.held = held_out_images(scene.num_images, cfg.model.held_out_every)
         self.scene = scene
         self.train = _without(scene, self.held) if self.held.any() else scene
-        self.weights = _valid_weights(scene, cfg)
-        self.scale = _image_scale(scene)
+        self.weights = valid_weights(scene, cfg)
+        self.scale = image_scale(scene)
         rel = self.scale if cfg.loss.relative_eta else 1.0
         self.eta = cfg.loss.eta * rel if cfg.loss.data == "geman_mcclure" else None
         self.rungs: list[Rung] = []
@@ -347,7 +351,6 @@ class _Ladder:
         self._references: dict = {}
 
     def _score(self, model, params, problem, free, extra_parameters: int | None = None, l2: bool = False):
-        from .fit import with_stage_loss
 
         # the last stage's loss weights (or the squared residuals, ``l2``)
         last = StageConfig(name="score", free=["depth"], loss="l2" if l2 else self.cfg.loss.data)
@@ -366,26 +369,25 @@ class _Ladder:
     def fit(self, model: dict, template: SceneParams, stages, note: str = "") -> tuple[SceneParams, Rung]:
         """Fit ``model`` from ``template`` on all images (``fit_scene`` with these stages); keep
         the FitResult, and score the fit on the training images like a probe."""
-        from .fit import FitError, _crop_params, _uncrop_params, fit_scene
+        from .fit import fit_scene  # late: fit dispatches model: auto here
 
         cfg = _config_for(self.cfg, model)
         cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"stages": list(stages)})})
         t0 = time.perf_counter()
         try:
             self.last_result = fit_scene(self.whole, cfg, log=self.log,
-                                         init_params=_uncrop_params(template, self.box, self.whole.shape))
+                                         init_params=uncrop_params(template, self.box, self.whole.shape))
         except FitError:  # no finite energy: scored as a diverged fit, which the ladder drops
             nan = float("nan")
             return template, Rung(_name(model), dict(model), count_parameters(model, template, self.train.mask),
                                   nan, nan, nan, time.perf_counter() - t0, False, note)
-        params = _crop_params(self.last_result.params, self.box)
+        params = crop_params(self.last_result.params, self.box)
         names = tuple(dict.fromkeys(n for s in stages for n in s.free))
         problem = self._problem(model, params, names)
         cost, held, bic, p = self._score(model, params, problem, {n: problem.init_raw[n] for n in names})
         return params, Rung(_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
 
     def _problem(self, model, template, names):
-        from .fit import build_problem, with_stage_loss
 
         cfg = _config_for(self.cfg, model)
         problem = build_problem(self.train, cfg, template, tuple(dict.fromkeys(names)))
@@ -497,7 +499,6 @@ def _config_for(cfg: Config, model: dict) -> Config:
 def _stages(cfg: Config, per_pixel_specular: bool, globals_: tuple = ()) -> list[StageConfig]:
     """The configured L2 → robust schedule over the pixel fields and the kept rungs' global
     parameters (``fit_scene`` alternates them with the shape and polishes them jointly)."""
-    from .fit import default_stages
 
     free = ["depth", "albedo"] + (["specular"] if per_pixel_specular else [])
     free += [g for g in dict.fromkeys(globals_) if g not in free]
@@ -520,7 +521,6 @@ def _rung_globals(model: dict) -> tuple:
 def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     """Climb the model ladder on ``scene`` (see the module docstring) and fit the chosen model
     on all images; returns the :class:`~sfs_jax.fit.FitResult` with ``model['ladder']``."""
-    from .fit import _as_dtype, crop_to_mask, initial_params, light_model_name, model_lights, start_distance
 
     t_start = time.perf_counter()
     sc, box = crop_to_mask(scene)
@@ -528,7 +528,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     lad = _Ladder(scene, sc, box, cfg, log)
     say = log or (lambda *_: None)
     light_auto, refl_auto = cfg.model.light == "auto", cfg.model.reflectance == "auto"
-    data_lights = _as_dtype(sc.lights, dtype)
+    data_lights = as_dtype(sc.lights, dtype)
     point_like = isinstance(data_lights, (L.PointLight, L.SphereLight))
     # a rig that declares flat area lights: their point limit first, the declared lights the rung
     area_declared = light_auto and isinstance(data_lights, (L.DiscLight, L.PolygonLight))
@@ -538,7 +538,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         lights = (richer_lights(data_lights, "point", None) if point_like else
                   L.area_point_limit(data_lights) if area_declared else data_lights)
     else:
-        lights = _as_dtype(model_lights(sc.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
+        lights = as_dtype(model_lights(sc.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
     refl0 = "lambert" if refl_auto else cfg.model.reflectance
     albedo_auto = cfg.model.albedo == "auto"
     # the ladder's spot rung frees a PowerFalloff's axis and exponent (RUNG_VARIABLES): lights
@@ -552,10 +552,12 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     if colour:
         model["albedo_colour"] = "rgb" if colour_auto else cfg.model.albedo_colour
     cfg0 = _config_for(cfg, model)
-    wd, cfg0 = start_distance(sc, cfg0, lights, log)
-    cfg = cfg.model_copy(update={"fit": cfg0.fit})  # every later start at that distance
-    template, _ = initial_params(sc, cfg0, lights)
-    template = _as_dtype(template, dtype)
+    template, start = initial_params(sc, cfg0, lights, log)
+    wd = start["working_distance"]
+    # every later start at that distance
+    cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"init_depth": wd["value"]})})
+    cfg0 = _config_for(cfg, model)
+    template = as_dtype(template, dtype)
 
     if light_auto and (point_like or area_declared):
         dev = directional_deviation(lights, sc.camera, template.depth, sc.mask)
@@ -606,7 +608,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         ok = rung.held_out_error is None or np.isfinite(rung.held_out_error)
         if ok and lad.pays(rung, ref):
             lad.rungs.append(rung)
-            restart = _as_dtype(initial_params(sc, _config_for(cfg, cand), lights)[0], dtype)
+            restart = as_dtype(initial_params(sc, _config_for(cfg, cand), lights)[0], dtype)
             params, full = lad.fit(cand, restart, stages_for(cand), note="kept: fitted in full from the start")
             if full.held_out_error is not None and not np.isfinite(full.held_out_error):
                 full.note = "refit diverged: dropped"
@@ -746,7 +748,7 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         else:
             lad.rungs.append(uni)
             kept = lad.last_kept()
-            restart = _as_dtype(initial_params(sc, _config_for(cfg, cand), lad.params.lights)[0], dtype)
+            restart = as_dtype(initial_params(sc, _config_for(cfg, cand), lad.params.lights)[0], dtype)
             params, full = lad.fit(cand, restart, stages_for(cand), note="fitted in full from the start")
             ok = full.held_out_error is None or np.isfinite(full.held_out_error)
             if ok and not lad.pays(kept, (full.held_out_error, full.bic)):

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .camera import OrthographicCamera, PinholeCamera
+from .camera import PinholeCamera
 from .lights import DirectionalLight, PointLight, PowerFalloff, stack
 from .reflectance import Material
 from .render import SceneParams, render

@@ -206,7 +206,6 @@ def test_response_exponent_bad_input(lambert_sphere):
 def _sphere_folder(folder: Path, gamma: float):
     """A folder-format capture of a matte sphere: gamma-encoded 16-bit PNGs, mask, light file."""
     import yaml
-
     from test_io_loaders import write_png
 
     folder.mkdir(parents=True)

@@ -9,10 +9,16 @@ import json
 import numpy as np
 import pytest
 
-from sfs_jax import fit as F
 from sfs_jax.config import ConfigError, config_from_dict, load_config
+from sfs_jax.depth_prior import attach_depth_prior
+from sfs_jax.fit import fit_scene
+from sfs_jax.metrics import metrics
 from sfs_jax.preprocess import downsample, downsample_known_depth
+from sfs_jax.problem import build_problem
+from sfs_jax.pyramid import crop_to_mask, pyramid
 from sfs_jax.scene import DataError
+from sfs_jax.stages import default_stages
+from sfs_jax.start import truth_start
 from sfs_jax.synthetic import make_scene
 
 
@@ -75,7 +81,7 @@ def test_file_errors_are_one_line(tmp_path, sphere16):
     h, w = sphere16.shape
 
     def attach(path, scene=sphere16, **kw):
-        return F.attach_depth_prior(scene, config_from_dict({"depth_prior": {"path": str(path), **kw}}))
+        return attach_depth_prior(scene, config_from_dict({"depth_prior": {"path": str(path), **kw}}))
 
     def fails(needle, *args, **kw):
         with pytest.raises(DataError) as e:
@@ -104,7 +110,7 @@ def test_file_errors_are_one_line(tmp_path, sphere16):
     # fraction needs ground truth
     loaded = dataclasses.replace(sphere16, truth=dataclasses.replace(sphere16.truth, depth=None))
     with pytest.raises(DataError, match="give depth_prior.path"):
-        F.attach_depth_prior(loaded, config_from_dict({"depth_prior": {"fraction": 0.1}}))
+        attach_depth_prior(loaded, config_from_dict({"depth_prior": {"fraction": 0.1}}))
 
 
 def test_file_at_full_resolution_follows_data_downsample(tmp_path, sphere16):
@@ -116,9 +122,9 @@ def test_file_at_full_resolution_follows_data_downsample(tmp_path, sphere16):
     np.save(tmp_path / "z.npy", z)
     np.save(tmp_path / "w.npy", wts)
     cfg = config_from_dict({"depth_prior": {"path": str(tmp_path / "z.npy"), "weights": str(tmp_path / "w.npy")}})
-    full = F.attach_depth_prior(sphere16, cfg)
+    full = attach_depth_prior(sphere16, cfg)
     np.testing.assert_array_equal(np.isfinite(full.known_depth), z > 0)
-    half = F.attach_depth_prior(downsample(sphere16, 2), cfg)
+    half = attach_depth_prior(downsample(sphere16, 2), cfg)
     ref_z, ref_w = downsample_known_depth(np.where(z > 0, z, np.nan), np.where(z > 0, wts, 0.0), 2)
     np.testing.assert_array_equal(half.known_depth, ref_z)
     np.testing.assert_array_equal(half.known_weight, ref_w)
@@ -129,15 +135,15 @@ def test_file_at_full_resolution_follows_data_downsample(tmp_path, sphere16):
 
 def test_fraction_samples_the_truth(sphere16):
     cfg = config_from_dict({"depth_prior": {"fraction": 0.1, "seed": 3}})
-    s = F.attach_depth_prior(sphere16, cfg)
+    s = attach_depth_prior(sphere16, cfg)
     known = np.isfinite(s.known_depth)
     assert known.sum() == round(0.1 * sphere16.mask.sum()) and not np.any(known & ~sphere16.mask)
     np.testing.assert_array_equal(s.known_depth[known], sphere16.truth.depth[known])
-    noisy = F.attach_depth_prior(sphere16, config_from_dict({"depth_prior": {"fraction": 0.1, "seed": 3, "noise": 0.01}}))
+    noisy = attach_depth_prior(sphere16, config_from_dict({"depth_prior": {"fraction": 0.1, "seed": 3, "noise": 0.01}}))
     np.testing.assert_array_equal(np.isfinite(noisy.known_depth), known)
     assert 0 < np.std(noisy.known_depth[known] - sphere16.truth.depth[known]) < 0.03
     # a scene that already carries known depths keeps them
-    assert F.attach_depth_prior(s, config_from_dict({"depth_prior": {"fraction": 0.5}})) is s
+    assert attach_depth_prior(s, config_from_dict({"depth_prior": {"fraction": 0.5}})) is s
 
 
 # --------------------------------------------------------------------------- scene transforms
@@ -161,13 +167,13 @@ def test_crop_and_pyramid_carry_the_known_depths():
     # a small object in a big frame: the crop cuts a lot
     big = dataclasses.replace(sc, mask=sc.mask & (np.arange(32)[None, :] < 20) & (np.arange(32)[:, None] > 6))
     s = _with_known(big, every=2, weight=np.full(big.shape, 2.0, np.float32))
-    cut, (rows, cols) = F.crop_to_mask(s)
+    cut, (rows, cols) = crop_to_mask(s)
     assert cut.known_depth.shape == cut.shape == cut.known_weight.shape
     np.testing.assert_array_equal(cut.known_depth, s.known_depth[rows, cols])
     np.testing.assert_array_equal(cut.known_depth_weights(), s.known_depth_weights()[rows, cols])
     assert np.sum(cut.known_depth_weights()) == np.sum(s.known_depth_weights())
-    whole, _ = F.crop_to_mask(_with_known(sc, every=2))
-    levels = F.pyramid(whole, 2)
+    whole, _ = crop_to_mask(_with_known(sc, every=2))
+    levels = pyramid(whole, 2)
     assert len(levels) == 3
     for lv in levels:
         assert lv.known_depth.shape == lv.shape and np.any(lv.known_depth_weights() > 0)
@@ -181,11 +187,11 @@ def test_problem_holds_the_prior_without_nans():
     cam = OrthographicCamera(2.6 / 16, 7.5, 7.5)
     sc = make_scene("sphere", size=16, num_lights=4, light="directional", camera=cam)
     cfg = config_from_dict({"fit": {"init": "truth"}})
-    template = F.truth_start(sc, cfg)
-    plain = F.build_problem(sc, cfg, template, ("depth",))
+    template = truth_start(sc, cfg)
+    plain = build_problem(sc, cfg, template, ("depth",))
     assert plain.known_depth is None and plain.gauge_depth
     s = _with_known(sc)
-    prob = F.build_problem(s, cfg, template, ("depth",))
+    prob = build_problem(s, cfg, template, ("depth",))
     kd, kw = np.asarray(prob.known_depth), np.asarray(prob.known_weight)
     assert np.all(np.isfinite(kd)) and np.all(kw[~np.isfinite(s.known_depth)] == 0)
     assert np.sum(kw > 0) == np.sum(np.isfinite(s.known_depth))
@@ -209,11 +215,11 @@ def _scale_fit(scene, init_depth=None, prior=None, init_scale=None):
     if init_scale is not None:
         # the energy alone: start at the truth × init_scale (no start alignment)
         raw["fit"]["init"] = "truth"
-        start = F.attach_depth_prior(scene, config_from_dict(raw))
+        start = attach_depth_prior(scene, config_from_dict(raw))
         start = dataclasses.replace(start, truth=dataclasses.replace(start.truth, depth=(init_scale * scene.truth.depth).astype(np.float32)))
-        res = F.fit_scene(start, config_from_dict(raw), log=None)
-        return F.metrics(scene, res.depth, res.normals, res.albedo), res
-    res = F.fit_scene(scene, config_from_dict(raw), log=None)
+        res = fit_scene(start, config_from_dict(raw), log=None)
+        return metrics(scene, res.depth, res.normals, res.albedo), res
+    res = fit_scene(scene, config_from_dict(raw), log=None)
     return res.metrics, res
 
 
@@ -247,12 +253,12 @@ def test_report_says_how_the_prior_was_used(tmp_path, sphere16):
     from sfs_jax.outputs import build_report
 
     cfg = config_from_dict({"fit": {"method": "baseline"}, "depth_prior": {"fraction": 0.05}})
-    res = F.fit_scene(sphere16, cfg, log=None)
+    res = fit_scene(sphere16, cfg, log=None)
     rep = json.loads(json.dumps(build_report(res, sphere16)))
     dp = rep["depth_prior"]
     assert dp["known_depths"] == round(0.05 * sphere16.mask.sum()) and dp["weight"] == 100.0
     assert dp["rmse"] >= 0 and "fraction" in dp["source"]
-    plain = F.fit_scene(sphere16, config_from_dict({"fit": {"method": "baseline"}}), log=None)
+    plain = fit_scene(sphere16, config_from_dict({"fit": {"method": "baseline"}}), log=None)
     assert "depth_prior" not in build_report(plain, sphere16)
 
 
@@ -260,27 +266,27 @@ def test_report_says_how_the_prior_was_used(tmp_path, sphere16):
 
 
 def test_anneal_lambda_generates_graduated_stages():
-    l2 = F.default_stages(config_from_dict({"loss": {"data": "l2", "anneal_lambda": [1.0, 0.1, 0.01]}}))
+    l2 = default_stages(config_from_dict({"loss": {"data": "l2", "anneal_lambda": [1.0, 0.1, 0.01]}}))
     assert [s.name for s in l2] == ["l2_0", "l2_1", "l2_2"]
     assert [s.lambda_albedo for s in l2] == [1.0, 0.1, 0.01] and {s.loss for s in l2} == {"l2"}
-    gm = F.default_stages(config_from_dict({"loss": {"anneal_lambda": [1.0, 0.1], "anneal_eta": [0.2, 0.05],
+    gm = default_stages(config_from_dict({"loss": {"anneal_lambda": [1.0, 0.1], "anneal_eta": [0.2, 0.05],
                                                      "lambda_specular": 0.5},
                                             "model": {"reflectance": "blinn_phong"}}))
     assert [(s.name, s.loss, s.eta, s.lambda_albedo) for s in gm] == [
         ("l2", "l2", None, 1.0), ("robust0", "geman_mcclure", 0.2, 1.0), ("robust1", "geman_mcclure", 0.05, 0.1)]
     # the specular prior is annealed by the same factors from loss.lambda_specular
     assert [s.lambda_specular for s in gm] == pytest.approx([0.5, 0.5, 0.05])
-    one = F.default_stages(config_from_dict({"loss": {"anneal_lambda": [0.3], "eta": 0.1}}))
+    one = default_stages(config_from_dict({"loss": {"anneal_lambda": [0.3], "eta": 0.1}}))
     assert [(s.name, s.eta, s.lambda_albedo, s.lambda_specular) for s in one] == [("l2", None, 0.3, None),
                                                                                    ("robust", 0.1, 0.3, None)]
     # without the key, the stages are as before
-    assert [s.lambda_albedo for s in F.default_stages(config_from_dict({}))] == [None, None]
+    assert [s.lambda_albedo for s in default_stages(config_from_dict({}))] == [None, None]
 
 
 def test_a_fit_with_anneal_lambda_runs_through(sphere16):
     cfg = config_from_dict({"loss": {"data": "l2", "anneal_lambda": [1.0, 0.1, 0.01]},
                             "fit": {"max_steps": 10, "multigrid": 0}})
-    res = F.fit_scene(sphere16, cfg, log=None)
+    res = fit_scene(sphere16, cfg, log=None)
     assert [r.name for r in res.stages] == ["l2_0", "l2_1", "l2_2"]
     assert all(r.steps > 0 for r in res.stages)
     assert np.all(np.isfinite(res.depth[sphere16.mask]))

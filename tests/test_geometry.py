@@ -7,7 +7,12 @@ import pytest
 from jax.test_util import check_grads
 
 from sfs_jax.camera import OrthographicCamera, PinholeCamera, backproject
-from sfs_jax.geometry import depth_gradients, neighbour_distances, normals_from_depth, shift
+from sfs_jax.geometry import (
+    depth_gradients,
+    neighbour_distances,
+    normals_from_depth,
+    shift,
+)
 
 
 @pytest.fixture

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import shared_data_dir
 from jax.test_util import check_grads
 
 from sfs_jax.camera import OrthographicCamera, PinholeCamera, backproject
@@ -21,8 +22,6 @@ from sfs_jax.integration import (
     masked_poisson,
     poisson_dct,
 )
-
-from conftest import shared_data_dir
 
 H, W = 40, 48
 PERSP = PinholeCamera(70.0, 72.0, 23.5, 19.5)

@@ -13,6 +13,7 @@ import json
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import shared_data_dir
 
 from sfs_jax import lights as L
 from sfs_jax.camera import backproject, view_directions
@@ -20,8 +21,6 @@ from sfs_jax.io.mitsuba import GL_TO_CV, load_mitsuba
 from sfs_jax.render import SceneParams, render, shade_images
 from sfs_jax.scene import DataError
 from sfs_jax.synthetic import make_scene
-
-from conftest import shared_data_dir
 
 POINT_SCENES = ["sphere_point_diffuse", "heightfield_point_diffuse", "heightfield_spot_diffuse"]
 

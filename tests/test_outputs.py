@@ -14,7 +14,8 @@ from sfs_jax import lights as L
 from sfs_jax import outputs
 from sfs_jax.camera import backproject
 from sfs_jax.config import config_from_dict
-from sfs_jax.fit import StageReport, fit_scene, termination
+from sfs_jax.fit import fit_scene
+from sfs_jax.stages import StageReport, termination
 from sfs_jax.synthetic import make_scene
 
 ARRAYS = ("depth.npy", "normals.npy", "albedo.npy", "specular.npy")

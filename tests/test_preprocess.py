@@ -5,9 +5,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sfs_jax.camera import Distortion, OrthographicCamera, PinholeCamera, backproject, undistort_points
+from sfs_jax.camera import (
+    Distortion,
+    OrthographicCamera,
+    PinholeCamera,
+    backproject,
+    undistort_points,
+)
 from sfs_jax.lights import DirectionalLight, stack
-from sfs_jax.preprocess import auto_mask, block_mean, downsample, separate_direct_global, undistort_scene
+from sfs_jax.preprocess import (
+    auto_mask,
+    block_mean,
+    downsample,
+    separate_direct_global,
+    undistort_scene,
+)
 from sfs_jax.scene import DataError, Scene, Truth
 
 

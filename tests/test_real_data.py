@@ -63,7 +63,11 @@ def test_shipped_real_data_config_makes_an_albedo_runaway_cost_more_than_the_dat
     that pixel (checked on the energy at the least-squares start, downsample 4; no LM solve)."""
     from sfs_jax.config import load_config
     from sfs_jax.energy import energy
-    from sfs_jax.fit import _image_scale, build_problem, crop_to_mask, default_stages, initial_params, model_lights, with_stage_loss
+    from sfs_jax.light_model import model_lights
+    from sfs_jax.problem import build_problem, image_scale
+    from sfs_jax.pyramid import crop_to_mask
+    from sfs_jax.stages import default_stages, with_stage_loss
+    from sfs_jax.start import initial_params
 
     shared_data_dir()
     cfg = load_config(REPO / "configs" / config, ["data.downsample=4"])
@@ -72,7 +76,7 @@ def test_shipped_real_data_config_makes_an_albedo_runaway_cost_more_than_the_dat
     template, _ = initial_params(scene, cfg, lights)
     robust = [s for s in default_stages(cfg) if s.loss == "geman_mcclure"][-1]
     problem = build_problem(scene, cfg, template, robust.free)
-    problem = with_stage_loss(problem, robust, cfg, _image_scale(scene))
+    problem = with_stage_loss(problem, robust, cfg, image_scale(scene))
     raw = {n: problem.init_raw[n] for n in robust.free}  # (the depth as the problem holds it)
     v, u = (int(np.median(x)) for x in np.nonzero(scene.mask))  # a pixel inside the object
     assert scene.mask[v, u]

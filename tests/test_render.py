@@ -10,7 +10,13 @@ from jax.test_util import check_grads
 from sfs_jax.camera import OrthographicCamera, PinholeCamera, backproject
 from sfs_jax.lights import DirectionalLight, PointLight, stack
 from sfs_jax.reflectance import Material
-from sfs_jax.render import SceneParams, checked_render, render, render_terms, validate_params
+from sfs_jax.render import (
+    SceneParams,
+    checked_render,
+    render,
+    render_terms,
+    validate_params,
+)
 
 
 @pytest.fixture

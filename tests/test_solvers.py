@@ -11,17 +11,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.test_util import check_grads
 from jax.flatten_util import ravel_pytree
+from jax.test_util import check_grads
 
-from sfs_jax import fit as F
 from sfs_jax.camera import OrthographicCamera
 from sfs_jax.config import SOLVERS, config_from_dict
 from sfs_jax.energy import LossWeights
+from sfs_jax.fit import fit_scene
 from sfs_jax.geometry import normals_from_depth, shift
+from sfs_jax.metrics import metrics
+from sfs_jax.problem import as_dtype, build_problem
 from sfs_jax.solvers import sparse_jacobian as SJ
 from sfs_jax.solvers.multigrid import OFFSETS, apply_stencil, block_inverse, shift_plane
 from sfs_jax.solvers.structured import PixelLayout, StructuredDescent
+from sfs_jax.start import truth_start
 from sfs_jax.synthetic import make_scene
 
 SIZE = 16
@@ -40,9 +43,9 @@ def _problem(scene, names, lambda_albedo=0.0, reflectance="lambert", dtype=jnp.f
     """The problem ``fit_scene`` builds (truth as the template), with an albedo prior."""
     cfg = config_from_dict({"fit": {"init": "truth", "dtype": "float64" if dtype == jnp.float64 else "float32"},
                             "model": {"reflectance": reflectance}})
-    template = F.truth_start(scene, cfg)
-    template = F._as_dtype(template, dtype)
-    problem = F.build_problem(scene, cfg, template, names)
+    template = truth_start(scene, cfg)
+    template = as_dtype(template, dtype)
+    problem = build_problem(scene, cfg, template, names)
     return eqx.tree_at(lambda p: p.loss, problem, LossWeights(lambda_albedo=lambda_albedo))
 
 
@@ -214,7 +217,7 @@ def _fit(start, solver, log_depth):
     # cg_steps 300: the matrix-free solvers' CG is unpreconditioned and needs them here
     cfg = config_from_dict({"fit": {"solver": solver, "init": "truth", "max_steps": 100, "cg_steps": 300,
                                     "log_depth": log_depth}, "loss": {"data": "l2"}})
-    return F.fit_scene(start, cfg, log=None)
+    return fit_scene(start, cfg, log=None)
 
 
 _FITS = {}
@@ -234,9 +237,9 @@ def test_every_solver_fits_a_tiny_scene(tiny_fit_scene, solver, log_depth):
     scene, start = tiny_fit_scene
     m = scene.mask
     n_start = normals_from_depth(scene.camera, jnp.asarray(start.truth.depth), jnp.asarray(m))
-    before = F.metrics(scene, start.truth.depth, n_start, start.truth.albedo)["model_mean_angular_error_deg"]
+    before = metrics(scene, start.truth.depth, n_start, start.truth.albedo)["model_mean_angular_error_deg"]
     res = _fitted(tiny_fit_scene, solver, log_depth)
-    after = F.metrics(scene, res.depth, res.normals, res.albedo, res.images)
+    after = metrics(scene, res.depth, res.normals, res.albedo, res.images)
     assert before > 1.0
     assert after["model_mean_angular_error_deg"] < 0.02, after
     assert after["depth_rmse"] < 1e-4 and after["albedo_rel_error"] < 1e-4, after
@@ -259,8 +262,14 @@ def test_structured_and_generic_lm_agree(tiny_fit_scene):
 def test_galerkin_stencil_equals_probed_galerkin_product(shape):
     """The closed-form coarse stencil is R·A·P of the fine stencil, P bilinear, on a mask with a
     hole and odd sizes (what probing the composed operator with 25 colours gives)."""
-    from sfs_jax.solvers.multigrid import (coarse_shape, extract_stencil, galerkin_stencil, prolong, restrict,
-                                           stencil_mask)
+    from sfs_jax.solvers.multigrid import (
+        coarse_shape,
+        extract_stencil,
+        galerkin_stencil,
+        prolong,
+        restrict,
+        stencil_mask,
+    )
 
     with jax.enable_x64(True):
         rng = np.random.default_rng(3)
@@ -286,7 +295,12 @@ def test_v_cycle_corrects_the_constant_mode_of_a_mask_reaching_the_border(shape)
     (eigenvalue ε), which only the coarse grids can correct.  The coarse spaces must reproduce
     constants up to the border (an even grid's last row once got half a coarse node, and the
     V-cycle then returned a quarter of the constant); the preconditioned constant comes back."""
-    from sfs_jax.solvers.multigrid import build_hierarchy, coarse_shape, prolong, v_cycle
+    from sfs_jax.solvers.multigrid import (
+        build_hierarchy,
+        coarse_shape,
+        prolong,
+        v_cycle,
+    )
 
     with jax.enable_x64(True):
         mask = jnp.ones(shape, bool)
@@ -310,7 +324,12 @@ def test_v_cycle_stays_positive_definite_when_jacobi_alone_would_diverge():
     near-light fit, ≈ 3.6): damped Jacobi with a fixed ω = 0.6 diverges on its highest modes and
     the symmetric V-cycle is then indefinite — no CG preconditioner.  The damping of
     :func:`smoother_damping` keeps ω·λ_max < 2 on every grid, and the cycle SPD."""
-    from sfs_jax.solvers.multigrid import build_hierarchy, smoother_damping, stencil_mask, v_cycle
+    from sfs_jax.solvers.multigrid import (
+        build_hierarchy,
+        smoother_damping,
+        stencil_mask,
+        v_cycle,
+    )
 
     with jax.enable_x64(True):
         shape = (14, 14)
@@ -478,7 +497,11 @@ def test_structured_lm_stops_once_its_step_is_small_though_residuals_still_move(
 
     from sfs_jax.config import StageConfig
     from sfs_jax.energy import to_physical
-    from sfs_jax.fit import _image_scale, build_problem, crop_to_mask, initial_params, metrics, run_stage
+    from sfs_jax.metrics import metrics
+    from sfs_jax.problem import build_problem, image_scale
+    from sfs_jax.pyramid import crop_to_mask
+    from sfs_jax.stages import run_stage
+    from sfs_jax.start import initial_params
 
     sc, _ = crop_to_mask(make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", seed=0))
     cfg = config_from_dict({"data": {"size": 32}, "fit": {"solver": "lm", "max_steps": 30, "rtol": 1e-4, "atol": 1e-9},
@@ -487,7 +510,7 @@ def test_structured_lm_stops_once_its_step_is_small_though_residuals_still_move(
     template = eqx.tree_at(lambda p: p.material.albedo, template, jnp.asarray(sc.truth.albedo))
     problem = build_problem(sc, cfg, template, ("depth",))
     raw, rep = run_stage(StageConfig(name="depth", free=["depth"], loss="l2"), dict(problem.init_raw), problem, cfg,
-                         _image_scale(sc))
+                         image_scale(sc))
     assert rep.result == "successful" and rep.steps <= 10
     depth = np.asarray(to_physical(raw, problem).depth)
     n = np.asarray(normals_from_depth(sc.camera, jnp.asarray(depth), jnp.asarray(sc.mask)))

@@ -11,7 +11,6 @@ from scipy.ndimage import binary_erosion
 from sfs_jax import lights as L
 from sfs_jax.camera import OrthographicCamera
 from sfs_jax.geometry import normals_from_depth
-from sfs_jax.render import SceneParams, render
 from sfs_jax.synthetic import (
     ALBEDOS,
     GEOMETRIES,

@@ -14,11 +14,18 @@ import pytest
 from conftest import shared_data_dir
 
 from sfs_jax.config import config_from_dict
-from sfs_jax.distance import estimate_working_distance, least_squares_residual, working_distance
-from sfs_jax.fit import crop_to_mask, fit_scene, model_lights, start_distance
+from sfs_jax.distance import (
+    estimate_working_distance,
+    least_squares_residual,
+    working_distance,
+)
+from sfs_jax.fit import fit_scene
 from sfs_jax.io.load import load_scene
 from sfs_jax.io.mitsuba import load_mitsuba
+from sfs_jax.light_model import model_lights
 from sfs_jax.outputs import build_report
+from sfs_jax.pyramid import crop_to_mask
+from sfs_jax.start import start_distance
 from sfs_jax.synthetic import make_scene
 
 DEV_SCENES = ("sphere_point_diffuse", "heightfield_point_diffuse", "sphere_area_r0.3", "sphere_spot_narrow",
@@ -77,7 +84,7 @@ def test_synthetic_fit_is_identical_without_truth():
 
 
 def test_initial_params_refuses_a_scene_with_truth():
-    from sfs_jax.fit import initial_params
+    from sfs_jax.start import initial_params
 
     scene = make_scene(size=16)
     cfg = config_from_dict({"data": {"size": 16}})

@@ -24,7 +24,14 @@ import numpy as np
 from ..camera import OrthographicCamera
 from ..lights import DirectionalLight, stack
 from ..scene import DataError, Scene, Truth
-from ._common import read_mask, read_matrix, require_file, stack_images, unit_directions, y_up_to_opencv
+from ._common import (
+    read_mask,
+    read_matrix,
+    require_file,
+    stack_images,
+    unit_directions,
+    y_up_to_opencv,
+)
 from .images import apply_response, raw_valid, read_image
 
 __all__ = ["load_diligent", "read_diligent_normals"]

@@ -49,7 +49,13 @@ import numpy as np
 from ..camera import Distortion, OrthographicCamera, PinholeCamera
 from ..lights import DirectionalLight, PointLight, PowerFalloff, SphereLight, stack
 from ..scene import DataError, Scene
-from ._common import read_mask, require_file, stack_images, unit_directions, y_up_to_opencv
+from ._common import (
+    read_mask,
+    require_file,
+    stack_images,
+    unit_directions,
+    y_up_to_opencv,
+)
 from .images import apply_response, raw_valid, read_image, read_response_table
 
 __all__ = ["load_folder", "read_light_file", "IMAGE_SUFFIXES"]

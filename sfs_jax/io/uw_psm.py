@@ -20,7 +20,14 @@ from ..calibration import fit_circle_to_mask, sphere_normals_from_mask
 from ..camera import OrthographicCamera
 from ..lights import DirectionalLight, stack
 from ..scene import DataError, Scene, Truth
-from ._common import read_mask, read_matrix, require_file, stack_images, unit_directions, y_up_to_opencv
+from ._common import (
+    read_mask,
+    read_matrix,
+    require_file,
+    stack_images,
+    unit_directions,
+    y_up_to_opencv,
+)
 from .images import apply_response, raw_valid, read_image
 
 __all__ = ["load_uw_psm", "read_uw_lights", "sphere_normals_from_mask", "SPHERES"]

@@ -36,19 +36,34 @@ from collections.abc import Callable
 
 import equinox as eqx
 import jax
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 from equinox.internal import ω
+from jax.flatten_util import ravel_pytree
 from jaxtyping import Array
 
-from jax.flatten_util import ravel_pytree
-
-from ..energy import (Problem, data_residuals_local, depth_from_raw, depth_local_quantities, prior_terms, residuals,
-                      to_physical)
+from ..energy import (
+    Problem,
+    data_residuals_local,
+    depth_from_raw,
+    depth_local_quantities,
+    prior_terms,
+    residuals,
+    to_physical,
+)
 from ..geometry import depth_gradients
-from .multigrid import (OFFSETS, apply_blocks, apply_stencil, block_inverse, build_hierarchy, coarse_shape, shift_plane,
-                        stencil_mask, v_cycle)
+from .multigrid import (
+    OFFSETS,
+    apply_blocks,
+    apply_stencil,
+    block_inverse,
+    build_hierarchy,
+    coarse_shape,
+    shift_plane,
+    stencil_mask,
+    v_cycle,
+)
 
 
 def num_coarse_levels(shape, max_levels: int, coarsest: int = 8) -> int:

@@ -1,0 +1,167 @@
+"""The fit's grids: the crop to the mask's bounding box and back, and the coarse-to-fine
+pyramid with the prolongation of a coarse level's parameters to the next finer one."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .render import SceneParams
+from .scene import DataError, Scene
+
+__all__ = ["crop_params", "crop_to_mask", "prolong_params", "pyramid", "uncrop", "uncrop_params", "upsample_field"]
+
+
+def _mask_box(mask, margin: int = 2) -> tuple[slice, slice]:
+    """Rows and columns of the mask's bounding box grown by ``margin`` pixels (clipped)."""
+    v, u = np.nonzero(mask)
+    h, w = mask.shape
+    return (slice(max(int(v.min()) - margin, 0), min(int(v.max()) + margin + 1, h)),
+            slice(max(int(u.min()) - margin, 0), min(int(u.max()) + margin + 1, w)))
+
+
+def crop_to_mask(scene: Scene, margin: int = 2) -> tuple[Scene, tuple[slice, slice]]:
+    """The scene cut to the mask's bounding box (+ ``margin``), the principal point moved by the
+    cut so every pixel keeps its ray: X(u', v') of the cut is X(u' + u0, v' + v0) of the whole.
+    The fit's arrays span the whole grid, so background around a small object costs time only
+    (DiLiGenT's ball fills 5% of its images)."""
+    rows, cols = _mask_box(scene.mask, margin)
+    cut = lambda a, lead=0: None if a is None else np.asarray(a)[(slice(None),) * lead + (rows, cols)]
+    cam = scene.camera
+    cam = eqx.tree_at(lambda c: (c.cx, c.cy), cam, (cam.cx - cols.start, cam.cy - rows.start))
+    truth = None if scene.truth is None else scene.truth.map(cut, lambda a: cut(a, 1))
+    return dataclasses.replace(
+        scene, images=cut(scene.images, 1), mask=cut(scene.mask), camera=cam, valid=cut(scene.valid, 1),
+        truth=truth, known_depth=cut(scene.known_depth), known_weight=cut(scene.known_weight)), (rows, cols)
+
+
+def uncrop(a, box, shape, lead: int = 0, fill=0.0):
+    """A cut array (lead axes, h, w, ...) pasted into a ``fill``-valued one of the whole ``shape``."""
+    if a is None:
+        return None
+    a = np.asarray(a)
+    out = np.full(a.shape[:lead] + tuple(shape) + a.shape[lead + 2:], fill, a.dtype)
+    out[(slice(None),) * lead + box] = a
+    return out
+
+
+def uncrop_params(params: SceneParams, box, shape) -> SceneParams:
+    """Fitted parameters on the whole grid: depth (the median outside the box), per-pixel
+    albedo and specular maps (0 outside)."""
+    z = np.asarray(params.depth)
+    depth = jnp.asarray(uncrop(z, box, shape, fill=float(np.median(z))))
+    mat = params.material
+    cut_shape = z.shape
+    for name in ("albedo", "specular"):
+        a = getattr(mat, name)
+        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == cut_shape:
+            mat = eqx.tree_at(lambda m: getattr(m, name), mat, jnp.asarray(uncrop(a, box, shape)))
+    return eqx.tree_at(lambda p: (p.depth, p.material), params, (depth, mat))
+
+
+def crop_params(params: SceneParams, box) -> SceneParams:
+    """Whole-grid parameters cut to ``box`` (the inverse of :func:`uncrop_params`)."""
+    z = params.depth
+    shape = tuple(jnp.shape(z))
+    mat = params.material
+    for name in ("albedo", "specular"):
+        a = getattr(mat, name)
+        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == shape:
+            mat = eqx.tree_at(lambda m: getattr(m, name), mat, jnp.asarray(a)[box])
+    return eqx.tree_at(lambda p: (p.depth, p.material), params, (jnp.asarray(z)[box], mat))
+
+
+def _fill_outside(a, mask):
+    """``a`` (H, W[, C]) with every pixel outside ``mask`` set to its nearest inside pixel's
+    value, so interpolation near the silhouette reads object values only."""
+    from scipy import ndimage
+
+    a = np.asarray(a)
+    idx = ndimage.distance_transform_edt(~np.asarray(mask, bool), return_distances=False, return_indices=True)
+    return a[idx[0], idx[1]]
+
+
+def _extrapolate_ring(a, mask):
+    """``a`` (H, W) with each pixel just outside ``mask`` set to the linear extrapolation
+    2·a(p+d) − a(p+2d) from its inside 4-neighbours p+d (averaged over the directions that have
+    two inside pixels; the neighbour's value where only one is inside), and the mask grown by
+    that ring.  Keeps a field's slope across the silhouette instead of flattening it there."""
+    a = np.asarray(a, np.float64)
+    mask = np.asarray(mask, bool)
+    h, w = mask.shape
+    pad = lambda x, fill: np.pad(x, 2, constant_values=fill)  # noqa: E731
+    ap, mp = pad(a, 0.0), pad(mask, False)
+    num, lin, one, near = (np.zeros((h, w)) for _ in range(4))
+    for dv, du in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+        n1 = (slice(2 + dv, 2 + dv + h), slice(2 + du, 2 + du + w))
+        n2 = (slice(2 + 2 * dv, 2 + 2 * dv + h), slice(2 + 2 * du, 2 + 2 * du + w))
+        in1, in2 = mp[n1], mp[n1] & mp[n2]
+        lin += np.where(in2, 2.0 * ap[n1] - ap[n2], 0.0)
+        num += in2
+        near += np.where(in1, ap[n1], 0.0)
+        one += in1
+    ring = ~mask & (one > 0)
+    val = np.where(num > 0, lin / np.maximum(num, 1), near / np.maximum(one, 1))
+    return np.where(ring, val, a), mask | ring
+
+
+def upsample_field(a, coarse_mask, fine_shape, factor: int = 2, extrapolate: bool = False):
+    """A coarse pixel field (h, w[, C]) bilinearly interpolated onto the fine grid of
+    ``fine_shape``: fine pixel u sits at coarse coordinate (u − (f − 1)/2)/f, the inverse of
+    :func:`sfs_jax.preprocess.downsample`'s block averaging; values outside the coarse mask are
+    replaced by the nearest inside ones first.  ``extrapolate`` (a 2-D field): the ring just
+    outside the mask is extrapolated linearly first (:func:`_extrapolate_ring`), so fine pixels
+    beyond the coarse silhouette keep its slope — depth, whose nearest-value fill made the fine
+    border flat (normals off by tens of degrees there; a Blinn–Phong fit then ran its border
+    albedos away)."""
+    from scipy import ndimage
+
+    a = np.asarray(a, np.float64)
+    if extrapolate:
+        a, coarse_mask = _extrapolate_ring(a, coarse_mask)
+    a = _fill_outside(a, coarse_mask)
+    v = (np.arange(fine_shape[0]) - (factor - 1) / 2.0) / factor
+    u = (np.arange(fine_shape[1]) - (factor - 1) / 2.0) / factor
+    vv, uu = np.meshgrid(v, u, indexing="ij")
+    one = lambda x: ndimage.map_coordinates(x, [vv, uu], order=1, mode="nearest")
+    if a.ndim == 2:
+        return one(a)
+    return np.stack([one(a[..., c]) for c in range(a.shape[-1])], -1)
+
+
+def pyramid(scene: Scene, levels: int) -> list[Scene]:
+    """The scene at 1/2^levels, …, 1/2, 1 resolution (coarsest first); a level whose mask would
+    vanish or fall under 16 pixels is left out."""
+    from .preprocess import downsample
+
+    out = [scene]
+    for lvl in range(1, levels + 1):
+        f = 2**lvl
+        if min(scene.shape) // f < 4:
+            break
+        try:
+            s = downsample(scene, f)
+        except DataError:
+            break
+        if s.mask.sum() < 16:
+            break
+        out.insert(0, s)
+    return out
+
+
+def prolong_params(params: SceneParams, coarse: Scene, fine: Scene) -> SceneParams:
+    """A coarse level's fitted parameters as the start of the next finer level: depth and
+    per-pixel material maps upsampled, lights, gains and global material kept."""
+    depth = upsample_field(params.depth, coarse.mask, fine.shape, extrapolate=True)
+    depth = np.where(fine.mask, depth, float(np.median(depth[fine.mask])))
+    mat = params.material
+    for name in ("albedo", "specular"):
+        a = getattr(mat, name)
+        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == coarse.shape:
+            up = upsample_field(a, coarse.mask, fine.shape).astype(np.asarray(a).dtype)
+            mat = eqx.tree_at(lambda m: getattr(m, name), mat, jnp.asarray(up))
+    dtype = params.depth.dtype
+    return eqx.tree_at(lambda p: (p.depth, p.material), params, (jnp.asarray(depth, dtype), mat))
