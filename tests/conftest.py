@@ -31,6 +31,13 @@ def shared_data_dir(*parts: str) -> Path:
     return path
 
 
+@pytest.fixture
+def x64():
+    """float64 for the test (gradient checks), and the setting as it was afterwards."""
+    with jax.enable_x64(True):
+        yield
+
+
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """The ``../shared/data`` folder; tests using it skip when it is absent."""

@@ -27,12 +27,6 @@ LENSES = [
 ]
 
 
-@pytest.fixture
-def x64():
-    with jax.enable_x64(True):
-        yield
-
-
 def opencv_distort(x, y, k1, k2, k3, p1, p2):
     """OpenCV's distortion model (cv::projectPoints documentation), written out independently."""
     r2 = x**2 + y**2

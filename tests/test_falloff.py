@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from test_lights import _normals_at, all_finite, grads2, x64  # noqa: F401  (x64 is a fixture)
+from test_lights import _normals_at, all_finite, grads2
 
 from sfs_jax import lights as L
 from sfs_jax.lights import BeamFalloff, PointLight, PowerFalloff, SphereLight

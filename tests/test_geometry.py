@@ -15,12 +15,6 @@ from sfs_jax.geometry import (
 )
 
 
-@pytest.fixture
-def x64():
-    with jax.enable_x64(True):
-        yield
-
-
 def angle(a, b):
     """Angle between unit vectors, accurate near 0 (atan2 of |a×b| and a·b)."""
     a, b = np.asarray(a), np.asarray(b)

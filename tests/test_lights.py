@@ -38,14 +38,6 @@ cap = jax.jit(sphere_cap_irradiance)
 small_cap = jax.jit(small_cap_irradiance)
 
 
-@pytest.fixture
-def x64():
-    prev = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", prev)
-
-
 @eqx.filter_jit
 def irr(light, X, n):
     return light.irradiance(X, n)

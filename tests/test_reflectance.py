@@ -9,12 +9,6 @@ from jax.test_util import check_grads
 from sfs_jax.reflectance import Material, blinn_phong_lobe, phong_lobe, shade_pixel
 
 
-@pytest.fixture
-def x64():
-    with jax.enable_x64(True):
-        yield
-
-
 def unit(v):
     v = np.asarray(v, float)
     return v / np.linalg.norm(v, axis=-1, keepdims=True)

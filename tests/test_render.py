@@ -18,13 +18,6 @@ from sfs_jax.render import (
     validate_params,
 )
 
-
-@pytest.fixture
-def x64():
-    with jax.enable_x64(True):
-        yield
-
-
 LIGHT_POSITIONS = [(0.6, 0.0, 0.1), (-0.4, 0.5, 0.0), (0.1, -0.6, 0.2), (-0.5, -0.4, -0.1)]
 
 

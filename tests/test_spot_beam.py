@@ -34,14 +34,6 @@ BEAM, CUTOFF = np.radians(8.0), np.radians(16.0)
 WORKING_DISTANCE = 5.0
 
 
-@pytest.fixture
-def x64():
-    prev = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", prev)
-
-
 def mitsuba_falloff(theta, beam=BEAM, cutoff=CUTOFF):
     """Mitsuba 3's spot profile, as ``falloff_curve`` evaluates it."""
     c = np.cos(theta)
