@@ -58,6 +58,7 @@ __all__ = [
     "disc_axis_deviation",
     "object_camera",
     "render_rig_sphere",
+    "stated_median_depth",
     "rig_fit_scene",
     "point_fit_error",
     "effective_point_light",
@@ -447,14 +448,26 @@ def render_rig_sphere(rig: RigConfig, lights: list):
     return surf, cam, images, s
 
 
+def stated_median_depth(rig: RigConfig) -> float:
+    """The median depth of the stated sphere (``object.distance``, ``object.radius``) over its
+    silhouette in :func:`object_camera`: the working distance the rig's config states.  (The
+    nearest point, distance − radius, is 5 % short for a sphere at 5 radii, and a fit of 30
+    steps does not recover the scale: 1.5° instead of 0.06° at R/d = 0.02.)"""
+    from .synthetic import sphere_depth
+
+    n = rig.camera.size
+    surf = sphere_depth(object_camera(rig), n, n, center=(0.0, 0.0, rig.object.distance), radius=rig.object.radius)
+    return float(np.median(np.asarray(surf.depth)[np.asarray(surf.mask, bool)]))
+
+
 def rig_fit_scene(rig: RigConfig, data_lights: list, model_lights: list | None = None, rendered=None):
     """The synthetic fit of a rig: the sphere rendered under ``data_lights``
     (:func:`render_rig_sphere`, or ``rendered`` from an earlier call) as a
     :class:`~sfs_jax.scene.Scene` whose lights are ``model_lights`` (default: the naive point
     lights, :func:`naive_point_light`; one class), and the fit's config: the lights held fixed,
     depth and albedo free, Lambert, L2, ``analysis.solver`` / ``max_steps``, from the near-light
-    least-squares start at the sphere's nearest point, ``object.distance − object.radius`` (the
-    rig's stated geometry; never its rendered depth).  Returns (scene, config)."""
+    least-squares start at :func:`stated_median_depth` (the rig's stated geometry, a config
+    figure; the rendered depth map stays truth, for the metrics).  Returns (scene, config)."""
     from .config import config_from_dict
     from .scene import Scene, Truth
 
@@ -466,7 +479,7 @@ def rig_fit_scene(rig: RigConfig, data_lights: list, model_lights: list | None =
     a = rig.analysis
     cfg = config_from_dict({"model": {"light": "data", "reflectance": "lambert"},
                             "fit": {"solver": a.solver, "max_steps": a.max_steps, "multigrid": 0,
-                                    "init_depth": rig.object.distance - rig.object.radius},
+                                    "init_depth": stated_median_depth(rig)},
                             "loss": {"data": "l2"}}, "rig analysis")
     truth = Truth(depth=surf.depth.astype(np.float32), normals=surf.normals.astype(np.float32),
                   albedo=np.full(surf.mask.shape, a.albedo, np.float32))
