@@ -1,5 +1,5 @@
 """Fast checks of the benchmark plumbing (no fits, no compiles): the shared row metadata, the
-JSON writer, failure reasons, and report.py rendering a README section from a tiny fake file."""
+JSON writer, failure reasons, and report.py rendering the docs/benchmarks.md section from a tiny fake file."""
 
 from __future__ import annotations
 
@@ -57,15 +57,16 @@ def _fake(tmp_path):
     # a file report.py knows nothing about (the other helper's), with a chart
     (results / "point_vs_area.json").write_text(json.dumps({"rows": [{"model": "sphere", "err": 1.25, "n": 3}]}))
     (results / "point_vs_area.png").write_bytes(b"\x89PNG\r\n\x1a\n")
-    readme = tmp_path / "README.md"
-    readme.write_text("# x\n\nintro\n\n## Known limitations\n\n- none\n")
-    return results, readme
+    doc = tmp_path / "docs" / "benchmarks.md"
+    doc.parent.mkdir()
+    doc.write_text("# x\n\nintro\n\n## Known limitations\n\n- none\n")
+    return results, doc
 
 
-def test_report_renders_tables_and_keeps_the_rest_of_the_readme(tmp_path):
-    results, readme = _fake(tmp_path)
-    assert report.main(["--readme", str(readme), "--results", str(results)]) == 0
-    text = readme.read_text()
+def test_report_renders_tables_and_keeps_the_rest_of_the_file(tmp_path):
+    results, doc = _fake(tmp_path)
+    assert report.main(["--doc", str(doc), "--results", str(results)]) == 0
+    text = doc.read_text()
     assert text.startswith("# x\n\nintro\n\n")
     assert text.rstrip().endswith("- none")
     assert text.index(report.START) < text.index("## Known limitations")
@@ -74,11 +75,17 @@ def test_report_renders_tables_and_keeps_the_rest_of_the_readme(tmp_path):
     assert "FakeCPU, 2 cores" in sec
     assert "scipy_trf / lm fit-time ratio 4.00" in sec
     assert "gap: not built yet" in sec
-    assert "![point_vs_area](benchmarks/results/point_vs_area.png)" in sec
+    assert "![point_vs_area](../benchmarks/results/point_vs_area.png)" in sec
     assert "| model | err | n |" in sec and "| sphere | 1.25 | 3 |" in sec
     # rerunning replaces the section, nothing else
-    assert report.main(["--readme", str(readme), "--results", str(results)]) == 0
-    assert readme.read_text() == text
+    assert report.main(["--doc", str(doc), "--results", str(results)]) == 0
+    assert doc.read_text() == text
+
+
+def test_report_writes_docs_benchmarks_md_by_default():
+    assert report.DEFAULT_DOC == BENCH.parent / "docs" / "benchmarks.md"
+    text = report.DEFAULT_DOC.read_text()
+    assert text.index(report.START) < text.index(report.END)
 
 
 @pytest.mark.parametrize("value,spec,out", [(None, ".3g", "–"), (float("nan"), ".3g", "–"), (3, "d", "3"),
