@@ -266,7 +266,7 @@ def run_fit(scene, cfg, repeats: int = 3, transform=None, keep_result: bool = Fa
     ``jaxopt_lm`` and ``scipy_trf`` trace and compile inside their run: for those one more call
     goes first as the warm-up, and ``compile_s`` is that call's time minus the median.
     Never raises: an exception becomes ``failed``.  ``keep_result``: the last run's
-    :class:`~sfs_jax.fit.FitResult` under ``_result`` (not written to JSON: pop it)."""
+    :class:`~sfs_jax.driver.FitResult` under ``_result`` (not written to JSON: pop it)."""
     from sfs_jax.fit import fit_scene
 
     warm = cfg.fit.method != "baseline" and cfg.fit.solver in ("jaxopt_lm", "scipy_trf")

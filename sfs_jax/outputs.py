@@ -458,7 +458,7 @@ def _write_config(d: Path, cfg):
 
 
 def write_outputs(result, scene, cfg, out_dir, overwrite: bool = False, extra_report: dict | None = None) -> Path:
-    """Write a :class:`~sfs_jax.fit.FitResult` of ``scene`` to ``out_dir`` (files listed in the
+    """Write a :class:`~sfs_jax.driver.FitResult` of ``scene`` to ``out_dir`` (files listed in the
     module docstring), atomically: the folder appears complete or not at all.
 
     ``cfg.output.png`` / ``cfg.output.ply`` switch the PNGs and the mesh off.  ``extra_report``

@@ -1,0 +1,137 @@
+"""The fit of one capture with a stated model: from a truth-free Scene and a Config to fitted
+depth, albedo, specularity and lights (:class:`FitResult`).
+
+Pipeline: :func:`sfs_jax.pyramid.crop_to_mask` → :func:`sfs_jax.light_model.model_lights` (the
+light model to fit) → :func:`sfs_jax.start.initial_params` (Woodham / near-light least squares +
+normal integration, or a plane, at the working distance) → per pyramid level the stages
+(:func:`sfs_jax.stages.default_stages` or the config's), each a least-squares solve of
+:mod:`sfs_jax.energy`'s residuals over its free variables → uncrop.  :mod:`sfs_jax.fit` adds
+the truth's opt-ins, model selection (``model: auto``) and the metrics on top.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import Config
+from .depth_prior import depth_prior_report
+from .geometry import normals_from_depth
+from .light_model import light_model_name, model_lights
+from .metrics import metrics
+from .problem import as_dtype
+from .pyramid import crop_params, crop_to_mask, prolong_params, pyramid, uncrop, uncrop_params
+from .render import SceneParams, as_channels, render
+from .scene import Scene
+from .stages import check_finite_stages, default_stages, fit_level
+from .start import initial_params
+
+__all__ = ["FitResult", "fit_inputs"]
+
+
+@dataclasses.dataclass
+class FitResult:
+    params: SceneParams
+    depth: np.ndarray
+    normals: np.ndarray
+    albedo: np.ndarray
+    specular: np.ndarray | None
+    images: np.ndarray
+    stages: list
+    timing: dict
+    model: dict
+    metrics: dict
+    init: dict
+    #: the partial-depth prior's use (:func:`depth_prior_report`), None without one
+    depth_prior: dict | None = None
+
+
+def fit_inputs(scene: Scene, cfg: Config, log: Callable | None = print, verbose: bool = False,
+               init_params: SceneParams | None = None) -> FitResult:
+    """Fit a scene without ground truth (:meth:`Scene.inputs`) with the model ``cfg`` states (no
+    ``auto``): crop to the mask, start (:func:`initial_params`, or ``init_params`` on the whole
+    grid), run the stages level by level (:func:`fit_level`), and uncrop.  Its metrics are the
+    image RMSE only; :func:`sfs_jax.fit.fit_scene` adds the truth's."""
+    full_shape = scene.shape
+    scene, box = crop_to_mask(scene)
+    t_start = time.perf_counter()
+    dtype = jnp.float64 if cfg.fit.dtype == "float64" else jnp.float32
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        jax.config.update("jax_enable_x64", True)
+    stage_cfgs = cfg.fit.stages or default_stages(cfg)
+    reports = []
+    t0 = time.perf_counter()
+    levels = [scene] if (cfg.fit.method == "baseline" or init_params is not None) else \
+        pyramid(scene, cfg.fit.coarse_to_fine)
+    if init_params is not None:
+        template = as_dtype(crop_params(init_params, box), dtype)
+        init = {"init": "given"}
+    else:
+        lights = as_dtype(model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
+        template, init = initial_params(levels[0], cfg, lights, log)
+        template = as_dtype(template, dtype)
+    init["seconds"] = time.perf_counter() - t0
+    init["levels"] = [list(s.shape) for s in levels]
+    start_depth = np.asarray(template.depth) if len(levels) == 1 else None
+    ps_normals = init.pop("normals", None)
+    if cfg.fit.method == "baseline":
+        params = template
+    else:
+        start_median = float(np.median(np.asarray(template.depth)[np.asarray(levels[0].mask, bool)]))
+        for i, lv in enumerate(levels):
+            if i > 0:
+                template = prolong_params(params, levels[i - 1], lv)
+                # the coarse level's shape, at the starting depth scale: the overall scale is
+                # the least observed direction (near lights see it only through 1/r² and the
+                # light directions), and a coarse level's block-averaged images bias it
+                # (known depths of a partial-depth prior observe the scale themselves: kept)
+                m = np.asarray(lv.mask, bool)
+                z = np.asarray(template.depth)
+                if lv.known_depth is None:
+                    template = eqx.tree_at(lambda p: p.depth, template,
+                                           jnp.asarray(z * (start_median / np.median(z[m])), template.depth.dtype))
+            tag = "" if i == len(levels) - 1 else f"@1/{2 ** (len(levels) - 1 - i)}"
+            params, reps = fit_level(lv, cfg, template, stage_cfgs, log, verbose, tag)
+            reports += reps
+    check_finite_stages(reports)
+    mask = jnp.asarray(scene.mask)
+    pred = np.asarray(as_channels(render(params, as_dtype(scene.camera, dtype), mask), scene.images))
+    depth = np.asarray(params.depth, np.float32)
+    normals = np.asarray(normals_from_depth(as_dtype(scene.camera, dtype), params.depth, mask), np.float32)
+    if cfg.fit.method == "baseline" and ps_normals is not None:
+        # plain least squares: its normals as solved, not re-derived from the integrated depth
+        normals = np.where(scene.mask[..., None], np.asarray(ps_normals, np.float32), normals)
+    albedo = np.asarray(jnp.broadcast_to(params.material.albedo, scene.shape + params.material.albedo.shape[2:]), np.float32)
+    lobe = params.material.lobe
+    spec = None
+    if lobe != "none":
+        spec = np.asarray(jnp.broadcast_to(params.material.specular, scene.shape), np.float32)
+    trials = (init.get("working_distance") or {}).get("trials", [])  # the distance trials' solves
+    fit_s = sum(r.seconds for r in reports) + sum(t["fit_s"] for t in trials)
+    comp_s = sum(r.compile_seconds for r in reports) + sum(t["compile_s"] for t in trials)
+    trial_s = sum(t["fit_s"] + t["compile_s"] for t in trials)
+    timing = {"init_s": init["seconds"] - trial_s, "fit_s": fit_s, "compile_s": comp_s,
+              "total_s": time.perf_counter() - t_start}
+    model = {"light": light_model_name(params.lights),
+             "reflectance": "lambert" if lobe == "none" else lobe,
+             "albedo": cfg.model.albedo, "specular": cfg.model.specular if lobe != "none" else None}
+    if scene.images.ndim == 4:  # colour images: one albedo for every channel, or one per channel
+        model["albedo_colour"] = "grey" if params.material.albedo.ndim == 2 else "rgb"
+    if any("ambient" in st.free for st in stage_cfgs):  # an ambient offset was fitted
+        model["ambient"] = float(params.material.ambient)
+    scores = metrics(scene, depth, normals, albedo, pred)
+    prior = depth_prior_report(scene, depth, start_depth)
+    if prior is not None and log:
+        log(f"  depth prior: {prior['known_depths']} known depths, RMSE {prior['rmse']:.4g} against them"
+            + (f" (start {prior['start_rmse']:.4g})" if "start_rmse" in prior else ""))
+    params = uncrop_params(params, box, full_shape)
+    depth = uncrop(depth, box, full_shape, fill=float(np.median(depth)))
+    normals, albedo, spec = (uncrop(a, box, full_shape) for a in (normals, albedo, spec))
+    pred = uncrop(pred, box, full_shape, lead=1)
+    return FitResult(params, depth, normals, albedo, spec, pred, reports, timing, model, scores, init, prior)
