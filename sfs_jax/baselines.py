@@ -1,7 +1,7 @@
 """Classical photometric stereo: the fitter's initialisation and a method of its own.
 
-* :func:`woodham` — least-squares Lambertian photometric stereo (Woodham 1980; DESIGN.md
-  "Baselines"): per pixel G = (LᵀWL)⁻¹ LᵀW I, albedo a = |G|, normal n = G/a, with W the 0/1
+* :func:`woodham` — least-squares Lambertian photometric stereo (Woodham 1980;
+  docs/model.md, Baselines: Woodham least squares): per pixel G = (LᵀWL)⁻¹ LᵀW I, albedo a = |G|, normal n = G/a, with W the 0/1
   weights of the valid (unshadowed, unsaturated) observations.
 * :func:`near_light_ps` — the same solve iterated for near point / spot lights: the light
   matrix rows E'_k(X)·l_k(X) depend on the surface points X, so alternate between solving the

@@ -1,6 +1,6 @@
 """Cameras: pinhole and orthographic projection, Brown–Conrady lens distortion, back-projection.
 
-Conventions (DESIGN.md): OpenCV camera frame, x right, y down, z forward, centre at the origin;
+Conventions (docs/model.md, Conventions): OpenCV camera frame, x right, y down, z forward, centre at the origin;
 pixel (u, v) is the centre of column u, row v; depth z is the distance along the optical axis.
 """
 

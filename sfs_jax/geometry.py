@@ -1,7 +1,7 @@
 """Depth-map geometry: finite-difference gradients, normals, neighbour distances.
 
 A depth map z (H, W) over a mask becomes points X = z·d (camera.py) and normals
-n ∝ -(∂X/∂u × ∂X/∂v), oriented towards the camera (n·X < 0, DESIGN.md "Normal").
+n ∝ -(∂X/∂u × ∂X/∂v), oriented towards the camera (n·X < 0; docs/model.md, Depth to normals).
 Gradients are central differences inside the mask and one-sided at image and mask borders.
 The differences run in NumPy on NumPy arrays (float64 on the host, no JAX dispatch), in JAX
 otherwise.

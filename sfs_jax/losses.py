@@ -1,4 +1,5 @@
-"""Robust losses and smoothness priors in least-squares form (DESIGN.md, "The fit").
+"""Robust losses and smoothness priors in least-squares form (docs/model.md, Energy: robust
+loss, smoothness priors).
 
 The Geman–McClure penalty ρ_η(x) = x²/(η² + x²) is written as the residual
 x/sqrt(η² + x²), whose square is ρ and which is smooth at 0.  ``eta=None`` gives plain L2
@@ -54,7 +55,8 @@ def smoothness_residuals(field, mask, distances, lam, eta=None):
     """Prior residuals sqrt(2λ/d_ji) · ρ-residual(a_j - a_i) over 4-neighbour edges.
 
     Each unordered edge appears once with weight 2λ, so the squared sum equals the energy
-    λ Σ_i Σ_{j∈N(i)} ρ(a_j - a_i)/d_ji of DESIGN.md, which visits every edge twice.
+    λ Σ_i Σ_{j∈N(i)} ρ(a_j - a_i)/d_ji (docs/model.md, Energy: smoothness priors), which visits
+    every edge twice.
     ``distances`` are the (right, down) neighbour distances of
     :func:`sfs_jax.geometry.neighbour_distances` (inf outside the mask)."""
     res = []

@@ -1,4 +1,4 @@
-"""Reflectance (DESIGN.md, "Reflectance"): Lambert albedo, Blinn–Phong and Phong lobes,
+"""Reflectance (docs/model.md, Reflectance): Lambert albedo, Blinn–Phong and Phong lobes,
 ambient and emission, per-image gain.
 
     Î_k = g_k · (b + k_e + a · E_k + s · lobe_k · E'_k)

@@ -1,4 +1,4 @@
-"""Light models (DESIGN.md, "Lights"): closed forms against literal transcriptions, Monte Carlo and
+"""Light models (docs/model.md, Lights): closed forms against literal transcriptions, Monte Carlo and
 deterministic quadrature; gradients (check_grads, orders 1 and 2, fwd and rev, float64) near every
 seam and finite exactly on it; dense NaN/Inf sweeps in float32 and float64; stacking and vmap."""
 
@@ -63,7 +63,8 @@ def tilt(omega):
 
 
 def snyder_design(omega, sigma):
-    """DESIGN.md's I_sub(ω, σ) transcribed literally (four ranges, G, H, γ), NumPy float64."""
+    """Snyder's I_sub(ω, σ) transcribed literally (four ranges, G, H, γ; docs/model.md, Lights:
+    sphere lights), NumPy float64."""
     c, s, cs, ss = np.cos(omega), np.sin(omega), np.cos(sigma), np.sin(sigma)
     if omega <= PI / 2 - sigma:
         return c * ss**2

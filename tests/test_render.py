@@ -61,7 +61,7 @@ def test_render_terms(x64):
 
 
 def test_lambertian_plane_matches_the_closed_form(x64):
-    """A tilted plane (exact normals, DESIGN 'Normal') under a point and a directional light:
+    """A tilted plane (exact normals; docs/model.md, Depth to normals) under a point and a directional light:
     Î = g·a·I0·(N·l)/r² and g·a·E0·(N·l) per pixel."""
     h, w = 10, 14
     cam = PinholeCamera(16.0, 16.0, 6.5, 4.5)

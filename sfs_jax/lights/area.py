@@ -44,7 +44,8 @@ def disc_samples(rings: int, segments: int):
 
 
 class DiscLight(Light):
-    """A flat Lambertian disc of radius R at P facing S, by ring quadrature (DESIGN.md):
+    """A flat Lambertian disc of radius R at P facing S, by ring quadrature (docs/model.md,
+    Lights: disc lights):
 
         E = I0 Σ_j w_j · max(-l_j·S, 0) · max(n·l_j, 0) / r_j²,
 
@@ -121,7 +122,8 @@ def _edge_term(a, b, n):
 
 
 def lambert_polygon(vertices, points, normals):
-    """Lambert's formula for a convex polygon clipped to the horizon of X (DESIGN.md):
+    """Lambert's formula for a convex polygon clipped to the horizon of X (docs/model.md,
+    Lights: polygon lights):
 
         I_poly = (1/2π) Σ_i Θ_i (Γ_i · n),
 
@@ -165,8 +167,8 @@ def polygon_area_normal(vertices):
 
 
 class PolygonLight(Light):
-    """A planar convex polygon emitting uniform radiance L from its front (DESIGN.md,
-    Lambert's formula): E = π L max(I_poly, 0), see :func:`lambert_polygon`.
+    """A planar convex polygon emitting uniform radiance L from its front (Lambert's formula;
+    docs/model.md, Lights: polygon lights): E = π L max(I_poly, 0), see :func:`lambert_polygon`.
 
     ``vertices`` (M, 3), M ≥ 3, counter-clockwise seen from the lit side (the right-hand normal
     (V_2 - V_1) × (V_3 - V_1) is the emission direction); points behind it get 0.

@@ -48,8 +48,8 @@ HEMISPHERE_WEIGHTINGS = {"constant": 0.0, "cosine": 1.0, "mix": 2.0 / 3.0}
 
 
 class HemisphereLight(Light):
-    """Sky light over the hemisphere around ``up`` (DESIGN.md): the sky radiance at angle θ from
-    the zenith is L_z ((1 - m) + m cos θ), so
+    """Sky light over the hemisphere around ``up`` (docs/model.md, Lights: hemisphere lights):
+    the sky radiance at angle θ from the zenith is L_z ((1 - m) + m cos θ), so
 
         E = I · [(1 - m) (1 + n·L)/2 + m (2/3π)(sin³ω + cos ω (π - ω + sin ω cos ω))],
 
@@ -135,7 +135,8 @@ def sh_project_cap(direction, sigma, radiance=1.0):
 
 
 class SHLight(Light):
-    """Distant lighting by order-2 spherical harmonics (9 coefficients, DESIGN.md):
+    """Distant lighting by order-2 spherical harmonics (9 coefficients; docs/model.md, Lights:
+    spherical-harmonic lighting):
     E(n) = Σ Â_l L_lm Y_lm(n) with Â = (π, 2π/3, π/4), see :func:`sh_irradiance`; ``coeffs``
     (9,) grey or (9, C) per channel (the irradiance is then (..., C)), camera-frame directions.
     A smooth model of unknown natural light; it has no direction for highlights: E' = 0.

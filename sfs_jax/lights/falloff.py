@@ -27,7 +27,8 @@ class Isotropic(Falloff):
 
 
 class PowerFalloff(Falloff):
-    """f = max(-l·S, 0)^e · smooth cutoff (an LED's emission lobe, DESIGN.md).
+    """f = max(-l·S, 0)^e · smooth cutoff (an LED's emission lobe; docs/model.md, Lights:
+    emission profiles).
 
     ``axis`` S (normalised on construction and again on use, so a fitted axis may drift in
     length), ``exponent`` e ≥ 0 (e = 0: isotropic).  The optional cutoff cos β makes f zero

@@ -29,7 +29,7 @@ class DirectionalLight(Light):
 
 
 class PointLight(Light):
-    """E = I0 · f_spot(l) · max(n·l, 0) / att(r)  (DESIGN.md, point light with attenuation)."""
+    """E = I0 · f_spot(l) · max(n·l, 0) / att(r)  (docs/model.md, Lights: point lights)."""
 
     position: Float[Array, "... 3"]
     intensity: Float[Array, "..."]

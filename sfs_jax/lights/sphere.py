@@ -13,9 +13,9 @@ from .falloff import Falloff, Isotropic
 
 # --------------------------------------------------------------------------- sphere light
 #
-# Snyder's band formula (DESIGN.md), rewritten without its ill-conditioned pieces.  With
-# c = cos ω, s = sin ω, sσ = sin σ, cσ = cos σ and q = sqrt(sin²σ - cos²ω) (> 0 inside the band
-# |c| < sσ), DESIGN.md's γ = asin(cσ/s) has cos γ = q/s, sin γ = cσ/s, and
+# Snyder's band formula (docs/model.md, Lights: sphere lights), rewritten without its
+# ill-conditioned pieces.  With c = cos ω, s = sin ω, sσ = sin σ, cσ = cos σ and q = sqrt(sin²σ - cos²ω) (> 0 inside the band
+# |c| < sσ), Snyder's γ = asin(cσ/s) has cos γ = q/s, sin γ = cσ/s, and
 #   sqrt(sin²σ - cos²γ) = |c| cσ / s,    asin(cos γ / sσ) = atan2(q, |c| cσ),
 # so G - H (ω ≤ π/2) and G + H (ω ≥ π/2) collapse into one expression for both halves:
 #   π I_sub = c sσ² atan2(q, -c cσ) - cσ q + atan2(q, cσ)
@@ -116,7 +116,8 @@ def sphere_cap_irradiance(cos_omega, sin_sigma):
     """Snyder's sub-hemispherical irradiance normalised by the cap size, I_sub(ω, σ) / sin²σ.
 
     I_sub is the cosine-weighted, horizon-clipped solid angle of a cap of angular radius σ whose
-    centre is at angle ω from the normal, over π (DESIGN.md, four ω ranges):
+    centre is at angle ω from the normal, over π (Snyder's four ω ranges; docs/model.md,
+    Lights: sphere lights):
 
     - cos ω ≥ sin σ (ω ≤ π/2 - σ, wholly above the horizon): cos ω
     - |cos ω| < sin σ (the band, straddling the horizon): Snyder's (π cos ω sin²σ + G - H)/π
@@ -161,7 +162,8 @@ def small_cap_irradiance(cos_omega, sin_sigma):
 
 
 class SphereLight(Light):
-    """A spherical light of radius R (Snyder's sub-hemispherical closed form, DESIGN.md):
+    """A spherical light of radius R (Snyder's sub-hemispherical closed form; docs/model.md,
+    Lights: sphere lights):
 
         E = I0 · f_spot(l) · I_sub(ω, σ) / (sin²σ · att(r)),   σ = asin(R/r),
 
