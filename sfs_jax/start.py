@@ -224,7 +224,8 @@ def _estimate_lobe(scene: Scene, cfg: Config, depth, albedo, lights, valid, retu
 
     Without this the fit starts at s = 0.1, α = 20 against highlights of s = 0.5, α = 30: the
     pixel step bends shape and albedo to the wrong lobe, the depth scale drifts (relative
-    depth error 0.15 at 32²) and the alternation stalls at 2.5–5.6° (issue 3).
+    depth error 0.15 at 32²) and the alternation stalls at 2.5–5.6°, where a fit from the
+    estimated lobe reaches < 0.2° (tests/test_fit.py::test_blinn_phong_highlights_are_fitted).
 
     ``return_image``: (s, α, the lobe images f at α, the residual Σ(y − a·E − s·f)²).  None
     where no α gives s > 0."""
