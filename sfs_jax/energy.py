@@ -1,4 +1,4 @@
-"""The fitting energy (DESIGN.md, "The fit") as residuals over a pytree of free variables.
+"""The fitting energy (docs/model.md, Energy) as residuals over a pytree of free variables.
 
 Variables are held *raw* (unconstrained); :data:`TRANSFORMS` maps each to its physical value
 (positivity by ``exp``/``softplus``).  A :class:`Problem` holds the data and everything that
@@ -369,7 +369,7 @@ def residuals(free: dict, problem: Problem):
 
 
 def energy(free: dict, problem: Problem):
-    """E = Σ residual² (the robust energy of DESIGN.md)."""
+    """E = Σ residual² (the robust energy of docs/model.md, Energy)."""
     return sum(jnp.sum(r * r) for r in residuals(free, problem))
 
 

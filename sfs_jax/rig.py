@@ -1,11 +1,12 @@
-"""Rig analysis: when is a point ("pinhole") light good enough? (issue 6)
+"""Rig analysis: when is a point ("pinhole") light good enough?
 
 A rig is a set of lights (spheres, discs or points: position, radius, intensity, axis, emission
 falloff) and an object (its distance from the camera and its radius, which spans the working
 volume).  The analysis compares every area light with its *naive point light* — the R = 0
-member of its family (DESIGN.md "Lights"): a sphere light's point light has the same centre,
-intensity and falloff; a disc light's is the point at its centre with the emitter cosine as
-its falloff, f = max(-l·S, 0), which is the disc's far field.  It answers in three ways:
+member of its family (docs/model.md, Lights: point limit of an area light): a sphere light's
+point light has the same centre, intensity and falloff; a disc light's is the point at its
+centre with the emitter cosine as its falloff, f = max(-l·S, 0), which is the disc's far
+field.  It answers in three ways:
 
 * :func:`deviation_samples` / :func:`relative_deviation`: the irradiance deviation
   (E_area - E_point)/E_point over normals at angle ω from the light and positions in the
@@ -377,7 +378,8 @@ def horizon_omegas(sigma: float, num: int = 41):
 def sphere_horizon_irradiance(sigma):
     """Snyder's I_sub at ω = π/2 over sin²σ: (σ - sin σ cos σ)/(π sin²σ) — the sphere light's
     irradiance on a surface whose normal is perpendicular to the light, over the on-axis
-    irradiance (DESIGN.md: G at ω = π/2 with γ = π/2 - σ, H = 0)."""
+    irradiance (Snyder's G at ω = π/2, where γ = π/2 - σ and H = 0; docs/model.md, Lights:
+    sphere lights)."""
     s = np.sin(sigma)
     return (sigma - s * np.cos(sigma)) / (np.pi * s * s)
 
@@ -539,9 +541,9 @@ def effective_point_light(area, points) -> tuple[L.PointLight, dict]:
         min over (ΔP, I, a, e) of Σ_{X, n} [(E_eff(X, n) - E_area(X, n)) / E_area,facing(X)]²
 
     with E_eff = I · max(-l·S, 0)^e · max(n·l, 0) / (a + r²) a point light at P0 + ΔP (the
-    graphics attenuation, DESIGN.md; a ≈ R² reproduces a disc's on-axis I0/(R² + d²)), over
-    normals n facing the light (ω from 0 to π/2 + σ, 8 azimuths, :func:`deviation_samples`),
-    residuals relative to the area light's facing irradiance at X so every position weighs
+    graphics attenuation, docs/model.md, Lights: attenuation; a ≈ R² reproduces a disc's
+    on-axis I0/(R² + d²)), over normals n facing the light (ω from 0 to π/2 + σ, 8 azimuths,
+    :func:`deviation_samples`), residuals relative to the area light's facing irradiance at X so every position weighs
     alike and the horizon stays bounded.  optimistix Levenberg–Marquardt on the 6 parameters
     (ΔP scaled by the light's distance, log I, √a, √e), started from the naive point light
     with a = R².  Returns the light and {rms, max} of the mismatch for the naive and the
