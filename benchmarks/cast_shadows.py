@@ -44,7 +44,7 @@ def fractions(scene) -> tuple[float, float]:
 
 
 def one(size: int, polar: float) -> dict:
-    from sfs_jax.fit import fit_scene
+    from sfs_jax.fitting import fit_scene
 
     row = {"size": size, "light_polar_deg": polar}
     for shadows in (True, False):

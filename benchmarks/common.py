@@ -1,6 +1,6 @@
 """Shared pieces of the benchmark scripts: machine and version metadata, JSON result files,
 timing with compile time apart and medians over repeats, and a synthetic-fit runner on
-``sfs_jax.fit.fit_scene``.
+``sfs_jax.fitting.fit_scene``.
 
 Every result file is ``benchmarks/results/NAME.json``::
 
@@ -229,9 +229,9 @@ def scene_and_config(data: dict, model: dict | None = None, fit: dict | None = N
 @contextlib.contextmanager
 def init_transform(fn):
     """While active, ``fit_scene`` starts from ``fn(params, scene)`` instead of its own start
-    (the driver's ``sfs_jax.fit.initial_params`` wrapped; the working-distance trials inside
+    (the driver's ``sfs_jax.start.initial_params`` wrapped; the working-distance trials inside
     :func:`sfs_jax.start.start_distance` start untransformed; nothing else of the fit changes)."""
-    import sfs_jax.fit as F
+    import sfs_jax.fitting as F
 
     orig = F.initial_params
 
@@ -259,7 +259,7 @@ def failure_reason(metrics: dict, stages: list, threshold: float = FAIL_DEG) -> 
 
 
 def run_fit(scene, cfg, repeats: int = 3, transform=None, keep_result: bool = False) -> dict:
-    """Fit ``scene`` ``repeats`` times with :func:`sfs_jax.fit.fit_scene`; the row of figures.
+    """Fit ``scene`` ``repeats`` times with :func:`sfs_jax.fitting.fit_scene`; the row of figures.
 
     Optimistix solvers compile apart from the run inside ``fit_scene`` (its ``compile_s``), and
     later calls reuse the compiled program, so every call's ``fit_s`` is a post-compile time.
@@ -267,7 +267,7 @@ def run_fit(scene, cfg, repeats: int = 3, transform=None, keep_result: bool = Fa
     goes first as the warm-up, and ``compile_s`` is that call's time minus the median.
     Never raises: an exception becomes ``failed``.  ``keep_result``: the last run's
     :class:`~sfs_jax.driver.FitResult` under ``_result`` (not written to JSON: pop it)."""
-    from sfs_jax.fit import fit_scene
+    from sfs_jax.fitting import fit_scene
 
     warm = cfg.fit.method != "baseline" and cfg.fit.solver in ("jaxopt_lm", "scipy_trf")
     runs, first = [], None

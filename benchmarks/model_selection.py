@@ -74,7 +74,7 @@ def _fit(scene, cfg_raw, label):
     import jax
 
     from sfs_jax.config import config_from_dict
-    from sfs_jax.fit import fit_scene
+    from sfs_jax.fitting import fit_scene
     from sfs_jax.stages import clear_compiled
 
     cfg = config_from_dict(cfg_raw)

@@ -69,7 +69,7 @@ def _masked_max(a, mask):
 def run_one(name: str, config: str, overrides: list, out_root: Path | None) -> dict:
     """Load, fit as configured and as least squares; the row of the table."""
     from sfs_jax.config import load_config
-    from sfs_jax.fit import fit_scene
+    from sfs_jax.fitting import fit_scene
     from sfs_jax.io.load import load_scene
     from sfs_jax.outputs import write_outputs
 

@@ -9,48 +9,59 @@ import os as _os
 if "xla_cpu_experimental_ynn_fusion_type" not in _os.environ.get("XLA_FLAGS", ""):
     _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type=").strip()
 
-from . import camera, geometry, lights, reflectance, render
-from .camera import Distortion, OrthographicCamera, PinholeCamera
-from .lights import (
-    BeamFalloff,
-    DirectionalLight,
-    DiscLight,
-    HemisphereLight,
-    PointLight,
-    PolygonLight,
-    PowerFalloff,
-    SHLight,
-    SphereLight,
-)
-from .reflectance import Material
-from .render import SceneParams, checked_render
-from .render import render as render_images
-from .scene import DataError, Scene
+import importlib as _importlib
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "BeamFalloff",
-    "DataError",
-    "DirectionalLight",
-    "DiscLight",
-    "Distortion",
-    "HemisphereLight",
-    "Material",
-    "OrthographicCamera",
-    "PinholeCamera",
-    "PointLight",
-    "PolygonLight",
-    "PowerFalloff",
-    "SHLight",
-    "Scene",
-    "SceneParams",
-    "SphereLight",
-    "camera",
-    "checked_render",
-    "geometry",
-    "lights",
-    "reflectance",
-    "render",
-    "render_images",
-]
+#: the public names and the module each lives in; resolved on first use (PEP 562), so that
+#: ``import sfs_jax`` (and ``sfs-jax --help``, a config error) answers before JAX is loaded
+_EXPORTS = {
+    "fit": "api",
+    "as_lights": "api",
+    "fit_scene": "fitting",
+    "FitResult": "driver",
+    "load_scene": "io.load",
+    "load_config": "config",
+    "config_from_dict": "config",
+    "Config": "config",
+    "ConfigError": "config",
+    "DataError": "scene",
+    "Scene": "scene",
+    "Truth": "scene",
+    "Distortion": "camera",
+    "OrthographicCamera": "camera",
+    "PinholeCamera": "camera",
+    "BeamFalloff": "lights",
+    "DirectionalLight": "lights",
+    "DiscLight": "lights",
+    "HemisphereLight": "lights",
+    "PointLight": "lights",
+    "PolygonLight": "lights",
+    "PowerFalloff": "lights",
+    "SHLight": "lights",
+    "SphereLight": "lights",
+    "Material": "reflectance",
+    "SceneParams": "render",
+    "checked_render": "render",
+    "render_images": "render",
+}
+_RENAMED = {"render_images": "render"}  # public name: the name in its module
+_SUBMODULES = ("camera", "geometry", "lights", "reflectance", "render", "energy", "solvers", "io", "selection")
+
+__all__ = sorted(_EXPORTS) + list(_SUBMODULES)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        module = _importlib.import_module(f".{_EXPORTS[name]}", __name__)
+        value = getattr(module, _RENAMED.get(name, name))
+    elif name in _SUBMODULES:
+        value = _importlib.import_module(f".{name}", __name__)
+    else:
+        raise AttributeError(f"module 'sfs_jax' has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

@@ -5,7 +5,7 @@ Pipeline: :func:`sfs_jax.pyramid.crop_to_mask` → :func:`sfs_jax.light_model.mo
 light model to fit) → :func:`sfs_jax.start.initial_params` (Woodham / near-light least squares +
 normal integration, or a plane, at the working distance) → per pyramid level the stages
 (:func:`sfs_jax.stages.default_stages` or the config's), each a least-squares solve of
-:mod:`sfs_jax.energy`'s residuals over its free variables → uncrop.  :mod:`sfs_jax.fit` adds
+:mod:`sfs_jax.energy`'s residuals over its free variables → uncrop.  :mod:`sfs_jax.fitting` adds
 the truth's opt-ins, model selection (``model: auto``) and the metrics on top.
 """
 
@@ -57,7 +57,7 @@ def fit_inputs(scene: Scene, cfg: Config, log: Callable | None = print, verbose:
     """Fit a scene without ground truth (:meth:`Scene.inputs`) with the model ``cfg`` states (no
     ``auto``): crop to the mask, start (:func:`initial_params`, or ``init_params`` on the whole
     grid), run the stages level by level (:func:`fit_level`), and uncrop.  Its metrics are the
-    image RMSE only; :func:`sfs_jax.fit.fit_scene` adds the truth's."""
+    image RMSE only; :func:`sfs_jax.fitting.fit_scene` adds the truth's."""
     full_shape = scene.shape
     scene, box = crop_to_mask(scene)
     t_start = time.perf_counter()

@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from .lights import Light, num_lights
+
 __all__ = ["TRUTH_FIELDS", "DataError", "Scene", "Truth"]
 
 #: what a renderer or generator knows about a scene and a capture does not
@@ -22,7 +24,7 @@ class Truth:
     """Ground truth of a scene: for metrics, outputs and forward-model checks only.
 
     Nothing the fit, its start, model selection or preprocessing reads comes from here;
-    :func:`sfs_jax.fit.fit_scene` fits :meth:`Scene.inputs`, the scene without it.
+    :func:`sfs_jax.fitting.fit_scene` fits :meth:`Scene.inputs`, the scene without it.
 
     depth:      (H, W) camera-frame z
     normals:    (H, W, 3) unit normals in the camera frame (x right, y down, z forward), facing
@@ -109,8 +111,10 @@ class Scene:
             bad = int((~np.isfinite(im[:, self.mask])).sum())
             raise DataError(f"images contain {bad} non-finite values (NaN/Inf) inside the mask; "
                             "fix the files or mark those pixels invalid")
-        from .lights import num_lights
-
+        if not isinstance(self.lights, Light):
+            raise DataError(f"Scene.lights must be one light object with a light per image (e.g. "
+                            f"sfs_jax.DirectionalLight(directions, intensities)), got {type(self.lights).__name__}; "
+                            "arrays of directions or positions go to sfs_jax.fit(images, mask, lights=...)")
         k = num_lights(self.lights)
         if k != im.shape[0]:
             raise DataError(f"{im.shape[0]} images but {k} lights: give one light per image")

@@ -11,7 +11,7 @@ import pytest
 
 from sfs_jax.config import ConfigError, config_from_dict, load_config
 from sfs_jax.depth_prior import attach_depth_prior
-from sfs_jax.fit import fit_scene
+from sfs_jax.fitting import fit_scene
 from sfs_jax.metrics import metrics
 from sfs_jax.preprocess import downsample, downsample_known_depth
 from sfs_jax.problem import build_problem

@@ -9,7 +9,7 @@ from jax.test_util import check_grads
 
 from sfs_jax.config import config_from_dict
 from sfs_jax.energy import LossWeights, residuals
-from sfs_jax.fit import fit_scene
+from sfs_jax.fitting import fit_scene
 from sfs_jax.problem import build_problem
 from sfs_jax.scene import DataError
 from sfs_jax.start import initial_params, truth_start

@@ -10,7 +10,7 @@ import pytest
 from conftest import REPO, shared_data_dir
 
 from sfs_jax.config import config_from_dict
-from sfs_jax.fit import fit_scene
+from sfs_jax.fitting import fit_scene
 from sfs_jax.io.load import load_scene
 
 pytestmark = pytest.mark.shared_data

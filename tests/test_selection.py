@@ -9,7 +9,7 @@ import pytest
 import sfs_jax.lights as L
 from sfs_jax.camera import backproject
 from sfs_jax.config import ConfigError, config_from_dict
-from sfs_jax.fit import fit_scene
+from sfs_jax.fitting import fit_scene
 from sfs_jax.selection import (
     count_parameters,
     directional_deviation,
@@ -269,7 +269,7 @@ def test_auto_picks_blinn_phong_where_highlights_exist():
 def test_a_rung_whose_full_fit_has_no_finite_energy_is_dropped_not_raised(monkeypatch):
     """A richer rung's full fit that ends without a finite energy (FitError) is a diverged
     refit: the ladder drops it and keeps the simpler model instead of aborting the choice."""
-    import sfs_jax.fit as fit_module
+    import sfs_jax.fitting as fit_module
     from sfs_jax.stages import FitError
 
     plain = fit_module.fit_scene

@@ -17,7 +17,7 @@ from jax.test_util import check_grads
 from sfs_jax.camera import OrthographicCamera
 from sfs_jax.config import SOLVERS, config_from_dict
 from sfs_jax.energy import LossWeights
-from sfs_jax.fit import fit_scene
+from sfs_jax.fitting import fit_scene
 from sfs_jax.geometry import normals_from_depth, shift
 from sfs_jax.metrics import metrics
 from sfs_jax.problem import as_dtype, build_problem

@@ -23,7 +23,7 @@ from sfs_jax import lights as L
 from sfs_jax.baselines import near_light_ps
 from sfs_jax.camera import backproject
 from sfs_jax.config import config_from_dict
-from sfs_jax.fit import fit_scene
+from sfs_jax.fitting import fit_scene
 from sfs_jax.io.mitsuba import load_mitsuba
 from sfs_jax.metrics import angular_error_deg
 

@@ -19,7 +19,7 @@ from sfs_jax.distance import (
     least_squares_residual,
     working_distance,
 )
-from sfs_jax.fit import fit_scene
+from sfs_jax.fitting import fit_scene
 from sfs_jax.io.load import load_scene
 from sfs_jax.io.mitsuba import load_mitsuba
 from sfs_jax.light_model import model_lights
@@ -135,7 +135,7 @@ def test_working_distance_sources():
 
 def test_least_squares_residual_is_finite_and_smallest_near_the_object():
     """The residual's minimum over z₀ lies within a factor 2 of the true distance (it is a
-    start, refined by fits: :func:`sfs_jax.fit.start_distance`)."""
+    start, refined by fits: :func:`sfs_jax.start.start_distance`)."""
     scene, _ = crop_to_mask(make_scene(size=32).inputs())
     est = estimate_working_distance(scene, scene.lights)
     z_true = 4.2  # the median depth of the generator's unit sphere at depth 5
