@@ -543,8 +543,8 @@ def effective_point_light(area, points) -> tuple[L.PointLight, dict]:
     with E_eff = I · max(-l·S, 0)^e · max(n·l, 0) / (a + r²) a point light at P0 + ΔP (the
     graphics attenuation, docs/model.md, Lights: attenuation; a ≈ R² reproduces a disc's
     on-axis I0/(R² + d²)), over normals n facing the light (ω from 0 to π/2 + σ, 8 azimuths,
-    :func:`deviation_samples`), residuals relative to the area light's facing irradiance at X so every position weighs
-    alike and the horizon stays bounded.  optimistix Levenberg–Marquardt on the 6 parameters
+    :func:`deviation_samples`), residuals relative to the area light's facing irradiance at X
+    so every position weighs alike and the horizon stays bounded.  optimistix Levenberg–Marquardt on the 6 parameters
     (ΔP scaled by the light's distance, log I, √a, √e), started from the naive point light
     with a = R².  Returns the light and {rms, max} of the mismatch for the naive and the
     effective light (fractions of the facing irradiance)."""
