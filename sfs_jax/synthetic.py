@@ -13,7 +13,7 @@
 * sensor noise (:func:`add_noise`): Gaussian or signal-dependent ("shot").
 
 The images are rendered by :func:`sfs_jax.render.render` **from the depth map** (finite-difference
-normals, DESIGN.md "Normal"), not from the analytic normals: a fit of the depth can then reproduce
+normals; docs/model.md, Depth to normals), not from the analytic normals: a fit of the depth can then reproduce
 the noise-free images exactly, and the only gap between the true surface and the best fit is the
 finite-difference discretisation.  ``Scene.normals`` holds the analytic normals for the metrics.
 
