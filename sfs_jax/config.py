@@ -1,54 +1,108 @@
 """YAML run configuration, validated with pydantic: unknown keys are errors, and every error
 names the key, the bad value and what is allowed.
 
-Sections: ``data`` (where the images come from), ``camera`` (overrides), ``model`` (light and
-reflectance models), ``fit`` (method, solver, stages), ``loss`` (robust-loss and prior
-weights), ``render`` (for ``sfs-jax render``), ``output``, ``depth_prior`` (optional sparse
-known depths).
+Sections: ``data`` (where the images come from: one schema per ``data.format``), ``camera``
+(overrides), ``model`` (light and reflectance models), ``fit`` (start, refinement, solver,
+stages), ``loss`` (robust-loss and prior weights), ``render`` (for ``sfs-jax render``),
+``output``, ``depth_prior`` (optional sparse known depths).
+
+This module loads no JAX: parsing a YAML file does not load the model.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal, Union
 
 import yaml
 from pydantic import (
     BaseModel,
     ConfigDict,
+    Discriminator,
     Field,
+    Tag,
     ValidationError,
     field_validator,
     model_validator,
 )
 
-from .energy import ALL_VARS
+from .variables import ALL_VARS
 
-__all__ = ["Config", "ConfigError", "load_config", "apply_overrides", "FREE_VARIABLES", "SOLVERS"]
+__all__ = [
+    "Config",
+    "ConfigError",
+    "load_config",
+    "config_from_dict",
+    "apply_overrides",
+    "format_error",
+    "StrictModel",
+    "FREE_VARIABLES",
+    "SOLVERS",
+    "DATA_FORMATS",
+    "DataConfig",
+    "SyntheticData",
+    "MitsubaData",
+    "DiligentData",
+    "UwPsmData",
+    "FolderData",
+    "RENAMED_KEYS",
+]
 
-FREE_VARIABLES = ALL_VARS  # the fit variables of sfs_jax.energy
+FREE_VARIABLES = ALL_VARS  # the fit variables of sfs_jax.energy (names from sfs_jax.variables)
 SOLVERS = ("lm", "lm_generic", "gauss_newton", "dogleg", "jaxopt_lm", "scipy_trf")
+
+#: keys that were renamed: old spelling → (new spelling, how to migrate)
+RENAMED_KEYS = {
+    "data.light": ("data.light_type", "the synthetic generator's light type (model.light is the fitted light model)"),
+    "fit.method": ("fit.refine", "method lm is refine: true (the default), method baseline is refine: false "
+                                 "(the start is the result; fit.solver picks the solver)"),
+}
 
 
 class ConfigError(ValueError):
     """A configuration problem, with a one-line message naming the key and the fix."""
 
 
-class _Strict(BaseModel):
+class StrictModel(BaseModel):
+    """A config section: unknown keys are errors, assignments are validated."""
+
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
-class DataConfig(_Strict):
-    """``format: synthetic`` takes the generator's options; the others take ``path``."""
+_Strict = StrictModel  # the former name
 
-    format: Literal["synthetic", "mitsuba", "diligent", "uw_psm", "folder"] = "synthetic"
-    path: str | None = None
-    # synthetic
+
+# --------------------------------------------------------------------------- data: one schema per format
+
+
+class DataBase(StrictModel):
+    """The ``data`` keys of every format."""
+
+    #: which schema applies (each format's class fixes it; absent: synthetic)
+    format: str = "synthetic"
+    #: the camera-to-object distance along the optical axis, roughly (e.g. measured with a
+    #: ruler), in the lights' units; none: estimated from the images under near lights
+    working_distance: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+    #: block-average the images (and mask, camera, truth) by this factor
+    downsample: int = Field(1, ge=1)
+    #: raw values at or above it (any channel) carry no residual: loaded data marks them on the
+    #: raw values, before the camera response is undone; synthetic images are their own raw values
+    saturation: float | None = Field(None, gt=0.0)
+
+
+class SyntheticData(DataBase):
+    """``format: synthetic``: a generated scene with exact ground truth.  Every key but the
+    shared ones (:class:`DataBase`) is a parameter of :func:`sfs_jax.synthetic.make_scene`
+    of the same name and default (:meth:`scene_options`)."""
+
+    format: Literal["synthetic"] = "synthetic"
     scene: Literal["sphere", "plane", "heightfield", "vase", "ramp"] = "sphere"
     size: int = Field(64, ge=8, le=4096)
     num_lights: int = Field(8, ge=1, le=512)
-    light: Literal["directional", "point", "spot", "sphere", "disc"] = "point"
+    #: the generator's light type (the model fitted to it is ``model.light``)
+    light_type: Literal["directional", "point", "spot", "sphere", "disc"] = "point"
     light_radius: float = Field(0.0, ge=0.0)
     light_distance: float = Field(5.0, gt=0.0)
     light_polar_deg: float = Field(40.0, ge=0.0, lt=90.0)
@@ -61,20 +115,19 @@ class DataConfig(_Strict):
     noise_kind: Literal["gaussian", "shot"] = "gaussian"
     shadows: bool = False
     seed: int = 0
+    #: colour images of this many channels (none: grey)
     channels: int | None = Field(None, ge=1)
-    #: the camera-to-object distance along the optical axis, roughly (e.g. measured with a
-    #: ruler), in the lights' units; none: estimated from the images under near lights
-    working_distance: float | None = Field(None, gt=0.0, allow_inf_nan=False)
-    #: Mitsuba renders: the renderer's ground-truth shadow.npy / coverage.npy leave shadowed /
-    #: partly covered pixels out of the fit (forward-model checks only: a capture has neither)
-    truth_shadow_mask: bool = False
-    truth_coverage_mask: bool = False
-    # loaded data
-    object: str | None = None
-    skip: list[int | str] = []
-    channels_mode: Literal["mean", "rgb"] = "mean"
-    downsample: int = Field(1, ge=1)
-    saturation: float | None = Field(None, gt=0.0)
+
+    def scene_options(self) -> dict:
+        """The keyword arguments of :func:`sfs_jax.synthetic.make_scene` these keys give."""
+        return self.model_dump(exclude=set(DataBase.model_fields) | {"format"})
+
+
+class LoadedData(DataBase):
+    """The keys of every format read from ``path``."""
+
+    #: the data set's folder (relative to the working folder, or else to the config file's)
+    path: str | None = None
     #: camera response of loaded data: a number g (the files store I^(1/g), so I = c^g) or "srgb";
     #: the loaders mark saturation (``saturation``) on the raw values first, then linearise
     gamma: float | Literal["srgb"] | None = None
@@ -106,19 +159,97 @@ class DataConfig(_Strict):
 
     @model_validator(mode="after")
     def _path_needed(self):
-        if self.format != "synthetic" and not self.path:
+        if not self.path:
             raise ValueError(f"data.path is required for format {self.format!r}: give the folder of the data set")
         if self.gamma is not None and self.response is not None:
             raise ValueError("give data.gamma or data.response, not both (each undoes the camera response)")
-        if self.format == "synthetic" and (self.gamma is not None or self.response is not None):
-            raise ValueError("data.gamma/data.response apply to loaded data; synthetic images are rendered linear")
-        if self.format != "mitsuba" and (self.truth_shadow_mask or self.truth_coverage_mask):
-            raise ValueError("data.truth_shadow_mask/truth_coverage_mask read a Mitsuba render's ground truth; "
-                             "they apply to format mitsuba only")
         return self
 
 
-class CameraConfig(_Strict):
+class MitsubaData(LoadedData):
+    """``format: mitsuba``: a scene folder written by ``render_mitsuba.py`` (:mod:`sfs_jax.io.mitsuba`)."""
+
+    format: Literal["mitsuba"] = "mitsuba"
+    #: colour renders: "mean" grey images (the channel mean), "rgb" three channels
+    channels_mode: Literal["mean", "rgb"] = "mean"
+    #: the renderer's ground-truth shadow.npy / coverage.npy leave shadowed / partly covered
+    #: pixels out of the fit (forward-model checks only: a capture has neither)
+    truth_shadow_mask: bool = False
+    truth_coverage_mask: bool = False
+
+
+class DiligentData(LoadedData):
+    """``format: diligent``: a DiLiGenT-layout object folder (:mod:`sfs_jax.io.diligent`)."""
+
+    format: Literal["diligent"] = "diligent"
+    #: images to leave out: 0-based indices or file names
+    skip: list[int | str] = []
+
+
+class UwPsmData(LoadedData):
+    """``format: uw_psm``: one object of the UW photometric-stereo images (:mod:`sfs_jax.io.uw_psm`)."""
+
+    format: Literal["uw_psm"] = "uw_psm"
+    #: the object's name (e.g. gray, cat, owl)
+    object: str | None = None
+
+    @model_validator(mode="after")
+    def _object_needed(self):
+        if not self.object:
+            raise ValueError("data.object is required for format 'uw_psm': name the object (e.g. gray, cat, owl)")
+        return self
+
+
+class FolderData(LoadedData):
+    """``format: folder``: images and a YAML/JSON light file (:mod:`sfs_jax.io.folder`)."""
+
+    format: Literal["folder"] = "folder"
+
+
+#: ``data.format`` → its schema
+DATA_FORMATS: dict[str, type[DataBase]] = {
+    "synthetic": SyntheticData,
+    "mitsuba": MitsubaData,
+    "diligent": DiligentData,
+    "uw_psm": UwPsmData,
+    "folder": FolderData,
+}
+
+#: why a key of one format does not apply to another: (key, format given) → the reason
+_NOT_FOR = {
+    ("gamma", "synthetic"): "synthetic images are rendered linear",
+    ("response", "synthetic"): "synthetic images are rendered linear",
+    ("truth_shadow_mask", None): "it reads a Mitsuba render's ground truth",
+    ("truth_coverage_mask", None): "it reads a Mitsuba render's ground truth",
+}
+
+
+def _data_format(value) -> str | None:
+    """The ``data`` schema's tag: its ``format``, ``synthetic`` where none is given."""
+    fmt = value.get("format", "synthetic") if isinstance(value, dict) else getattr(value, "format", None)
+    return fmt if isinstance(fmt, str) else None
+
+
+def _formats_taking(key: str) -> list[str]:
+    return [f for f, cls in DATA_FORMATS.items() if key in cls.model_fields]
+
+
+def data_keys(fmt: str) -> set[str] | None:
+    """The ``data`` keys format ``fmt`` takes (None for an unknown format)."""
+    cls = DATA_FORMATS.get(fmt)
+    return None if cls is None else set(cls.model_fields)
+
+
+DataConfig = Annotated[
+    Union[tuple(Annotated[cls, Tag(fmt)] for fmt, cls in DATA_FORMATS.items())],  # type: ignore[valid-type]
+    Discriminator(_data_format, custom_error_type="data_format",
+                  custom_error_message=f"data.format must be one of {', '.join(DATA_FORMATS)}"),
+]
+"""The ``data`` section: :class:`SyntheticData` (the default), :class:`MitsubaData`,
+:class:`DiligentData`, :class:`UwPsmData` or :class:`FolderData`, chosen by ``data.format``."""
+
+
+class CameraConfig(StrictModel):
     """Overrides of the camera the data came with (synthetic: replaces the default camera)."""
 
     model: Literal["pinhole", "orthographic"] | None = None
@@ -129,7 +260,7 @@ class CameraConfig(_Strict):
     scale: float | None = Field(None, gt=0)
 
 
-class ModelConfig(_Strict):
+class ModelConfig(StrictModel):
     """``auto`` (light, reflectance) picks the simplest member of the family that predicts
     held-out images as well as a richer one (:mod:`sfs_jax.selection`)."""
 
@@ -153,7 +284,7 @@ class ModelConfig(_Strict):
     specular_init: float = Field(0.1, ge=0.0)
 
 
-class StageConfig(_Strict):
+class StageConfig(StrictModel):
     name: str = "stage"
     free: list[str] = ["depth", "albedo"]
     loss: Literal["l2", "geman_mcclure"] = "l2"
@@ -178,8 +309,11 @@ class StageConfig(_Strict):
         return v
 
 
-class FitConfig(_Strict):
-    method: Literal["lm", "baseline"] = "lm"
+class FitConfig(StrictModel):
+    #: refine the start (``init``) by the nonlinear least-squares fit (``solver``, ``stages``);
+    #: false: the start is the result (with ``init: baseline``, least-squares photometric stereo
+    #: and normal integration)
+    refine: bool = True
     solver: Literal[SOLVERS] = "lm"  # type: ignore[valid-type]
     init: Literal["baseline", "plane", "truth"] = "baseline"
     init_depth: float | None = Field(None, gt=0)
@@ -204,7 +338,7 @@ class FitConfig(_Strict):
     coarse_to_fine: int = Field(0, ge=0, le=6)
 
 
-class LossConfig(_Strict):
+class LossConfig(StrictModel):
     data: Literal["l2", "geman_mcclure"] = "geman_mcclure"
     eta: float = Field(0.05, gt=0)
     lambda_albedo: float = Field(0.0, ge=0)
@@ -247,7 +381,7 @@ class LossConfig(_Strict):
         return self
 
 
-class DepthPriorConfig(_Strict):
+class DepthPriorConfig(StrictModel):
     """The partial-depth prior: sparse known depths (camera-frame z, the fit's units) pulling the
     fitted depth by Σ weight·w_i·(z_i − ẑ_i)².  Either ``path`` (an (H, W) ``.npy`` of the image
     files' size, NaN or 0 where unknown, with optional ``weights``) or ``fraction`` (samples of
@@ -275,19 +409,19 @@ class DepthPriorConfig(_Strict):
         return self
 
 
-class RenderConfig(_Strict):
+class RenderConfig(StrictModel):
     geometry: Literal["synthetic", "ground_truth"] = "synthetic"
 
 
-class OutputConfig(_Strict):
+class OutputConfig(StrictModel):
     dir: str = "runs/fit"
     overwrite: bool = False
     png: bool = True
     ply: bool = True
 
 
-class Config(_Strict):
-    data: DataConfig = DataConfig()
+class Config(StrictModel):
+    data: DataConfig = SyntheticData()
     camera: CameraConfig = CameraConfig()
     model: ModelConfig = ModelConfig()
     fit: FitConfig = FitConfig()
@@ -308,17 +442,51 @@ class Config(_Strict):
         return self
 
 
-def _format_error(err: ValidationError, source: str) -> str:
+def _data_loc(loc: tuple) -> tuple[tuple, str | None]:
+    """An error location without the ``data`` union's tag, and that tag (the format)."""
+    if len(loc) > 1 and loc[0] == "data" and loc[1] in DATA_FORMATS:
+        return (loc[0],) + tuple(loc[2:]), loc[1]
+    return tuple(loc), None
+
+
+def _foreign_key(key: str, fmt: str) -> str | None:
+    """Why ``data.<key>`` is wrong for format ``fmt``, where another format takes it."""
+    takes = _formats_taking(key)
+    if not takes:
+        return None
+    which = f"format {takes[0]}" if len(takes) == 1 else "formats " + ", ".join(takes)
+    why = _NOT_FOR.get((key, fmt)) or _NOT_FOR.get((key, None))
+    return (f"data.{key} is not an option of format {fmt!r}: it applies to {which} only"
+            + (f" ({why})" if why else ""))
+
+
+def format_error(err: ValidationError, source: str) -> str:
+    """A pydantic error as one line: each problem names the key, the value and the fix."""
     lines = []
     for e in err.errors():
-        key = ".".join(str(p) for p in e["loc"])
+        loc, fmt = _data_loc(e["loc"])
+        key = ".".join(str(p) for p in loc)
         if e["type"] == "extra_forbidden":
-            lines.append(f"{source}: unknown key '{key}' (check the spelling; see sfs_jax/config.py for the allowed keys)")
+            if key in RENAMED_KEYS:
+                new, how = RENAMED_KEYS[key]
+                lines.append(f"{source}: {key} was renamed {new}: {how}")
+            elif fmt is not None and len(loc) == 2 and (foreign := _foreign_key(str(loc[1]), fmt)):
+                lines.append(f"{source}: {foreign}")
+            else:
+                lines.append(f"{source}: unknown key '{key}' (check the spelling; see sfs_jax/config.py for the allowed keys)")
         else:
             val = e.get("input")
             val = "" if isinstance(val, dict) else f" (got {val!r})"
-            lines.append(f"{source}: {key or 'config'}: {e['msg']}{val}")
+            msg = e["msg"].removeprefix("Value error, ")
+            if e["type"] == "data_format":
+                given = e.get("input")
+                msg, val = (msg, f" (got {given.get('format')!r})") if isinstance(given, dict) else \
+                    ("must be a mapping of data keys (format, ...)", val)
+            lines.append(f"{source}: {key or 'config'}: {msg}{val}")
     return "; ".join(lines)
+
+
+_format_error = format_error  # the former name
 
 
 def _parse_value(text: str) -> Any:
@@ -326,8 +494,11 @@ def _parse_value(text: str) -> Any:
 
 
 def apply_overrides(raw: dict, overrides: list[str]) -> dict:
-    """Apply ``key.sub=value`` overrides (values parsed as YAML) to a raw config dict."""
-    raw = dict(raw or {})
+    """Apply ``key.sub=value`` overrides (values parsed as YAML) to a copy of a raw config dict.
+
+    ``data.format=F`` switching to another format drops the ``data`` keys given so far that
+    format F does not take (the file's options of its own format); later overrides are checked."""
+    raw = copy.deepcopy(dict(raw or {}))
     for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected key.sub=value")
@@ -340,7 +511,12 @@ def apply_overrides(raw: dict, overrides: list[str]) -> dict:
                 nxt = {}
                 node[p] = nxt
             node = nxt
-        node[parts[-1]] = _parse_value(value)
+        value = _parse_value(value)
+        if parts == ["data", "format"] and isinstance(value, str) and value != _data_format(node):
+            takes = data_keys(value)
+            for k in [k for k in node if takes is not None and k not in takes]:
+                del node[k]
+        node[parts[-1]] = value
     return raw
 
 
@@ -348,10 +524,10 @@ def config_from_dict(raw: dict, source: str = "config") -> Config:
     try:
         return Config.model_validate(raw or {})
     except ValidationError as err:
-        raise ConfigError(_format_error(err, source)) from None
+        raise ConfigError(format_error(err, source)) from None
 
 
-def read_yaml_mapping(path, what: str = "config file", example: str = "configs/",
+def read_yaml_mapping(path, what: str = "config file", example: str = "configs/fit/",
                       sections: str = "sections (data, model, fit, ...)") -> dict:
     """A YAML file's top-level mapping, or a one-line ConfigError naming the file and the fix."""
     path = Path(path)
@@ -372,10 +548,11 @@ def load_config(path, overrides: list[str] | None = None) -> Config:
     raw = read_yaml_mapping(path)
     raw = apply_overrides(raw, overrides or [])
     cfg = config_from_dict(raw, str(path))
-    if cfg.data.path and not Path(cfg.data.path).is_absolute():
+    data_path = getattr(cfg.data, "path", None)
+    if data_path and not Path(data_path).is_absolute():
         # data paths are relative to the config file's folder unless they exist as given
-        cand = (path.parent / cfg.data.path).resolve()
-        if not Path(cfg.data.path).exists() and cand.exists():
+        cand = (path.parent / data_path).resolve()
+        if not Path(data_path).exists() and cand.exists():
             cfg.data.path = str(cand)
     dp = cfg.depth_prior
     for key in ("path", "weights"):

@@ -1,8 +1,22 @@
 """Config validation: unknown keys, wrong types and impossible values are one-line errors."""
 
+import ast
+from pathlib import Path
+
 import pytest
 
-from sfs_jax.config import ConfigError, apply_overrides, config_from_dict, load_config
+from sfs_jax.config import (
+    DATA_FORMATS,
+    RENAMED_KEYS,
+    ConfigError,
+    DiligentData,
+    SyntheticData,
+    apply_overrides,
+    config_from_dict,
+    load_config,
+)
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
 def test_defaults_validate():
@@ -55,14 +69,13 @@ def test_load_config_errors(tmp_path):
 
 
 def test_every_shipped_config_is_valid():
-    from pathlib import Path
-
     from sfs_jax.rig import load_rig
 
-    paths = sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.yaml"))
+    paths = sorted(CONFIGS.glob("*/*.yaml"))
     assert any(p.name == "demo.yaml" for p in paths)
+    assert {p.parent.name for p in paths} == {"fit", "rig"} and not list(CONFIGS.glob("*.yaml"))
     for path in paths:
-        (load_rig if path.name.startswith("rig_") else load_config)(path)
+        (load_rig if path.parent.name == "rig" else load_config)(path)
 
 
 @pytest.mark.parametrize("value, expect", [(2.2, 2.2), (1, 1.0), (0.896, 0.896), ("srgb", "srgb"), ("sRGB", "srgb")])
@@ -103,3 +116,134 @@ def test_data_gamma_is_for_loaded_data_and_settable_from_the_command_line():
     assert config_from_dict(raw).data.gamma == 0.9
     raw = apply_overrides({"data": {"format": "diligent", "path": "x"}}, ["data.gamma=srgb"])
     assert config_from_dict(raw).data.gamma == "srgb"
+
+
+# --------------------------------------------------------------------------- data: one schema per format
+
+
+def _error(raw) -> str:
+    with pytest.raises(ConfigError) as e:
+        config_from_dict(raw, "run.yaml")
+    msg = str(e.value)
+    assert "\n" not in msg, msg
+    return msg
+
+
+def test_data_format_picks_the_schema_and_synthetic_is_the_default():
+    assert isinstance(config_from_dict({}).data, SyntheticData)
+    assert isinstance(config_from_dict({"data": {"size": 16}}).data, SyntheticData)
+    for fmt, cls in DATA_FORMATS.items():
+        raw = {"format": fmt} if fmt == "synthetic" else {"format": fmt, "path": "x", "object": "gray"}
+        if fmt != "uw_psm":
+            raw.pop("object", None)
+        cfg = config_from_dict({"data": raw})
+        assert type(cfg.data) is cls and cfg.data.format == fmt
+        assert config_from_dict(cfg.model_dump(mode="json")) == cfg  # the written config.yaml reads back
+    msg = _error({"data": {"format": "dilgent", "path": "x"}})
+    assert "data.format must be one of synthetic, mitsuba, diligent, uw_psm, folder" in msg and "'dilgent'" in msg
+
+
+@pytest.mark.parametrize(
+    "data, needle",
+    [
+        ({"format": "diligent", "path": "x", "size": 256},
+         "data.size is not an option of format 'diligent': it applies to format synthetic only"),
+        ({"format": "folder", "path": "x", "skip": [0]}, "data.skip is not an option of format 'folder': it applies to format diligent only"),
+        ({"format": "mitsuba", "path": "x", "object": "cat"}, "data.object is not an option of format 'mitsuba'"),
+        ({"format": "diligent", "path": "x", "channels_mode": "rgb"}, "it applies to format mitsuba only"),
+        ({"response": "r.txt"}, "data.response is not an option of format 'synthetic': it applies to formats "
+                                "mitsuba, diligent, uw_psm, folder only"),
+        ({"path": "x"}, "data.path is not an option of format 'synthetic'"),
+        ({"format": "uw_psm", "path": "x"}, "data.object is required for format 'uw_psm'"),
+        ({"format": "diligent", "path": "x", "sise": 3}, "unknown key 'data.sise'"),
+    ],
+)
+def test_an_option_of_another_format_is_an_error_naming_key_format_and_takers(data, needle):
+    assert needle in _error({"data": data})
+
+
+def test_keys_every_format_takes():
+    for fmt in DATA_FORMATS:
+        base = {"format": fmt, "working_distance": 4.0, "downsample": 2, "saturation": 0.9}
+        raw = base if fmt == "synthetic" else {**base, "path": "x", **({"object": "cat"} if fmt == "uw_psm" else {})}
+        d = config_from_dict({"data": raw}).data
+        assert (d.working_distance, d.downsample, d.saturation) == (4.0, 2, 0.9)
+
+
+def test_data_model_copy_and_overrides_keep_working():
+    cfg = config_from_dict({"data": {"size": 32}})
+    small = cfg.data.model_copy(update={"size": 16})
+    assert type(small) is SyntheticData and small.size == 16 and cfg.data.size == 32
+    raw = apply_overrides({"data": {"format": "diligent", "path": "x"}}, ["data.skip=[0, 2]", "data.downsample=2"])
+    d = config_from_dict(raw).data
+    assert type(d) is DiligentData and d.skip == [0, 2] and d.downsample == 2
+
+
+def test_switching_format_with_set_drops_the_old_formats_keys():
+    """``--set data.format=F`` on a config of another format: the keys given so far that F does
+    not take go (the file's, and earlier --set's); shared keys stay; later --set's are checked."""
+    file = {"data": {"format": "synthetic", "size": 64, "light_type": "point", "downsample": 2}}
+    raw = apply_overrides(file, ["data.num_lights=4", "data.format=diligent", "data.path=/x"])
+    assert raw["data"] == {"format": "diligent", "downsample": 2, "path": "/x"}
+    assert file["data"]["size"] == 64  # the caller's dict is left as it was
+    assert type(config_from_dict(raw).data) is DiligentData
+    back = apply_overrides(raw, ["data.format=synthetic", "data.size=16"])
+    assert config_from_dict(back).data.size == 16 and "path" not in back["data"]
+    assert "data.size is not an option of format 'diligent'" in _error(
+        apply_overrides(file, ["data.format=diligent", "data.path=/x", "data.size=16"]))
+    # no format in the file: it was synthetic
+    assert apply_overrides({"data": {"size": 8}}, ["data.format=folder"])["data"] == {"format": "folder"}
+
+
+# --------------------------------------------------------------------------- renamed keys
+
+
+@pytest.mark.parametrize(
+    "raw, needle",
+    [
+        ({"data": {"light": "point"}}, "data.light was renamed data.light_type"),
+        ({"data": {"format": "synthetic", "light": "sphere", "light_radius": 0.5}}, "data.light was renamed data.light_type"),
+        ({"fit": {"method": "baseline"}}, "fit.method was renamed fit.refine"),
+        ({"fit": {"method": "lm"}}, "method lm is refine: true"),
+    ],
+)
+def test_an_old_key_names_its_new_spelling(raw, needle):
+    assert needle in _error(raw)
+
+
+def test_renamed_keys_work_under_their_new_spelling():
+    assert set(RENAMED_KEYS) == {"data.light", "fit.method"}
+    cfg = config_from_dict({"data": {"light_type": "spot"}, "fit": {"refine": False}, "model": {"light": "point"}})
+    assert cfg.data.light_type == "spot" and cfg.fit.refine is False and cfg.model.light == "point"
+    assert config_from_dict({}).fit.refine is True
+    assert "fit.method was renamed fit.refine" in _error(apply_overrides({}, ["fit.method=baseline"]))
+    for path in sorted(CONFIGS.glob("fit/*.yaml")):  # the shipped configs use the new spellings
+        text = path.read_text()
+        assert "method:" not in text, path
+
+
+# --------------------------------------------------------------------------- no JAX to parse a config
+
+
+def _package_imports(module: Path) -> set[str]:
+    """The sfs_jax modules a file imports (relative imports, resolved within the package)."""
+    tree = ast.parse(module.read_text())
+    return {node.module or "" for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.level}
+
+
+def test_config_imports_nothing_of_the_jax_model():
+    pkg = Path(__file__).resolve().parents[1] / "sfs_jax"
+    assert _package_imports(pkg / "config.py") == {"variables"}
+    assert _package_imports(pkg / "variables.py") == set()
+    tops = {a.name.split(".")[0] for node in ast.walk(ast.parse((pkg / "config.py").read_text()))
+            if isinstance(node, ast.Import) for a in node.names}
+    tops |= {(node.module or "").split(".")[0] for node in ast.walk(ast.parse((pkg / "config.py").read_text()))
+             if isinstance(node, ast.ImportFrom) and not node.level}
+    assert tops <= {"__future__", "copy", "math", "pathlib", "typing", "yaml", "pydantic"}, tops
+
+
+def test_free_variable_names_are_the_energys():
+    from sfs_jax import energy
+    from sfs_jax.config import FREE_VARIABLES
+
+    assert FREE_VARIABLES == energy.ALL_VARS == energy.PIXEL_FIELDS + energy.GLOBAL_VARS

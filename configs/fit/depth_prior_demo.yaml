@@ -1,5 +1,5 @@
 # The partial-depth prior on a generated scene, in about a minute on a laptop CPU:
-#   sfs-jax fit configs/depth_prior_demo.yaml --out runs/depth_prior_demo
+#   sfs-jax fit configs/fit/depth_prior_demo.yaml --out runs/depth_prior_demo
 # A 64x64 heightfield (median depth ~4.97) with a blob albedo under 8 directional lights seen by
 # a pinhole camera, 0.5% Gaussian noise.  Directional lights do not observe the depth scale
 # (scaling the depth map changes no image), so a fit keeps the scale it starts from: here a
@@ -13,7 +13,7 @@ data:
   scene: heightfield
   size: 64
   num_lights: 8
-  light: directional
+  light_type: directional
   light_polar_deg: 40.0
   albedo: blobs
   noise: 0.005
@@ -22,7 +22,7 @@ model:
   light: directional
   reflectance: lambert
 fit:
-  method: lm
+  refine: true
   solver: lm
   init: baseline
   init_depth: 6.0    # the guess of the object's distance (the truth's median is ~4.97)

@@ -1,16 +1,16 @@
-# Mitsuba 3 render (shared/data/mitsuba_dev/sphere_point_diffuse): a sphere lit by 8 point lights (d=5, polar 35).
+# Mitsuba 3 render (shared/data/mitsuba_dev/heightfield_point_diffuse): a heightfield lit by 8 point lights (d=4, polar 40).
 # Pinhole camera, 8 lights, diffuse (Lambertian) sphere/heightfield, albedo 0.6, 128x128.
 # Start: near-light least squares + integration at the true working distance (the median
 # ground-truth depth fixes the scale); then an L2 warm start and the Geman-McClure loss.
-#   sfs-jax fit configs/mitsuba_sphere_point.yaml --out runs/mitsuba_sphere_point
+#   sfs-jax fit configs/fit/mitsuba_heightfield_point.yaml --out runs/mitsuba_heightfield_point
 data:
   format: mitsuba
-  path: ../../shared/data/mitsuba_dev/sphere_point_diffuse
+  path: ../../../shared/data/mitsuba_dev/heightfield_point_diffuse
 model:
   light: data
   reflectance: lambert
 fit:
-  method: lm
+  refine: true
   solver: lm
   init: baseline
   max_steps: 40
@@ -18,4 +18,4 @@ loss:
   data: geman_mcclure
   eta: 0.05          # relative to the median image intensity
 output:
-  dir: runs/mitsuba_sphere_point
+  dir: runs/mitsuba_heightfield_point

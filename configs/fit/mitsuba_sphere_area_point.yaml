@@ -1,16 +1,16 @@
-# Mitsuba 3 render (shared/data/mitsuba_dev/heightfield_spot_diffuse): a heightfield lit by 8 spot lights (Mitsuba's beam profile: beam 10, cutoff 20 deg).
+# Mitsuba 3 render (shared/data/mitsuba_dev/sphere_area_r0.3): the sphere_area_r0.3 images fitted with point lights at the sphere lights' centres (the R=0 model): the comparison for mitsuba_sphere_area_sphere.yaml.
 # Pinhole camera, 8 lights, diffuse (Lambertian) sphere/heightfield, albedo 0.6, 128x128.
 # Start: near-light least squares + integration at the true working distance (the median
 # ground-truth depth fixes the scale); then an L2 warm start and the Geman-McClure loss.
-#   sfs-jax fit configs/mitsuba_heightfield_spot.yaml --out runs/mitsuba_heightfield_spot
+#   sfs-jax fit configs/fit/mitsuba_sphere_area_point.yaml --out runs/mitsuba_sphere_area_point
 data:
   format: mitsuba
-  path: ../../shared/data/mitsuba_dev/heightfield_spot_diffuse
+  path: ../../../shared/data/mitsuba_dev/sphere_area_r0.3
 model:
-  light: data
+  light: point
   reflectance: lambert
 fit:
-  method: lm
+  refine: true
   solver: lm
   init: baseline
   max_steps: 40
@@ -18,4 +18,4 @@ loss:
   data: geman_mcclure
   eta: 0.05          # relative to the median image intensity
 output:
-  dir: runs/mitsuba_heightfield_spot
+  dir: runs/mitsuba_sphere_area_point

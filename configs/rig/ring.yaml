@@ -1,5 +1,5 @@
 # Is the pinhole (point-light) model good enough for an LED ring?
-#   sfs-jax rig configs/rig_ring.yaml --out runs/rig_ring
+#   sfs-jax rig configs/rig/ring.yaml --out runs/rig_ring
 # Eight LEDs (diffused domes, modelled as spheres of radius 4 mm) on a ring 300 mm from the
 # object, 40 degrees off the optical axis; the object is a ball of radius 50 mm, 400 mm in front
 # of the camera.  Units: mm, camera frame (OpenCV: x right, y down, z forward).

@@ -2,12 +2,12 @@
 # 12 images 512x340 (8-bit TGA), orthographic camera, 12 directional lights calibrated from
 # the chrome sphere (lights.txt).  Start: Woodham least squares + integration; then an L2
 # warm start and the Geman-McClure robust loss against shadows and highlights.
-#   sfs-jax fit configs/uw_gray.yaml --out runs/uw_gray
+#   sfs-jax fit configs/fit/uw_gray.yaml --out runs/uw_gray
 data:
   format: uw_psm
-  path: ../../shared/data/uw_psm
+  path: ../../../shared/data/uw_psm
   object: gray
-  # Camera response: none (linear).  sfs-jax calibrate response configs/uw_gray.yaml (this grey
+  # Camera response: none (linear).  sfs-jax calibrate response configs/fit/uw_gray.yaml (this grey
   # sphere, normals from the circle fitted to its mask) gives gamma 1.112 with n.l > 0.2 but 1.012
   # with n.l > 0.6 (0.94 with n.l > 0.7): no single exponent, so no power-law camera property - the
   # shading is not a power of n.l (a response with a shoulder, or the light model; the sphere's
@@ -19,7 +19,7 @@ model:
   # global lobe 3.93 deg at 512x340 against 4.18 deg Lambertian (least squares 6.06)
   reflectance: blinn_phong
 fit:
-  method: lm
+  refine: true
   solver: lm
   init: baseline
   max_steps: 40

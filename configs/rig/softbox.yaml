@@ -1,6 +1,6 @@
 # Three large softboxes (flat discs of radius 150 mm) 600 mm from a 100 mm object: is a point
 # light enough?
-#   sfs-jax rig configs/rig_softbox.yaml --out runs/rig_softbox
+#   sfs-jax rig configs/rig/softbox.yaml --out runs/rig_softbox
 # Units: mm, camera frame (OpenCV: x right, y down, z forward); a disc faces along its axis
 # (default: at the object centre).
 lights:

@@ -1,5 +1,5 @@
 # A real fit of a generated scene, in well under a minute on a laptop CPU:
-#   sfs-jax fit configs/demo.yaml --out runs/demo
+#   sfs-jax fit configs/fit/demo.yaml --out runs/demo
 # An 64x64 heightfield with a blob albedo, lit by a ring of 8 near point lights (LED ring),
 # 0.5% Gaussian noise; depth and albedo fitted from the least-squares + integration start
 # with an L2 warm start and then the Geman-McClure robust loss.
@@ -8,7 +8,7 @@ data:
   scene: heightfield
   size: 64
   num_lights: 8
-  light: point
+  light_type: point
   light_distance: 5.0
   light_polar_deg: 40.0
   albedo: blobs
@@ -18,7 +18,7 @@ model:
   light: point
   reflectance: lambert
 fit:
-  method: lm
+  refine: true
   solver: lm
   init: baseline
   max_steps: 30

@@ -2,10 +2,10 @@
 # 12 images 512x340 (8-bit TGA), orthographic camera, 12 directional lights calibrated from
 # the chrome sphere (lights.txt).  Start: Woodham least squares + integration; then an L2
 # warm start and the Geman-McClure robust loss against shadows and highlights.
-#   sfs-jax fit configs/uw_owl.yaml --out runs/uw_owl
+#   sfs-jax fit configs/fit/uw_owl.yaml --out runs/uw_owl
 data:
   format: uw_psm
-  path: ../../shared/data/uw_psm
+  path: ../../../shared/data/uw_psm
   object: owl
   # Camera response: none (linear).  The grey sphere of the same set is the reference, but its
   # calibrated exponent is not stable (1.112 with n.l > 0.2, 1.012 with n.l > 0.6; see uw_gray.yaml),
@@ -14,7 +14,7 @@ model:
   light: data          # directional
   reflectance: lambert
 fit:
-  method: lm
+  refine: true
   solver: lm
   init: baseline
   max_steps: 40
