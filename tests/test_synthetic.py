@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import inspect
+import typing
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -9,11 +12,15 @@ from scipy.ndimage import binary_erosion
 
 from sfs_jax import lights as L
 from sfs_jax.camera import OrthographicCamera
+from sfs_jax.config import SyntheticData, config_from_dict
 from sfs_jax.geometry import normals_from_depth
 from sfs_jax.synthetic import (
     ALBEDOS,
     GEOMETRIES,
+    LIGHT_KINDS,
+    NOISE_KINDS,
     OBJECT_DEPTH,
+    REFLECTANCES,
     camera_rays,
     cast_shadows,
     default_camera,
@@ -25,6 +32,7 @@ from sfs_jax.synthetic import (
     ring_rig,
     sphere_depth,
     vase_depth,
+    vase_profile,
 )
 
 
@@ -117,8 +125,6 @@ def test_heightfield_points_lie_on_the_surface(x64):
 
 
 def test_vase_points_lie_on_the_surface(x64):
-    from sfs_jax.synthetic import vase_profile
-
     cam = default_camera(48)
     s = vase_depth(cam, 48, 48)
     X = (s.depth[..., None] * camera_rays(cam, 48, 48)[1])[s.mask]
@@ -186,7 +192,7 @@ def _has(name):
     ],
 )
 def test_every_rig_makes_finite_images(kind, radius):
-    s = make_scene("sphere", size=32, num_lights=4, light=kind, light_radius=radius, shadows=True)
+    s = make_scene("sphere", size=32, num_lights=4, light_type=kind, light_radius=radius, shadows=True)
     assert s.images.shape == (4, 32, 32) and s.truth.visibility.shape == (4, 32, 32)
     assert np.isfinite(s.images).all() and s.images.max() > 0.1
     assert s.meta["light"] == kind and s.meta["light_radius"] == radius
@@ -210,7 +216,7 @@ def test_ring_positions_geometry():
 def test_lambertian_sphere_matches_the_analytic_shading():
     """Images rendered from the depth map equal a·max(n·l, 0) of the analytic normals under
     directional light, up to the finite-difference error of the normals."""
-    s = make_scene("sphere", size=64, num_lights=4, light="directional")
+    s = make_scene("sphere", size=64, num_lights=4, light_type="directional")
     l = np.asarray(s.lights.direction)
     ref = 0.7 * np.maximum(np.einsum("hwc,kc->khw", s.truth.normals, l), 0)
     inner = binary_erosion(s.mask, iterations=2)
@@ -353,8 +359,8 @@ def test_shot_noise_is_signal_dependent():
         (dict(scene="cube"), "scene"),
         (dict(albedo="stripes"), "albedo"),
         (dict(reflectance="mirror"), "reflectance"),
-        (dict(light="laser"), "light kind"),
-        (dict(light="sphere", light_radius=0.0), "light_radius"),
+        (dict(light_type="laser"), "light kind"),
+        (dict(light_type="sphere", light_radius=0.0), "light_radius"),
         (dict(noise=-0.1), "noise"),
         (dict(noise_kind="salt"), "noise_kind"),
         (dict(size=2), "size"),
@@ -371,3 +377,36 @@ def test_ambient_offset_adds_to_every_object_pixel_shadowed_or_not():
     m = plain.mask
     np.testing.assert_allclose(lit.images[:, m] - plain.images[:, m], 0.05, atol=1e-6)
     assert lit.meta["ambient"] == 0.05
+
+
+# --------------------------------------------------------------------------- one list of options
+
+
+def test_make_scene_takes_exactly_the_synthetic_config_keys_with_their_defaults():
+    """The config's ``data`` keys of format synthetic (less the keys every format takes) are
+    make_scene's parameters (less camera and dtype), with the same defaults."""
+    params = {k: p.default for k, p in inspect.signature(make_scene).parameters.items() if k not in ("camera", "dtype")}
+    options = SyntheticData().scene_options()
+    assert params == options
+
+
+def test_synthetic_config_choices_are_the_generators():
+    fields = SyntheticData.model_fields
+    choices = lambda name: set(typing.get_args(fields[name].annotation))  # noqa: E731
+    assert choices("scene") == set(GEOMETRIES)
+    assert choices("albedo") == set(ALBEDOS)
+    assert choices("light_type") == set(LIGHT_KINDS)
+    assert choices("reflectance") == set(REFLECTANCES)
+    assert choices("noise_kind") == set(NOISE_KINDS)
+
+
+def test_load_scene_passes_every_synthetic_key_to_make_scene():
+    from sfs_jax.io.load import load_scene
+
+    keys = {"scene": "plane", "size": 16, "num_lights": 3, "light_type": "directional", "albedo": "checker",
+            "ambient": 0.05, "reflectance": "blinn_phong", "specular": 0.3, "shininess": 12.0, "noise": 0.01,
+            "noise_kind": "shot", "seed": 3, "channels": 2}
+    s = load_scene(config_from_dict({"data": keys}))
+    want = make_scene(**keys)
+    np.testing.assert_array_equal(s.images, want.images)
+    assert s.meta == want.meta and s.meta["light"] == "directional" and s.meta["ambient"] == 0.05

@@ -5,8 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..camera import OrthographicCamera, PinholeCamera
+from ..preprocess import downsample
 from ..scene import DataError, Scene
+from ..synthetic import default_camera, make_scene
+from .diligent import load_diligent
+from .folder import load_folder
 from .images import read_response_table
+from .mitsuba import load_mitsuba
+from .uw_psm import load_uw_psm
 
 __all__ = ["load_scene", "camera_from_config"]
 
@@ -44,47 +50,33 @@ def load_scene(cfg) -> Scene:
     response is undone) in ``Scene.valid``, then ``data.gamma`` or ``data.response`` is undone."""
     d = cfg.data
     if d.format == "synthetic":
-        from ..synthetic import default_camera, make_scene
-
         camera = camera_from_config(cfg.camera, d.size, default_camera(d.size))
-        scene = make_scene(scene=d.scene, size=d.size, num_lights=d.num_lights, light=d.light,
-                           light_radius=d.light_radius, light_distance=d.light_distance,
-                           light_polar_deg=d.light_polar_deg, reflectance=d.reflectance, specular=d.specular,
-                           shininess=d.shininess, ambient=d.ambient, albedo=d.albedo, noise=d.noise, noise_kind=d.noise_kind,
-                           shadows=d.shadows, seed=d.seed, camera=camera, channels=d.channels)
+        scene = make_scene(**d.scene_options(), camera=camera)
     else:
-        path = Path(d.path)
-        if not path.exists():
-            raise DataError(f"data.path {str(path)!r} not found: give the folder of the {d.format} data")
-        response, response_path = None, None
-        if d.response is not None:
-            response_path = _response_path(d.response, path)
-            response = read_response_table(response_path)
-        # saturation is marked on the raw values, then the response is undone (every format)
-        cam_response = {"gamma": d.gamma, "response": response, "saturation": d.saturation}
-        if d.format == "mitsuba":
-            from .mitsuba import load_mitsuba
-
-            scene = load_mitsuba(path, channels=d.channels_mode, use_shadow_mask=d.truth_shadow_mask,
-                                 full_coverage_only=d.truth_coverage_mask, **cam_response)
-        elif d.format == "diligent":
-            from .diligent import load_diligent
-
-            scene = load_diligent(path, skip=tuple(d.skip), **cam_response)
-        elif d.format == "uw_psm":
-            from .uw_psm import load_uw_psm
-
-            if not d.object:
-                raise DataError("data.object is required for format uw_psm (e.g. gray, cat, owl)")
-            scene = load_uw_psm(path, object=d.object, **cam_response)
-        elif d.format == "folder":
-            from .folder import load_folder
-
-            scene = load_folder(path, response_source=response_path, **cam_response)
-        else:  # pragma: no cover - the config schema forbids it
-            raise DataError(f"unknown data.format {d.format!r}")
+        scene = _load(d)
     if d.downsample > 1:
-        from ..preprocess import downsample
-
         scene = downsample(scene, d.downsample)
     return scene.validate()
+
+
+def _load(d) -> Scene:
+    """The scene of a loaded-data section (every format but synthetic), before downsampling."""
+    path = Path(d.path)
+    if not path.exists():
+        raise DataError(f"data.path {str(path)!r} not found: give the folder of the {d.format} data")
+    response, response_path = None, None
+    if d.response is not None:
+        response_path = _response_path(d.response, path)
+        response = read_response_table(response_path)
+    # saturation is marked on the raw values, then the response is undone (every format)
+    cam_response = {"gamma": d.gamma, "response": response, "saturation": d.saturation}
+    if d.format == "mitsuba":
+        return load_mitsuba(path, channels=d.channels_mode, use_shadow_mask=d.truth_shadow_mask,
+                            full_coverage_only=d.truth_coverage_mask, **cam_response)
+    if d.format == "diligent":
+        return load_diligent(path, skip=tuple(d.skip), **cam_response)
+    if d.format == "uw_psm":
+        return load_uw_psm(path, object=d.object, **cam_response)
+    if d.format == "folder":
+        return load_folder(path, response_source=response_path, **cam_response)
+    raise DataError(f"unknown data.format {d.format!r}")  # pragma: no cover - the config schema forbids it
