@@ -41,6 +41,7 @@ __all__ = [
     "FREE_VARIABLES",
     "SOLVERS",
     "DATA_FORMATS",
+    "data_keys",
     "DataConfig",
     "SyntheticData",
     "MitsubaData",

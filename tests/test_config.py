@@ -132,11 +132,9 @@ def _error(raw) -> str:
 def test_data_format_picks_the_schema_and_synthetic_is_the_default():
     assert isinstance(config_from_dict({}).data, SyntheticData)
     assert isinstance(config_from_dict({"data": {"size": 16}}).data, SyntheticData)
+    needs = {"synthetic": {}, "uw_psm": {"path": "x", "object": "gray"}}
     for fmt, cls in DATA_FORMATS.items():
-        raw = {"format": fmt} if fmt == "synthetic" else {"format": fmt, "path": "x", "object": "gray"}
-        if fmt != "uw_psm":
-            raw.pop("object", None)
-        cfg = config_from_dict({"data": raw})
+        cfg = config_from_dict({"data": {"format": fmt, **needs.get(fmt, {"path": "x"})}})
         assert type(cfg.data) is cls and cfg.data.format == fmt
         assert config_from_dict(cfg.model_dump(mode="json")) == cfg  # the written config.yaml reads back
     msg = _error({"data": {"format": "dilgent", "path": "x"}})
@@ -165,8 +163,8 @@ def test_an_option_of_another_format_is_an_error_naming_key_format_and_takers(da
 def test_keys_every_format_takes():
     for fmt in DATA_FORMATS:
         base = {"format": fmt, "working_distance": 4.0, "downsample": 2, "saturation": 0.9}
-        raw = base if fmt == "synthetic" else {**base, "path": "x", **({"object": "cat"} if fmt == "uw_psm" else {})}
-        d = config_from_dict({"data": raw}).data
+        needs = {} if fmt == "synthetic" else {"path": "x", **({"object": "cat"} if fmt == "uw_psm" else {})}
+        d = config_from_dict({"data": {**base, **needs}}).data
         assert (d.working_distance, d.downsample, d.saturation) == (4.0, 2, 0.9)
 
 
