@@ -37,7 +37,7 @@ import common  # noqa: E402
 TARGET_DEG, TARGET_DEPTH = 0.05, 1e-4
 #: the noise of 16-bit quantisation: a uniform error of one level in 65535
 NOISE_16BIT = 1.0 / (65535 * 12 ** 0.5)
-DATA = {"num_lights": 8, "albedo": "blobs", "light": "point", "reflectance": "lambert", "noise": 0.0, "seed": 0}
+DATA = {"num_lights": 8, "albedo": "blobs", "light_type": "point", "reflectance": "lambert", "noise": 0.0, "seed": 0}
 
 
 def make(data: dict):

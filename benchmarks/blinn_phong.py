@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-DATA = {"scene": "sphere", "num_lights": 8, "albedo": "blobs", "light": "point", "light_distance": 5.0,
+DATA = {"scene": "sphere", "num_lights": 8, "albedo": "blobs", "light_type": "point", "light_distance": 5.0,
         "reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0, "noise": 0.0, "seed": 0}
 #: (label, model, loss)
 VARIANTS = [

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-DATA = {"scene": "heightfield", "num_lights": 8, "albedo": "blobs", "light": "point", "light_distance": 5.0,
+DATA = {"scene": "heightfield", "num_lights": 8, "albedo": "blobs", "light_type": "point", "light_distance": 5.0,
         "noise": 0.01, "seed": 0}
 LOSSES = {"l2": {"data": "l2"}, "gm": {"data": "geman_mcclure"}}
 #: the acceptance: Geman–McClure within this factor of the shadow-free error …

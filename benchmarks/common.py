@@ -50,9 +50,9 @@ def setup_jax(cache: bool = True):
     import sfs_jax  # noqa: F401
 
     if cache:
-        from sfs_jax.cli import _setup_jax_cache
+        from sfs_jax.apps.commands import setup_jax_cache
 
-        _setup_jax_cache()
+        setup_jax_cache()
     return jax
 
 
@@ -217,12 +217,7 @@ def scene_and_config(data: dict, model: dict | None = None, fit: dict | None = N
     raw = {"data": {"format": "synthetic", **data}, "model": dict(model or {}), "fit": dict(fit or {}),
            "loss": dict(loss or {})}
     cfg = config_from_dict(raw)
-    d = cfg.data
-    scene = make_scene(scene=d.scene, size=d.size, num_lights=d.num_lights, light=d.light,
-                       light_radius=d.light_radius, light_distance=d.light_distance,
-                       light_polar_deg=d.light_polar_deg, reflectance=d.reflectance, specular=d.specular,
-                       shininess=d.shininess, albedo=d.albedo, noise=d.noise, noise_kind=d.noise_kind,
-                       shadows=d.shadows, seed=d.seed, channels=d.channels)
+    scene = make_scene(**cfg.data.scene_options())
     return scene, cfg, raw
 
 
@@ -269,7 +264,7 @@ def run_fit(scene, cfg, repeats: int = 3, transform=None, keep_result: bool = Fa
     :class:`~sfs_jax.driver.FitResult` under ``_result`` (not written to JSON: pop it)."""
     from sfs_jax.fitting import fit_scene
 
-    warm = cfg.fit.method != "baseline" and cfg.fit.solver in ("jaxopt_lm", "scipy_trf")
+    warm = cfg.fit.refine and cfg.fit.solver in ("jaxopt_lm", "scipy_trf")
     runs, first = [], None
     try:
         with (init_transform(transform) if transform else contextlib.nullcontext()):
@@ -321,7 +316,7 @@ def synthetic_fit(data: dict, model: dict | None = None, fit: dict | None = None
         return {**tags, "config": {"data": data, "model": model, "fit": fit, "loss": loss},
                 "failed": f"exception: {type(e).__name__}: {e}"[:300]}
     row = {**tags, "size": cfg.data.size, "num_lights": cfg.data.num_lights, "seed": cfg.data.seed,
-           "method": cfg.fit.method, "solver": None if cfg.fit.method == "baseline" else cfg.fit.solver,
+           "method": "lm" if cfg.fit.refine else "baseline", "solver": cfg.fit.solver if cfg.fit.refine else None,
            "mask_pixels": int(np.asarray(scene.mask).sum()), "config": raw}
     row.update(run_fit(scene, cfg, repeats=repeats, transform=transform, keep_result=keep_result))
     row["row_wall_s"] = time.perf_counter() - t0

@@ -23,13 +23,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-BASE = {"scene": "sphere", "num_lights": 8, "albedo": "blobs", "light": "point", "light_distance": 5.0,
+BASE = {"scene": "sphere", "num_lights": 8, "albedo": "blobs", "light_type": "point", "light_distance": 5.0,
         "reflectance": "lambert", "noise": 0.0, "seed": 0}
 PROBLEMS = {
     "point Lambert": ({}, {}),
-    "sphere Lambert": ({"light": "sphere", "light_radius": 0.5}, {}),
+    "sphere Lambert": ({"light_type": "sphere", "light_radius": 0.5}, {}),
     "point Blinn-Phong": ({"reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0}, {"reflectance": "blinn_phong"}),
-    "sphere Blinn-Phong": ({"light": "sphere", "light_radius": 0.5, "reflectance": "blinn_phong", "specular": 0.5,
+    "sphere Blinn-Phong": ({"light_type": "sphere", "light_radius": 0.5, "reflectance": "blinn_phong", "specular": 0.5,
                             "shininess": 30.0}, {"reflectance": "blinn_phong"}),
 }
 
@@ -91,7 +91,7 @@ def _key(size, problem):
 def problem_name(row) -> str | None:
     """Which PROBLEMS entry a speed_accuracy row solved."""
     d = row.get("config", {}).get("data", {})
-    light = "sphere" if d.get("light") == "sphere" else "point"
+    light = "sphere" if d.get("light_type") == "sphere" else "point"
     refl = "Blinn-Phong" if d.get("reflectance") == "blinn_phong" else "Lambert"
     return f"{light} {refl}"
 

@@ -39,17 +39,17 @@ ALBEDO_ORDER = {"uniform": 0, "per_pixel": 1}
 #: name → (make_scene options, generating model: light, reflectance[, albedo, ambient]); the
 #: scenes' albedo is textured (``blobs``: per pixel) and has no ambient offset unless they say so
 CASES = {
-    "point_lambert": ({"light": "point"}, ("point", "lambert")),
-    "point_lambert_uniform_albedo": ({"light": "point", "albedo": "uniform"}, ("point", "lambert", "uniform", False)),
-    "point_lambert_ambient": ({"light": "point", "ambient": 0.05}, ("point", "lambert", "per_pixel", True)),
-    "sphere_R0.3_lambert": ({"light": "sphere", "light_radius": 1.5, "light_distance": 5.0}, ("sphere", "lambert")),
-    "point_blinn_phong": ({"light": "point", "reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0},
+    "point_lambert": ({"light_type": "point"}, ("point", "lambert")),
+    "point_lambert_uniform_albedo": ({"light_type": "point", "albedo": "uniform"}, ("point", "lambert", "uniform", False)),
+    "point_lambert_ambient": ({"light_type": "point", "ambient": 0.05}, ("point", "lambert", "per_pixel", True)),
+    "sphere_R0.3_lambert": ({"light_type": "sphere", "light_radius": 1.5, "light_distance": 5.0}, ("sphere", "lambert")),
+    "point_blinn_phong": ({"light_type": "point", "reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0},
                           ("point", "blinn_phong")),
-    "directional_lambert": ({"light": "directional"}, ("directional", "lambert")),
-    "spot_lambert": ({"light": "spot"}, ("spot", "lambert")),
+    "directional_lambert": ({"light_type": "directional"}, ("directional", "lambert")),
+    "spot_lambert": ({"light_type": "spot"}, ("spot", "lambert")),
     # a rig that declares its disc lights (R/d = 0.3): auto climbs from their point limit
-    "disc_R0.3_lambert": ({"light": "disc", "light_radius": 1.5, "light_distance": 5.0}, ("disc", "lambert")),
-    "sphere_R0.3_blinn_phong": ({"light": "sphere", "light_radius": 1.5, "light_distance": 5.0,
+    "disc_R0.3_lambert": ({"light_type": "disc", "light_radius": 1.5, "light_distance": 5.0}, ("disc", "lambert")),
+    "sphere_R0.3_blinn_phong": ({"light_type": "sphere", "light_radius": 1.5, "light_distance": 5.0,
                                  "reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0},
                                 ("sphere", "blinn_phong")),
 }

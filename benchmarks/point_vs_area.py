@@ -1,6 +1,6 @@
 """How far do point ("pinhole") lights deviate from area lights, and what does the point
 approximation cost a fit?  (issue 5, the research notes' open question; the analysis is
-``sfs_jax.rig``, the same as ``sfs-jax rig``.)
+``sfs_jax.apps.rig``, the same as ``sfs-jax rig``.)
 
     python benchmarks/point_vs_area.py --quick    # 6 R/d values, 32² (~3 min on 2 cores)
     python benchmarks/point_vs_area.py            # 12 R/d values, 48²
@@ -41,7 +41,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from sfs_jax import lights as L  # noqa: E402
-from sfs_jax import rig as R  # noqa: E402
+from sfs_jax.apps import rig as R  # noqa: E402
 
 TOL_DEG = 0.5
 SEED = 0  # the scenes are noise-free and deterministic; recorded for the standard

@@ -1,6 +1,6 @@
 """Real-data benchmark: every config for the shared data sets (DiLiGenT ball, UW gray / cat /
 owl, the Mitsuba renders), each fitted as its config says and as plain least squares
-(``fit.method: baseline``), with the mean and median angular error against the ground-truth
+(``fit.refine: false``), with the mean and median angular error against the ground-truth
 normals, the fit and compile times and the LM steps.
 
     python benchmarks/real_data.py [NAME ...] [--out runs/real_data] [--no-outputs]
@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-CONFIGS = ROOT / "configs"
+CONFIGS = ROOT / "configs" / "fit"
 RESULTS = Path(__file__).parent / "results" / "real_data.json"
 
 #: (name, config, overrides): cheapest first, the full-resolution ball last
@@ -77,9 +77,9 @@ def run_one(name: str, config: str, overrides: list, out_root: Path | None) -> d
     t0 = time.perf_counter()
     scene = load_scene(cfg)
     load_s = time.perf_counter() - t0
-    base_cfg = load_config(CONFIGS / config, overrides + ["fit.method=baseline"])
+    base_cfg = load_config(CONFIGS / config, overrides + ["fit.refine=false"])
     base = fit_scene(scene, base_cfg, log=None)
-    res = base if cfg.fit.method == "baseline" else fit_scene(scene, cfg, log=lambda s: print(f"  {name}: {s.strip()}"))
+    res = base if not cfg.fit.refine else fit_scene(scene, cfg, log=lambda s: print(f"  {name}: {s.strip()}"))
     if out_root is not None:
         write_outputs(res, scene, cfg, out_root / name.replace("@", "_ds"), overwrite=True, extra_report={"load_s": load_s})
     bm, bmed = _errors(base.metrics)
@@ -87,10 +87,10 @@ def run_one(name: str, config: str, overrides: list, out_root: Path | None) -> d
     return {
         "name": name, "date": datetime.datetime.now().isoformat(timespec="seconds"),
         # rows of earlier runs are kept beside new ones: each says what code measured it
-        "commit": common.git_commit(), "uncommitted": common.git_dirty(), "config": f"configs/{config}", "overrides": overrides,
+        "commit": common.git_commit(), "uncommitted": common.git_dirty(), "config": f"configs/fit/{config}", "overrides": overrides,
         "images": scene.num_images, "height": scene.shape[0], "width": scene.shape[1],
         "mask_pixels": int(scene.mask.sum()), "light": res.model["light"], "reflectance": res.model["reflectance"],
-        "method": cfg.fit.method, "gamma": cfg.data.gamma, "response": cfg.data.response,
+        "method": "lm" if cfg.fit.refine else "baseline", "gamma": cfg.data.gamma, "response": cfg.data.response,
         "baseline_mean_deg": bm, "baseline_median_deg": bmed, "mean_deg": fm, "median_deg": fmed,
         "model_mean_deg": res.metrics.get("model_mean_angular_error_deg"),
         "depth_rmse_after_shift": res.metrics.get("depth_rmse_after_shift"),
@@ -151,9 +151,9 @@ def main(argv=None) -> int:
     if bad:
         print(f"unknown run(s) {bad}; choose from {sorted(known)}", file=sys.stderr)
         return 2
-    from sfs_jax.cli import _setup_jax_cache
+    from sfs_jax.apps.commands import setup_jax_cache
 
-    _setup_jax_cache()  # reruns reuse the compiled fits
+    setup_jax_cache()  # reruns reuse the compiled fits
     runs = [r for r in RUNS if not args.names or r[0] in args.names]
     out_root = None if args.no_outputs else Path(args.out)
     rows = []

@@ -9,7 +9,7 @@
 
 Scene: the synthetic sphere (``data.scene: sphere``, blob albedo, 8 lights on a ring 5 units
 from the object, noise-free), L2 data term, the fit started from least squares + integration.
-Methods: least squares + integration (``fit.method: baseline``); sfs_jax's structured LM with
+Methods: least squares + integration (``fit.refine: false``); sfs_jax's structured LM with
 point and with sphere lights (radius 0.5, known), Lambert and Blinn–Phong (specular strength and
 shininess free), with and without coarse-to-fine (``fit.coarse_to_fine``, down to a 16² coarsest level, when the key exists); every
 ``fit.solver`` (lm_generic, gauss_newton, dogleg, jaxopt_lm, scipy_trf — scipy ``least_squares``
@@ -32,15 +32,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-BASE_DATA = {"scene": "sphere", "num_lights": 8, "albedo": "blobs", "light": "point", "light_distance": 5.0,
+BASE_DATA = {"scene": "sphere", "num_lights": 8, "albedo": "blobs", "light_type": "point", "light_distance": 5.0,
              "reflectance": "lambert", "noise": 0.0, "seed": 0}
-SPHERE = {"light": "sphere", "light_radius": 0.5}
+SPHERE = {"light_type": "sphere", "light_radius": 0.5}
 BP_DATA = {"reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0}
 BP_MODEL = {"reflectance": "blinn_phong"}
 
 #: (label, family, data overrides, model, fit); family groups the markers in the chart
 VARIANTS = [
-    ("LS + integration", "baseline", {}, {}, {"method": "baseline"}),
+    ("LS + integration", "baseline", {}, {}, {"refine": False}),
     ("lm point Lambert", "sfs_jax lm", {}, {}, {"solver": "lm"}),
     ("lm sphere Lambert", "sfs_jax lm", SPHERE, {}, {"solver": "lm"}),
     ("lm point Blinn-Phong", "sfs_jax lm", BP_DATA, BP_MODEL, {"solver": "lm"}),

@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 SIZE = 64
-BASE = {"scene": "sphere", "size": SIZE, "num_lights": 8, "albedo": "blobs", "light": "point", "light_distance": 5.0,
+BASE = {"scene": "sphere", "size": SIZE, "num_lights": 8, "albedo": "blobs", "light_type": "point", "light_distance": 5.0,
         "noise": 0.0, "seed": 0}
 L2 = {"data": "l2"}
 GM = {"data": "geman_mcclure"}
@@ -77,7 +77,7 @@ def light_size(quick):
         for d in dists:
             for q in ratios:
                 yield Cell("light_size", panel, "light radius / distance", q, "light distance", d,
-                           {**BASE, "light": "sphere", "light_radius": q * d, "light_distance": d}, model, {}, L2)
+                           {**BASE, "light_type": "sphere", "light_radius": q * d, "light_distance": d}, model, {}, L2)
 
 
 def noise_lights(quick):

@@ -11,7 +11,7 @@ from .camera import OrthographicCamera, PinholeCamera
 from .config import Config, ConfigError, config_from_dict
 from .driver import FitResult
 from .fitting import fit_scene
-from .lights import DirectionalLight, Light, PointLight
+from .lights import DirectionalLight, Light, PointLight, stack
 from .scene import DataError, Scene
 
 __all__ = ["fit", "as_lights"]
@@ -47,7 +47,7 @@ def as_lights(lights, num_images: int, kind: str = "directional", intensity=1.0)
         if (norm < 1e-12).any():
             raise DataError(f"light direction {int(np.argmin(norm))} has zero length: give a direction towards the light")
         return DirectionalLight(arr / norm[:, None], inten)
-    return PointLight(arr, inten)
+    return stack([PointLight(p, i) for p, i in zip(arr, inten)])
 
 
 def _default_camera(shape, kind: str):

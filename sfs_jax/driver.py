@@ -67,7 +67,7 @@ def fit_inputs(scene: Scene, cfg: Config, log: Callable | None = print, verbose:
     stage_cfgs = cfg.fit.stages or default_stages(cfg)
     reports = []
     t0 = time.perf_counter()
-    levels = [scene] if (cfg.fit.method == "baseline" or init_params is not None) else \
+    levels = [scene] if (not cfg.fit.refine or init_params is not None) else \
         pyramid(scene, cfg.fit.coarse_to_fine)
     if init_params is not None:
         template = as_dtype(crop_params(init_params, box), dtype)
@@ -80,7 +80,7 @@ def fit_inputs(scene: Scene, cfg: Config, log: Callable | None = print, verbose:
     init["levels"] = [list(s.shape) for s in levels]
     start_depth = np.asarray(template.depth) if len(levels) == 1 else None
     ps_normals = init.pop("normals", None)
-    if cfg.fit.method == "baseline":
+    if not cfg.fit.refine:
         params = template
     else:
         start_median = float(np.median(np.asarray(template.depth)[np.asarray(levels[0].mask, bool)]))
@@ -104,7 +104,7 @@ def fit_inputs(scene: Scene, cfg: Config, log: Callable | None = print, verbose:
     pred = np.asarray(as_channels(render(params, as_dtype(scene.camera, dtype), mask), scene.images))
     depth = np.asarray(params.depth, np.float32)
     normals = np.asarray(normals_from_depth(as_dtype(scene.camera, dtype), params.depth, mask), np.float32)
-    if cfg.fit.method == "baseline" and ps_normals is not None:
+    if not cfg.fit.refine and ps_normals is not None:
         # plain least squares: its normals as solved, not re-derived from the integrated depth
         normals = np.where(scene.mask[..., None], np.asarray(ps_normals, np.float32), normals)
     albedo = np.asarray(jnp.broadcast_to(params.material.albedo, scene.shape + params.material.albedo.shape[2:]), np.float32)

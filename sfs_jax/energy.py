@@ -31,6 +31,7 @@ from .geometry import (
 )
 from .losses import robust_residual, smoothness_residuals
 from .render import SceneParams, as_channels, shade_images
+from .variables import ALL_VARS, GLOBAL_VARS, PIXEL_FIELDS  # the names, JAX-free (the config checks them)
 
 __all__ = [
     "PIXEL_FIELDS",
@@ -55,21 +56,6 @@ __all__ = [
     "prior_residuals",
     "data_residuals_local",
 ]
-
-#: variables that live on the pixel grid (handled by the structured step)
-PIXEL_FIELDS = ("depth", "albedo", "specular")
-#: variables shared by all pixels (lights and global material)
-GLOBAL_VARS = (
-    "shininess",
-    "ambient",
-    "gain",
-    "light_intensity",
-    "light_position",
-    "light_axis",
-    "light_exponent",
-    "light_radius",
-)
-ALL_VARS = PIXEL_FIELDS + GLOBAL_VARS
 
 
 def _softplus_inv(x):

@@ -88,7 +88,7 @@ def initial_params(scene: Scene, cfg: Config, lights, log: Callable | None = Non
             nearest = jnp.min(jnp.where(mask, depth, jnp.inf))
             depth = depth + jnp.maximum(0.0, 0.1 * z0 - nearest)
         depth = jnp.where(mask, depth, z0)
-        info["normals"] = normals  # the least-squares normals: fit.method baseline's result
+        info["normals"] = normals  # the least-squares normals: the result of fit.refine: false
     depth = jnp.where(mask & jnp.isfinite(depth) & (depth > 0), depth, z0)
     if scene.known_depth is not None:
         depth, info["depth_prior_alignment"] = _align_to_known_depth(depth, scene)
@@ -303,7 +303,7 @@ def start_distance(scene: Scene, cfg: Config, lights, log: Callable | None = Non
     wd = working_distance(scene, cfg, lights, _without_highlights(jnp.asarray(scene.images), valid, cfg))
     factors = {"estimated": DISTANCE_TRIALS, "data.working_distance": GIVEN_DISTANCE_TRIALS}.get(
         wd.get("key", wd["source"]))
-    if factors and cfg.fit.method == "lm" and observes_scale(scene, lights):
+    if factors and cfg.fit.refine and observes_scale(scene, lights):
         first = (cfg.fit.stages or default_stages(cfg))[0]
         steps = max(first.max_steps or cfg.fit.max_steps, DISTANCE_TRIAL_STEPS)
         # the data term alone: a smoothness prior trades the depth scale for a smoother albedo

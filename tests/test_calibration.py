@@ -147,7 +147,7 @@ def lambert_sphere():
 
     size = 96
     cam = OrthographicCamera(2.0 / size, (size - 1) / 2.0, (size - 1) / 2.0)
-    s = make_scene(scene="sphere", size=size, num_lights=8, light="directional", camera=cam, dtype=np.float64)
+    s = make_scene(scene="sphere", size=size, num_lights=8, light_type="directional", camera=cam, dtype=np.float64)
     return s, np.asarray(s.lights.direction)
 
 
@@ -228,7 +228,7 @@ def test_cli_calibrate_response(tmp_path, capsys):
     config's own gamma and downsample (it calibrates the files as stored); errors are one line, exit 2."""
     import json
 
-    from sfs_jax.cli import main
+    from sfs_jax.apps.cli import main
 
     cfg = _sphere_folder(tmp_path / "sphere", 1.8)
     out = tmp_path / "cal"
@@ -241,7 +241,7 @@ def test_cli_calibrate_response(tmp_path, capsys):
     assert main(["calibrate", "response", str(cfg), "--out", str(out)]) == 2  # exists, no --overwrite
     err = capsys.readouterr().err
     assert "--overwrite" in err and err.count("\n") == 1
-    demo = Path(__file__).resolve().parents[1] / "configs" / "demo.yaml"
+    demo = Path(__file__).resolve().parents[1] / "configs" / "fit" / "demo.yaml"
     assert main(["calibrate", "response", str(demo), "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert "matte sphere" in err and err.count("\n") == 1 and not (tmp_path / "x").exists()

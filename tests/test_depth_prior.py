@@ -185,7 +185,7 @@ def test_problem_holds_the_prior_without_nans():
     from sfs_jax.camera import OrthographicCamera
 
     cam = OrthographicCamera(2.6 / 16, 7.5, 7.5)
-    sc = make_scene("sphere", size=16, num_lights=4, light="directional", camera=cam)
+    sc = make_scene("sphere", size=16, num_lights=4, light_type="directional", camera=cam)
     cfg = config_from_dict({"fit": {"init": "truth"}})
     template = truth_start(sc, cfg)
     plain = build_problem(sc, cfg, template, ("depth",))
@@ -229,7 +229,7 @@ def test_known_depths_fix_the_scale_directional_lights_do_not_observe():
     fit ends 25 % off in depth; known depths at 1 % of the pixels (3 of 316) bring it to the
     true scale.  The prior's energy term does it alone too: from the truth × 1.2 (no start
     alignment) the plain fit stays 20 % off and the prior's fit lands on the truth."""
-    sc = make_scene("sphere", size=24, num_lights=6, light="directional", albedo="blobs")
+    sc = make_scene("sphere", size=24, num_lights=6, light_type="directional", albedo="blobs")
     zmed = float(np.median(sc.truth.depth[sc.mask]))
     prior = {"fraction": 0.01}
     plain, _ = _scale_fit(sc, init_depth=1.25 * zmed)
@@ -252,13 +252,13 @@ def test_known_depths_fix_the_scale_directional_lights_do_not_observe():
 def test_report_says_how_the_prior_was_used(tmp_path, sphere16):
     from sfs_jax.outputs import build_report
 
-    cfg = config_from_dict({"fit": {"method": "baseline"}, "depth_prior": {"fraction": 0.05}})
+    cfg = config_from_dict({"fit": {"refine": False}, "depth_prior": {"fraction": 0.05}})
     res = fit_scene(sphere16, cfg, log=None)
     rep = json.loads(json.dumps(build_report(res, sphere16)))
     dp = rep["depth_prior"]
     assert dp["known_depths"] == round(0.05 * sphere16.mask.sum()) and dp["weight"] == 100.0
     assert dp["rmse"] >= 0 and "fraction" in dp["source"]
-    plain = fit_scene(sphere16, config_from_dict({"fit": {"method": "baseline"}}), log=None)
+    plain = fit_scene(sphere16, config_from_dict({"fit": {"refine": False}}), log=None)
     assert "depth_prior" not in build_report(plain, sphere16)
 
 

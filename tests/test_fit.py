@@ -75,7 +75,7 @@ def _depth_problems(camera, dtype):
     cam = OrthographicCamera(2.6 / 16, 7.5, 7.5) if camera == "orthographic" else None
     with jax.enable_x64(True):
         sc = make_scene(scene="sphere", size=16, num_lights=4, albedo="blobs", camera=cam,
-                        light="directional" if cam else "point", dtype=np.float64)
+                        light_type="directional" if cam else "point", dtype=np.float64)
     out = []
     for solver in ("lm", "lm_generic"):
         cfg = _cfg(data={"size": 16}, fit={"solver": solver, "init": "truth", "dtype": dtype})
@@ -139,7 +139,7 @@ def test_float32_robust_fit_with_x64_enabled_stays_float32(sphere32):
 
 
 def test_fit_improves_on_baseline_and_is_deterministic(sphere32):
-    base = fit_scene(sphere32, _cfg(fit={"method": "baseline"}), log=None)
+    base = fit_scene(sphere32, _cfg(fit={"refine": False}), log=None)
     fit1 = fit_scene(sphere32, _cfg(), log=None)
     fit2 = fit_scene(sphere32, _cfg(), log=None)
     assert fit1.metrics["model_mean_angular_error_deg"] < 0.5 * base.metrics["model_mean_angular_error_deg"]

@@ -114,7 +114,7 @@ def test_round_trip_through_a_rotated_camera(written):
 
 
 def test_spot_and_sphere_emitters(tmp_path):
-    scene = make_scene("sphere", size=16, num_lights=2, light="spot")
+    scene = make_scene("sphere", size=16, num_lights=2, light_type="spot")
     axes = np.asarray(scene.lights.falloff.axis, np.float64)
     R = rotation(-0.5, 0.2, 0.1)
     got = load_mitsuba(write_mitsuba(tmp_path / "spot", scene, "spot", R, axes=axes))

@@ -21,10 +21,10 @@ def _cfg(data: dict, **sections):
 
 
 def test_diligent_ball_least_squares_baseline():
-    """fit.method: baseline is Woodham least squares on the 16-bit images: 4.29° mean error on
+    """fit.refine: false is Woodham least squares on the 16-bit images: 4.29° mean error on
     the ball (the loader's integrity figure; the published one is 4.10°)."""
     cfg = _cfg({"format": "diligent", "path": str(shared_data_dir("diligent", "ballPNG"))},
-               fit={"method": "baseline"})
+               fit={"refine": False})
     scene = load_scene(cfg)
     res = fit_scene(scene, cfg, log=None)
     err = res.metrics["mean_angular_error_deg"]
@@ -46,7 +46,7 @@ def test_mitsuba_sphere_point_fit_beats_least_squares(mitsuba_sphere_point):
     gets the normals to within 1° and below the start (measured at 64x64: 0.79° vs 1.33°)."""
     data, scene = mitsuba_sphere_point
     at = {"init_depth": 5.0}  # the distance the renderer placed the sphere at (scene.json args.cam_dist)
-    base = fit_scene(scene, _cfg(data, fit={**at, "method": "baseline"}), log=None)
+    base = fit_scene(scene, _cfg(data, fit={**at, "refine": False}), log=None)
     cfg = _cfg(data, loss={"data": "l2"}, fit={**at, "max_steps": 40})
     res = fit_scene(scene, cfg, log=None)
     ls, fit = base.metrics["mean_angular_error_deg"], res.metrics["mean_angular_error_deg"]
@@ -70,7 +70,7 @@ def test_shipped_real_data_config_makes_an_albedo_runaway_cost_more_than_the_dat
     from sfs_jax.start import initial_params
 
     shared_data_dir()
-    cfg = load_config(REPO / "configs" / config, ["data.downsample=4"])
+    cfg = load_config(REPO / "configs" / "fit" / config, ["data.downsample=4"])
     scene, _ = crop_to_mask(load_scene(cfg))
     lights = model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init)
     template, _ = initial_params(scene, cfg, lights)
@@ -88,7 +88,7 @@ def test_shipped_real_data_config_makes_an_albedo_runaway_cost_more_than_the_dat
 
 
 def test_diligent_ball_calibrated_response_lowers_least_squares_error():
-    """configs/diligent_ball.yaml's data.gamma (the ball's own exponent from its mask-fitted
+    """configs/fit/diligent_ball.yaml's data.gamma (the ball's own exponent from its mask-fitted
     sphere, not Normal_gt) lowers least squares at downsample 4: measured 2.21° against 2.85°
     with the files as stored.  (2.50° and 3.11° before 620d1b3: the specular-compensated start
     now stops where a round explains the images worse, here after the first round, whose
@@ -98,7 +98,7 @@ def test_diligent_ball_calibrated_response_lowers_least_squares_error():
     shared_data_dir("diligent", "ballPNG")
     errs = {}
     for name, extra in (("gamma", []), ("linear", ["data.gamma=null"])):
-        cfg = load_config(REPO / "configs" / "diligent_ball.yaml", ["data.downsample=4", "fit.method=baseline", *extra])
+        cfg = load_config(REPO / "configs" / "fit" / "diligent_ball.yaml", ["data.downsample=4", "fit.refine=false", *extra])
         errs[name] = fit_scene(load_scene(cfg), cfg, log=None).metrics["mean_angular_error_deg"]
     assert errs["gamma"] < 2.4 and errs["linear"] - errs["gamma"] > 0.4, errs
 
@@ -110,15 +110,15 @@ BOUND_UW_GRAY_DS4 = 3.8
 
 @pytest.mark.slow
 def test_uw_gray_shipped_config_beats_least_squares():
-    """configs/uw_gray.yaml (Blinn–Phong, coarse to fine) at downsample 4 against the sphere
+    """configs/fit/uw_gray.yaml (Blinn–Phong, coarse to fine) at downsample 4 against the sphere
     fitted to the mask: below least squares and within the bound measured at this size
     (benchmarks/real_data.py measures 512x340 and 256x170; the target there is 4°)."""
     from sfs_jax.config import load_config
 
     shared_data_dir("uw_psm")
-    cfg = load_config(REPO / "configs" / "uw_gray.yaml", ["data.downsample=4"])
+    cfg = load_config(REPO / "configs" / "fit" / "uw_gray.yaml", ["data.downsample=4"])
     scene = load_scene(cfg)
-    base = fit_scene(scene, load_config(REPO / "configs" / "uw_gray.yaml", ["data.downsample=4", "fit.method=baseline"]),
+    base = fit_scene(scene, load_config(REPO / "configs" / "fit" / "uw_gray.yaml", ["data.downsample=4", "fit.refine=false"]),
                      log=None)
     res = fit_scene(scene, cfg, log=None)
     ls, fit = base.metrics["mean_angular_error_deg"], res.metrics["mean_angular_error_deg"]

@@ -234,9 +234,9 @@ def test_auto_picks_a_grey_albedo_for_a_grey_object_in_colour_images_and_rgb_for
 def test_auto_climbs_from_the_point_limit_to_declared_disc_lights_only_where_they_are_large():
     """A rig that declares disc lights: their point limit (centre, emitter cosine) first, the
     declared discs as the rung (R/d = 0.3: kept, and nearer the surface than the point limit)."""
-    small = _select(light="disc", light_radius=0.05, light_distance=5.0)
+    small = _select(light_type="disc", light_radius=0.05, light_distance=5.0)
     assert small.model["light"] == "point", ladder_table(small.model["ladder"])
-    large = _select(light="disc", light_radius=1.5, light_distance=5.0)
+    large = _select(light_type="disc", light_radius=1.5, light_distance=5.0)
     table = ladder_table(large.model["ladder"])
     assert large.model["light"] == "disc", table
     assert "the declared area lights" in table
@@ -248,7 +248,7 @@ def test_auto_climbs_from_the_point_limit_to_declared_disc_lights_only_where_the
 
 @pytest.mark.slow
 def test_auto_picks_the_sphere_model_for_large_area_lights():
-    res = _select(light="sphere", light_radius=1.5, light_distance=5.0)
+    res = _select(light_type="sphere", light_radius=1.5, light_distance=5.0)
     assert res.model["light"] == "sphere", ladder_table(res.model["ladder"])
     assert res.model["reflectance"] == "lambert"
     assert float(jnp.min(res.params.lights.radius)) > 0.5
@@ -291,7 +291,7 @@ def test_a_rung_whose_full_fit_has_no_finite_energy_is_dropped_not_raised(monkey
 def test_cli_auto_prints_the_ladder_and_reports_what_it_fitted(tmp_path, capsys):
     import json
 
-    from sfs_jax.cli import main
+    from sfs_jax.apps.cli import main
 
     cfg = tmp_path / "auto.yaml"
     cfg.write_text("data: {format: synthetic, scene: sphere, size: 32, num_lights: 8, albedo: blobs, noise: 0.002}\n"

@@ -142,7 +142,7 @@ def test_fit_with_the_spot_model_from_a_measured_distance():
     s = load_mitsuba(folder, use_shadow_mask=False, full_coverage_only=False)
     cfg = config_from_dict({"data": {"format": "mitsuba", "path": str(folder)},
                             "model": {"light": "spot", "reflectance": "lambert"},
-                            "fit": {"method": "lm", "init": "baseline", "init_depth": WORKING_DISTANCE,
+                            "fit": {"refine": True, "init": "baseline", "init_depth": WORKING_DISTANCE,
                                     "max_steps": 40},
                             "loss": {"data": "geman_mcclure", "eta": 0.05}})
     res = fit_scene(s, cfg, log=None)

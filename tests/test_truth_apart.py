@@ -128,7 +128,7 @@ def test_working_distance_sources():
     cfg = config_from_dict({"data": {"size": 16, "working_distance": 4.0}})
     assert working_distance(scene.inputs(), cfg, scene.lights) == {"value": 4.0, "source": "config",
                                                                    "key": "data.working_distance"}
-    d = make_scene(size=16, light="directional")
+    d = make_scene(size=16, light_type="directional")
     cfg = config_from_dict({"data": {"size": 16}})
     assert working_distance(d.inputs(), cfg, d.lights)["source"].startswith("default")
 
