@@ -285,6 +285,15 @@ class ModelConfig(StrictModel):
     specular_init: float = Field(0.1, ge=0.0)
 
 
+def yaml_switch(v):
+    """A switch of "auto"/"on"/"off": YAML 1.1 reads a bare ``on``/``off`` as true/false, which
+    is refused with the quoted spelling (a boolean would read as either)."""
+    if isinstance(v, bool):
+        word = "on" if v else "off"
+        raise ValueError(f"YAML reads a bare {word} as a boolean: write \"{word}\" in quotes (or auto)")
+    return v
+
+
 class StageConfig(StrictModel):
     name: str = "stage"
     free: list[str] = ["depth", "albedo"]
@@ -298,6 +307,11 @@ class StageConfig(StrictModel):
     #: a robust stage preceded by stages at larger η (graduated non-convexity): "on", "off", or
     #: "auto" (when the fit so far leaves outliers; see ``loss.gnc``)
     gnc: Literal["auto", "on", "off"] = "off"
+
+    @field_validator("gnc", mode="before")
+    @classmethod
+    def _yaml_switch(cls, v):
+        return yaml_switch(v)
 
     @field_validator("free")
     @classmethod
@@ -357,6 +371,11 @@ class LossConfig(StrictModel):
     #: (observations the model lacks, e.g. cast shadows, which can leave the L2 fit in a basin
     #: a Geman–McClure fit at η alone does not leave); "on": always; "off": never
     gnc: Literal["auto", "on", "off"] = "auto"
+
+    @field_validator("gnc", mode="before")
+    @classmethod
+    def _yaml_switch(cls, v):
+        return yaml_switch(v)
 
     @field_validator("anneal_lambda")
     @classmethod

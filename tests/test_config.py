@@ -4,6 +4,7 @@ import ast
 from pathlib import Path
 
 import pytest
+import yaml
 
 from sfs_jax.config import (
     DATA_FORMATS,
@@ -69,7 +70,7 @@ def test_load_config_errors(tmp_path):
 
 
 def test_every_shipped_config_is_valid():
-    from sfs_jax.rig import load_rig
+    from sfs_jax.apps.rig import load_rig
 
     paths = sorted(CONFIGS.glob("*/*.yaml"))
     assert any(p.name == "demo.yaml" for p in paths)
@@ -245,3 +246,11 @@ def test_free_variable_names_are_the_energys():
     from sfs_jax.config import FREE_VARIABLES
 
     assert FREE_VARIABLES == energy.ALL_VARS == energy.PIXEL_FIELDS + energy.GLOBAL_VARS
+
+
+def test_a_bare_yaml_on_for_a_switch_names_the_quoted_spelling():
+    """YAML 1.1 reads ``gnc: on`` as true: the error says to quote it."""
+    for text, word in (("loss: {gnc: on}", "on"), ("fit: {stages: [{free: [depth], gnc: off}]}", "off")):
+        with pytest.raises(ConfigError, match=f'write "{word}" in quotes'):
+            config_from_dict(yaml.safe_load(text))
+    assert config_from_dict(yaml.safe_load('loss: {gnc: "on"}')).loss.gnc == "on"
