@@ -32,11 +32,22 @@ import tempfile
 from pathlib import Path
 
 import equinox as eqx
+import imageio.v3 as iio
 import jax
+import jax.numpy as jnp
 import numpy as np
+import yaml
 
+from .camera import backproject
+from .geometry import normals_from_depth
+from .lights import num_lights
 from .metrics import angular_error_deg
 from .stages import termination
+
+try:
+    import resource  # peak memory in the report; Unix only
+except ImportError:  # pragma: no cover - Windows
+    resource = None
 
 __all__ = [
     "write_outputs",
@@ -51,6 +62,10 @@ __all__ = [
     "residual_rms",
     "contact_sheet",
     "to_jsonable",
+    "write_json",
+    "write_depth_outputs",
+    "build_report",
+    "machine",
 ]
 
 
@@ -133,7 +148,8 @@ def to_jsonable(x):
     return str(x)
 
 
-def _write_json(path: Path, obj):
+def write_json(path: Path, obj):
+    """``obj`` as strict JSON (:func:`to_jsonable`, indented) in ``path``."""
     path.write_text(json.dumps(to_jsonable(obj), indent=2, allow_nan=False) + "\n")
 
 
@@ -161,8 +177,6 @@ def _unstack(lights, k: int, i: int):
 def lights_to_json(lights) -> dict:
     """``{"frame": ..., "lights": [one entry per light]}`` for a stacked light module (see
     :func:`sfs_jax.lights.stack`); each entry is :func:`module_to_json` of that light."""
-    from .lights import num_lights
-
     k = num_lights(lights)
     return {
         "frame": "opencv camera frame: x right, y down, z forward; lengths in scene units",
@@ -235,6 +249,7 @@ def residual_rms(predicted, observed, mask) -> np.ndarray:
 def _colormap_rgba(values, cmap: str = "viridis") -> np.ndarray:
     """A scalar map (H, W) through a matplotlib colormap over its finite range (the minimum,
     e.g. the nearest depth, darkest), uint8 RGBA with alpha 0 (and black) where it is NaN."""
+    # lazy: matplotlib adds 0.8 s to this module's 4 s import; only the PNG writers need it
     import matplotlib
 
     v = np.asarray(values, np.float64)
@@ -247,14 +262,13 @@ def _colormap_rgba(values, cmap: str = "viridis") -> np.ndarray:
 
 
 def _save_png(path: Path, image_uint8):
-    import imageio.v3 as iio
-
     iio.imwrite(path, image_uint8, extension=".png")
 
 
 def _save_figure_map(path: Path, values, title: str, colorbar_label: str, cmap: str = "magma"):
     """A scalar map with a colorbar and a title, rendered off-screen (matplotlib's Agg canvas
     via the object API: no pyplot, so the caller's backend and figures are untouched)."""
+    # lazy: matplotlib adds 0.8 s to this module's 4 s import; only the PNG writers need it
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -299,10 +313,6 @@ def mesh_from_depth(camera, depth, mask):
 
     Returns ``vertices`` (N, 3) float32 in row-major pixel order, ``faces`` (F, 3) int32 and
     ``index`` (H, W) int, the vertex of each pixel (−1 outside the mask)."""
-    import jax.numpy as jnp
-
-    from .camera import backproject
-
     m = np.asarray(mask, bool)
     z = np.where(m, np.asarray(depth, np.float64), 1.0)
     points = np.asarray(backproject(camera, jnp.asarray(z, jnp.float32)), np.float32)
@@ -353,7 +363,9 @@ def write_ply(path, vertices, faces, colors=None, normals=None, comments=()):
 # --------------------------------------------------------------------------- report
 
 
-def _machine() -> dict:
+def machine() -> dict:
+    """Where the outputs were computed: platform, Python, CPUs, JAX backend and devices, package
+    versions and the peak resident memory so far (MiB, Unix)."""
     versions = {}
     for name in ("jax", "jaxlib", "optimistix", "equinox", "lineax", "numpy"):
         try:
@@ -368,13 +380,9 @@ def _machine() -> dict:
         "devices": [str(d) for d in jax.devices()],
         "versions": versions,
     }
-    try:
-        import resource
-
+    if resource is not None:
         kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
         out["peak_rss_mib"] = kib / 1024.0
-    except (ImportError, OSError):
-        pass
     return out
 
 
@@ -404,7 +412,7 @@ def build_report(result, scene, extra_report: dict | None = None) -> dict:
         "model": {k: v for k, v in result.model.items() if k != "ladder"},
         "model_ladder": list(result.model.get("ladder", [])),
         "init": dict(result.init),
-        "machine": _machine(),
+        "machine": machine(),
     }
     if getattr(result, "depth_prior", None) is not None:
         # the partial-depth prior: known depths used and the fit's RMSE against them
@@ -452,8 +460,6 @@ def _write_mesh(d: Path, result, scene, mask):
 
 
 def _write_config(d: Path, cfg):
-    import yaml
-
     (d / "config.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
 
 
@@ -470,14 +476,14 @@ def write_outputs(result, scene, cfg, out_dir, overwrite: bool = False, extra_re
     report = build_report(result, scene, extra_report)
     with atomic_output_dir(out_dir, overwrite) as d:
         _write_arrays(d, result, mask)
-        _write_json(d / "lights.json", lights_to_json(result.params.lights))
+        write_json(d / "lights.json", lights_to_json(result.params.lights))
         if cfg.output.png:
             _write_pngs(d, result, scene, mask)
         if cfg.output.ply:
             _write_mesh(d, result, scene, mask)
         _write_config(d, cfg)
         report["files"] = sorted(p.name for p in d.iterdir()) + ["report.json"]
-        _write_json(d / "report.json", report)
+        write_json(d / "report.json", report)
     return out_dir
 
 
@@ -497,21 +503,17 @@ def write_images_npy(images, out_dir, overwrite: bool = False) -> Path:
 def write_depth_outputs(depth, mask, camera, out_dir, overwrite: bool = False, report: dict | None = None) -> Path:
     """Outputs of ``sfs-jax integrate``, atomically: ``depth.npy`` (NaN outside the mask),
     ``depth.png``, ``mesh.ply`` and ``report.json``.  Returns ``out_dir``."""
-    from .geometry import normals_from_depth
-
     out_dir = Path(out_dir)
     mask = np.asarray(mask, bool)
     depth = np.asarray(depth, np.float32)
     with atomic_output_dir(out_dir, overwrite) as d:
         _save_npy(d / "depth.npy", _masked(depth, mask))
         _save_png(d / "depth.png", _colormap_rgba(_masked(depth, mask)))
-        import jax.numpy as jnp
-
         z = np.where(mask, depth, np.nanmedian(depth[mask]))
         normals = np.asarray(normals_from_depth(camera, jnp.asarray(z), jnp.asarray(mask)))
         vertices, faces, _ = mesh_from_depth(camera, z, mask)
         write_ply(d / "mesh.ply", vertices, faces, normals=normals[mask],
                   comments=("sfs_jax integrated depth map: one vertex per in-mask pixel",
                             "camera frame (OpenCV): x right, y down, z forward"))
-        _write_json(d / "report.json", {**(report or {}), "machine": _machine()})
+        write_json(d / "report.json", {**(report or {}), "machine": machine()})
     return out_dir

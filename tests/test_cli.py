@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from sfs_jax.cli import main
+from sfs_jax.apps.cli import main
 
 TINY = ["--set", "data.size=16", "--set", "data.num_lights=4", "--set", "fit.max_steps=4",
         "--set", "loss.data=l2", "--set", "fit.multigrid=0", "--set", "fit.baseline_iterations=1"]
@@ -15,7 +15,7 @@ TINY = ["--set", "data.size=16", "--set", "data.num_lights=4", "--set", "fit.max
 def demo(tmp_path):
     from pathlib import Path
 
-    return str(Path(__file__).resolve().parents[1] / "configs" / "demo.yaml")
+    return str(Path(__file__).resolve().parents[1] / "configs" / "fit" / "demo.yaml")
 
 
 def test_fit_writes_outputs_and_refuses_existing(demo, tmp_path, capsys):

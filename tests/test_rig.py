@@ -1,4 +1,4 @@
-"""The rig analysis (sfs_jax.rig, ``sfs-jax rig``): the physics of point vs area irradiance, the
+"""The rig analysis (sfs_jax.apps.rig, ``sfs-jax rig``): the physics of point vs area irradiance, the
 effective point light, the fit error's growth with R/d, and the command's outputs and errors."""
 
 import json
@@ -10,8 +10,8 @@ import pytest
 import yaml
 
 from sfs_jax import lights as L
-from sfs_jax import rig as R
-from sfs_jax.cli import main
+from sfs_jax.apps import rig as R
+from sfs_jax.apps.cli import main
 from sfs_jax.config import ConfigError
 
 # one tiny rig shape for every fit in this file (the fit compiles once per shape)

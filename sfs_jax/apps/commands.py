@@ -1,30 +1,57 @@
-"""Command line: ``sfs-jax fit | render | integrate | rig | calibrate``.
+"""The bodies of the ``sfs-jax`` commands (:mod:`sfs_jax.apps.cli` parses the command line,
+reads and checks the config and the output folder, then calls one of these).
 
-    sfs-jax fit CONFIG.yaml [--set key.sub=value ...] [--out DIR] [--overwrite] [--verbose]
-    sfs-jax render CONFIG.yaml --out DIR [--set ...] [--overwrite]
-    sfs-jax integrate NORMALS --mask MASK [--K K.txt] --out DIR [--method ...] [--overwrite]
-    sfs-jax rig RIG.yaml [--out DIR] [--overwrite]
-    sfs-jax calibrate response CONFIG.yaml [--set ...] [--out DIR] [--overwrite]
-
-Errors in the input (config keys and values, files, shapes) print one line naming the problem
-and the fix, and exit with status 2; nothing is written.
+Each takes the parsed arguments and the checked input (a :class:`~sfs_jax.config.Config`, a
+:class:`~sfs_jax.apps.rig.RigConfig`) and the output folder, prints what it did and returns the
+exit status.  Input problems found here (data files, shapes) raise
+:class:`~sfs_jax.scene.DataError`, a fit without a finite energy :class:`FitError`; the command
+line turns both into one line and exit status 2.
 """
 
 from __future__ import annotations
 
-import argparse
+import json
 import os
-import sys
 import time
 from pathlib import Path
 
-__all__ = ["main"]
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..calibration import response_exponent_from_reference
+from ..camera import OrthographicCamera, PinholeCamera
+from ..fitting import fit_scene
+from ..integration import depth_error_after_scale, depth_error_after_shift, integrate_normals
+from ..io._common import read_mask
+from ..io.images import read_image
+from ..io.load import load_scene
+from ..light_model import model_lights
+from ..lights import DirectionalLight
+from ..outputs import write_depth_outputs, write_images_npy, write_outputs
+from ..problem import material_from_config
+from ..render import SceneParams, render
+from ..scene import DataError
+from ..selection import ladder_table
+from ..stages import FitError, termination
+from .rig.experiment import analyse_rig
+from .rig.report import format_table, write_rig_outputs
+
+__all__ = [
+    "FitError",
+    "setup_jax_cache",
+    "fit",
+    "render_images",
+    "read_normals",
+    "integrate",
+    "rig",
+    "calibrate_response",
+]
 
 
-def _setup_jax_cache():
-    """JAX's persistent compilation cache (fits compile for tens of seconds; reruns reuse it)."""
-    import jax
-
+def setup_jax_cache():
+    """JAX's persistent compilation cache (fits compile for tens of seconds; reruns reuse it):
+    ``$SFS_JAX_CACHE``, default ``~/.cache/sfs_jax/jax``."""
     cache = os.environ.get("SFS_JAX_CACHE", str(Path.home() / ".cache" / "sfs_jax" / "jax"))
     try:
         jax.config.update("jax_compilation_cache_dir", cache)
@@ -35,39 +62,14 @@ def _setup_jax_cache():
         pass
 
 
-def _load(args):
-    from .config import load_config
-
-    cfg = load_config(args.config, args.set)
-    if getattr(args, "out", None):
-        cfg.output.dir = args.out
-    if getattr(args, "overwrite", False):
-        cfg.output.overwrite = True
-    return cfg
-
-
-def _check_out(out: Path, overwrite: bool):
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"output folder {out} exists: pass --overwrite or choose another --out")
-
-
-def cmd_fit(args) -> int:
-    import numpy as np
-
-    from .fit import fit_scene
-    from .io.load import load_scene
-    from .outputs import write_outputs
-    from .stages import termination
-
-    cfg = _load(args)
-    out = Path(cfg.output.dir)
-    _check_out(out, cfg.output.overwrite)
+def fit(args, cfg, out: Path) -> int:
+    """``sfs-jax fit``: load, fit, write the output folder, print the result."""
     t0 = time.perf_counter()
     scene = load_scene(cfg)
     load_s = time.perf_counter() - t0
     h, w = scene.shape
     print(f"sfs-jax fit: {scene.name}: {scene.num_images} images {h}x{w}, {int(np.sum(scene.mask))} mask pixels, "
-          f"model light={cfg.model.light} reflectance={cfg.model.reflectance}, method={cfg.fit.method} "
+          f"model light={cfg.model.light} reflectance={cfg.model.reflectance}, refine={cfg.fit.refine} "
           f"solver={cfg.fit.solver} (loaded in {load_s:.2f} s)")
     result = fit_scene(scene, cfg, log=print, verbose=args.verbose)
     path = write_outputs(result, scene, cfg, out, overwrite=cfg.output.overwrite, extra_report={"load_s": load_s})
@@ -77,8 +79,6 @@ def cmd_fit(args) -> int:
         line += f"; mean angular error {m['mean_angular_error_deg']:.3f} deg (median {m['median_angular_error_deg']:.3f})"
     print(line)
     if result.model.get("ladder"):
-        from .selection import ladder_table
-
         print("model ladder (held-out error: mean data cost per residual on the held-out images):")
         print(ladder_table(result.model["ladder"]))
     amb = result.model.get("ambient")
@@ -92,19 +92,8 @@ def cmd_fit(args) -> int:
     return 0
 
 
-def cmd_render(args) -> int:
-    import jax.numpy as jnp
-    import numpy as np
-
-    from .io.load import load_scene
-    from .light_model import model_lights
-    from .outputs import write_images_npy
-    from .problem import material_from_config
-    from .render import SceneParams, render
-
-    cfg = _load(args)
-    out = Path(cfg.output.dir)
-    _check_out(out, cfg.output.overwrite)
+def render_images(args, cfg, out: Path) -> int:
+    """``sfs-jax render``: the config's scene rendered to ``out/images.npy``."""
     scene = load_scene(cfg)
     if cfg.render.geometry == "synthetic":
         if cfg.data.format != "synthetic":
@@ -127,18 +116,14 @@ def cmd_render(args) -> int:
     return 0
 
 
-def _read_normals(path: Path, frame: str):
-    import numpy as np
-
-    from .scene import DataError
-
+def read_normals(path: Path, frame: str) -> np.ndarray:
+    """A normal map (PNG or .npy, (H, W, 3)) as unit normals in the OpenCV frame; ``frame``
+    opengl (x right, y up, z towards the camera: the usual PNG) or opencv."""
     if not path.is_file():
         raise DataError(f"normal map {path} not found")
     if path.suffix == ".npy":
         n = np.load(path).astype(np.float64)
     else:
-        from .io.images import read_image
-
         rgb = read_image(path).astype(np.float64)[..., :3]
         n = rgb * 2.0 - 1.0
     if n.ndim != 3 or n.shape[-1] != 3:
@@ -149,19 +134,9 @@ def _read_normals(path: Path, frame: str):
     return n / np.where(norm > 0, norm, 1.0)
 
 
-def cmd_integrate(args) -> int:
-    import jax.numpy as jnp
-    import numpy as np
-
-    from .camera import OrthographicCamera, PinholeCamera
-    from .integration import integrate_normals
-    from .io._common import read_mask
-    from .outputs import write_depth_outputs
-    from .scene import DataError
-
-    out = Path(args.out)
-    _check_out(out, args.overwrite)
-    normals = _read_normals(Path(args.normals), args.frame)
+def integrate(args, out: Path) -> int:
+    """``sfs-jax integrate``: a normal map integrated to depth (orthographic, or perspective with --K)."""
+    normals = read_normals(Path(args.normals), args.frame)
     h, w = normals.shape[:2]
     mask = read_mask(Path(args.mask), (h, w)) if args.mask else np.linalg.norm(normals, axis=-1) > 0.5
     if not mask.any():
@@ -185,8 +160,6 @@ def cmd_integrate(args) -> int:
     report = {"normals": str(args.normals), "method": args.method, "seconds": dt,
               "camera": "pinhole" if args.K else "orthographic", "median_depth": scale}
     if args.depth_gt:
-        from .integration import depth_error_after_scale, depth_error_after_shift
-
         gt = np.load(args.depth_gt)
         gt = gt[list(gt.keys())[0]] if hasattr(gt, "keys") else gt
         fn = depth_error_after_scale if args.K else depth_error_after_shift
@@ -199,13 +172,9 @@ def cmd_integrate(args) -> int:
     return 0
 
 
-def cmd_rig(args) -> int:
-    from .rig import analyse_rig, format_table, load_rig, write_rig_outputs
-
-    rig = load_rig(args.config)
-    out = Path(args.out)
-    _check_out(out, args.overwrite)
-    report = analyse_rig(rig, log=print)
+def rig(args, rig_cfg, out: Path) -> int:
+    """``sfs-jax rig``: the rig analysis (:mod:`sfs_jax.apps.rig`) and its output folder."""
+    report = analyse_rig(rig_cfg, log=print)
     path = write_rig_outputs(report, out, overwrite=args.overwrite)
     print(format_table(report))
     print(report["verdict"])
@@ -213,20 +182,9 @@ def cmd_rig(args) -> int:
     return 0
 
 
-def cmd_calibrate_response(args) -> int:
-    """The response exponent g (``data.gamma``) from the config's images of a matte sphere."""
-    import json
-
-    import numpy as np
-
-    from .calibration import response_exponent_from_reference
-    from .io.load import load_scene
-    from .lights import DirectionalLight
-    from .scene import DataError
-
-    cfg = _load(args)
-    out = Path(args.out)
-    _check_out(out, args.overwrite)
+def calibrate_response(args, cfg, out: Path) -> int:
+    """``sfs-jax calibrate response``: the response exponent g (``data.gamma``) from the config's
+    images of a matte sphere."""
     if cfg.data.format == "synthetic":
         raise DataError("calibrate response needs loaded images of a matte sphere (data.format diligent, uw_psm, folder, mitsuba)")
     given = cfg.data.gamma if cfg.data.gamma is not None else cfg.data.response
@@ -263,78 +221,3 @@ def cmd_calibrate_response(args) -> int:
         print(f"use it with: data: {{gamma: {cal.gamma:.4f}}}   (or --set data.gamma={cal.gamma:.4f})")
     print(f"outputs in {out}/response.json")
     return 0
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="sfs-jax", description="Shape from shading and photometric stereo in JAX.")
-    sub = p.add_subparsers(dest="command", required=True)
-
-    f = sub.add_parser("fit", help="fit depth, albedo, material and lights to a config's images")
-    f.add_argument("config")
-    f.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (YAML value)")
-    f.add_argument("--out", help="output folder (default: output.dir)")
-    f.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
-    f.add_argument("--verbose", action="store_true", help="print every LM step")
-    f.set_defaults(fn=cmd_fit)
-
-    r = sub.add_parser("render", help="render a config's scene to DIR/images.npy")
-    r.add_argument("config")
-    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    r.add_argument("--out", required=True)
-    r.add_argument("--overwrite", action="store_true")
-    r.set_defaults(fn=cmd_render)
-
-    g = sub.add_parser("integrate", help="integrate a normal map (PNG or .npy) to depth")
-    g.add_argument("normals")
-    g.add_argument("--mask", help="mask image (default: pixels with a normal)")
-    g.add_argument("--K", help="3x3 intrinsics (text); without it the normals are integrated orthographically")
-    g.add_argument("--out", required=True)
-    g.add_argument("--method", default="masked_poisson", choices=["masked_poisson", "poisson", "fft"])
-    g.add_argument("--frame", default="opengl", choices=["opengl", "opencv"],
-                   help="axes of the normal map: opengl (x right, y up, z to the camera; the usual PNG) or opencv")
-    g.add_argument("--depth", type=float, help="median depth to scale the result to (perspective)")
-    g.add_argument("--depth-gt", help="true depth (.npy/.npz) to report the error against")
-    g.add_argument("--overwrite", action="store_true")
-    g.set_defaults(fn=cmd_integrate)
-
-    q = sub.add_parser("rig", help="is a point light good enough for a rig? deviation maps, fit error, effective lights")
-    q.add_argument("config", help="rig YAML (see configs/rig_ring.yaml)")
-    q.add_argument("--out", default="runs/rig", help="output folder (default: runs/rig)")
-    q.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
-    q.set_defaults(fn=cmd_rig)
-
-    c = sub.add_parser("calibrate", help="calibrate from a reference object (response: the camera-response exponent)")
-    csub = c.add_subparsers(dest="what", required=True)
-    cr = csub.add_parser("response", help="fit data.gamma to a config's images of a matte sphere (normals from its mask)")
-    cr.add_argument("config", help="config whose data are the sphere (e.g. configs/uw_gray.yaml)")
-    cr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (YAML value)")
-    cr.add_argument("--out", default="runs/calibrate_response", help="folder for response.json (default: runs/calibrate_response)")
-    cr.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
-    cr.add_argument("--min-cos", type=float, default=0.2, help="use pixels with n.l above this (default 0.2)")
-    cr.add_argument("--erode", type=int, default=2, help="pixels taken off the mask's edge (default 2)")
-    cr.add_argument("--saturation", type=float, default=0.99,
-                    help="raw values at or above this are left out, unless data.saturation is set (default 0.99)")
-    cr.set_defaults(fn=cmd_calibrate_response)
-    return p
-
-
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
-    _setup_jax_cache()
-    from .config import ConfigError
-    from .scene import DataError
-    from .stages import FitError
-
-    try:
-        return args.fn(args)
-    except (ConfigError, DataError, FitError, FileExistsError, FileNotFoundError, ValueError) as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
-        print(f"sfs-jax {args.command}: error: {msg}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:  # pragma: no cover
-        print("sfs-jax: interrupted; nothing was written", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
