@@ -249,7 +249,7 @@ def residual_rms(predicted, observed, mask) -> np.ndarray:
 def _colormap_rgba(values, cmap: str = "viridis") -> np.ndarray:
     """A scalar map (H, W) through a matplotlib colormap over its finite range (the minimum,
     e.g. the nearest depth, darkest), uint8 RGBA with alpha 0 (and black) where it is NaN."""
-    # lazy: matplotlib adds 0.8 s to this module's 4 s import; only the PNG writers need it
+    # lazy: matplotlib adds 0.65-0.85 s to this module's 3-4 s import; only the PNG writers need it
     import matplotlib
 
     v = np.asarray(values, np.float64)
@@ -268,7 +268,7 @@ def _save_png(path: Path, image_uint8):
 def _save_figure_map(path: Path, values, title: str, colorbar_label: str, cmap: str = "magma"):
     """A scalar map with a colorbar and a title, rendered off-screen (matplotlib's Agg canvas
     via the object API: no pyplot, so the caller's backend and figures are untouched)."""
-    # lazy: matplotlib adds 0.8 s to this module's 4 s import; only the PNG writers need it
+    # lazy: matplotlib adds 0.65-0.85 s to this module's 3-4 s import; only the PNG writers need it
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 

@@ -48,8 +48,8 @@ def _fail(command: str, e: BaseException) -> int:
 
 def _run(name: str, args, *inputs) -> int:
     """Run command ``name`` of :mod:`sfs_jax.apps.commands` on its checked inputs."""
-    # lazy: commands imports JAX and the fitter, 4-6 s against 0.7 s for this module (2 shared
-    # cores), so that --help and config errors answer without them
+    # lazy: commands imports JAX and the fitter (5-6.5 s on 2 shared cores); without them --help
+    # and a config error answer in 0.65-0.75 s
     from . import commands
 
     commands.setup_jax_cache()

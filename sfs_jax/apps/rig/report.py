@@ -84,7 +84,7 @@ def plot_deviation(path, panels: list, title: str = "", ncols: int = 2):
     [(title, ω_deg (W,), r_over_d (Pn,), δ (Pn, W))] in rows of ``ncols``; symmetric-log colours
     (±100 % clipped, linear within ±0.01 %), the point light's horizon ω = 90° dashed, ±1 %
     contours, log R/d where it spans a decade."""
-    # lazy: matplotlib adds 0.8 s to the import of the rig analysis; only the chart needs it
+    # lazy: matplotlib adds 0.7-1.2 s to the rig analysis' 3-5 s import; only the chart needs it
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.colors import SymLogNorm
     from matplotlib.figure import Figure
@@ -122,7 +122,7 @@ def plot_deviation(path, panels: list, title: str = "", ncols: int = 2):
 
 def _plot_message(path, text: str):
     """A chart that only says ``text``."""
-    # lazy: matplotlib adds 0.8 s to the import of the rig analysis; only the chart needs it
+    # lazy: matplotlib adds 0.7-1.2 s to the rig analysis' 3-5 s import; only the chart needs it
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
