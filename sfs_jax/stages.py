@@ -1,6 +1,7 @@
 """Stages of a fit: the generated schedule (L2 warm start, robust loss, graduated
-non-convexity), each stage's loss weights, the solver backends and their compile cache, and
-one level's run of every stage (:func:`fit_level`)."""
+non-convexity), each stage's loss weights, the choice of solver backend for a stage (the
+backends and their compile cache live in :mod:`sfs_jax.solvers`), and one level's run of every
+stage (:func:`fit_level`)."""
 
 from __future__ import annotations
 
@@ -27,7 +28,16 @@ from .losses import robust_residual
 from .problem import build_problem, check_free, free_names, image_scale
 from .render import SceneParams
 from .scene import Scene
-from .solvers.structured import PixelLayout, StructuredLevenbergMarquardt
+from .solvers import (
+    PixelLayout,
+    StepPrinter,
+    StructuredLevenbergMarquardt,
+    clear_compiled,
+    compiled_solve,
+    jaxopt_least_squares,
+    scipy_least_squares,
+    solve_least_squares,
+)
 
 __all__ = ["FitError", "GNC_ETA_FACTORS", "MAX_SHARED", "StageReport", "check_finite_stages", "clear_compiled", "default_stages", "energy_and_outliers", "fit_level", "gnc_stages", "run_stage", "solve_least_squares", "termination", "with_stage_loss"]
 
@@ -179,21 +189,6 @@ class StageReport:
     outliers: float | None = None
 
 
-def _verbose_printer(name: str, every: int = 1):
-    def verbose(**kw):
-        jax.debug.print(name + " step {s}: cost {c:.6e}  step size {ss:.3g}", s=kw["num_steps"][1],
-                        c=kw["loss_last_accepted_step"][1], ss=kw["step_size"][1])
-    return verbose
-
-
-@eqx.filter_jit
-def solve_least_squares(solver, free0, problem, max_steps: int):
-    """optimistix least squares of the energy's residuals: a pure, jittable function of arrays
-    (so it vmaps over batches); returns the value, the step count and the result code."""
-    sol = optx.least_squares(residuals, solver, free0, args=problem, max_steps=max_steps, throw=False)
-    return sol.value, sol.stats["num_steps"], sol.result
-
-
 def _result_name(res) -> str:
     for name in ("successful", "max_steps_reached", "nonlinear_divergence", "nonlinear_max_steps_reached"):
         if hasattr(optx.RESULTS, name) and res == getattr(optx.RESULTS, name):
@@ -217,7 +212,7 @@ def _make_optx_solver(kind, names, problem, cfg: Config, verbose):
         if "albedo" in pix:
             a = problem.template.material.albedo
             ch = a.shape[-1] if a.ndim == 3 else 1
-        return StructuredLevenbergMarquardt(problem, PixelLayout(pix, ch), rtol=f.rtol, atol=f.atol, lambda0=f.lambda0,
+        return StructuredLevenbergMarquardt(PixelLayout(pix, ch), rtol=f.rtol, atol=f.atol, lambda0=f.lambda0,
                                             cg_steps=f.cg_steps, cg_rtol=f.cg_rtol, multigrid=f.multigrid,
                                             verbose=verbose)
     cg = lx.Normal(lx.CG(rtol=0.0, atol=0.0, max_steps=max(f.cg_steps, 50)))
@@ -235,53 +230,13 @@ def _make_optx_solver(kind, names, problem, cfg: Config, verbose):
     raise ValueError(kind)
 
 
-def _flat_problem(free0, problem):
-    from jax.flatten_util import ravel_pytree
-
-    x0, unravel = ravel_pytree(free0)
-
-    def fun(x, problem):
-        r = residuals(unravel(x), problem)
-        return jnp.concatenate([jnp.ravel(a) for a in r])
-
-    return x0, unravel, fun
-
-
 def _solve_jaxopt(free0, problem, cfg: Config, max_steps):
-    import jaxopt
-
-    x0, unravel, fun = _flat_problem(free0, problem)
-    lm = jaxopt.LevenbergMarquardt(residual_fun=fun, maxiter=max_steps, tol=cfg.fit.atol, xtol=cfg.fit.rtol,
-                                   gtol=cfg.fit.atol, materialize_jac=False, jit=True)
-
-    @jax.jit
-    def run(x0, problem):
-        res = lm.run(x0, problem)
-        return res.params, res.state.iter_num
-
-    x, it = run(x0, problem)
-    return unravel(x), int(it), "successful" if int(it) < max_steps else "max_steps_reached"
+    return jaxopt_least_squares(free0, problem, max_steps, cfg.fit.rtol, cfg.fit.atol)
 
 
 def _solve_scipy(free0, problem, cfg: Config, max_steps):
     """scipy least_squares TRF with the exact sparse Jacobian (JAX forward mode + colouring)."""
-    from .solvers.sparse_jacobian import scipy_least_squares
-
-    return scipy_least_squares(free0, problem, cfg, max_steps)
-
-
-#: compiled solves of this process, by program (a model ladder and a final refit reuse them)
-_COMPILED: dict = {}
-
-
-def _program_key(args) -> tuple:
-    """What a compiled solve depends on: the pytree structure (static fields included), each
-    array's shape and dtype, and the value of every non-array leaf."""
-    leaves, treedef = jax.tree_util.tree_flatten(args)
-    sig = tuple((tuple(x.shape), str(x.dtype)) if hasattr(x, "shape") and hasattr(x, "dtype") else
-                ("py", type(x).__name__, x if isinstance(x, (int, float, str, bool, type(None))) else id(x))
-                for x in leaves)
-    return treedef, sig
+    return scipy_least_squares(free0, problem, max_steps, cfg.fit.rtol)
 
 
 def _run_solver(kind, free0, problem, cfg, max_steps, verbose, name):
@@ -292,15 +247,7 @@ def _run_solver(kind, free0, problem, cfg, max_steps, verbose, name):
         dt = time.perf_counter() - t0
         return value, steps, res, dt, 0.0
     solver = _make_optx_solver(kind, free0.keys(), problem, cfg, verbose)
-    key = _program_key((solver, free0, problem, max_steps))
-    try:
-        compiled = _COMPILED.get(key)
-    except TypeError:  # an unhashable static field: compile without caching
-        key, compiled = None, None
-    if compiled is None:
-        compiled = solve_least_squares.lower(solver, free0, problem, max_steps).compile()
-        if key is not None:
-            _COMPILED[key] = compiled
+    compiled = compiled_solve(solver, free0, problem, max_steps)
     compile_s = time.perf_counter() - t0
     t2 = time.perf_counter()
     value, steps, res = jax.block_until_ready(compiled(solver, free0, problem, max_steps))
@@ -324,7 +271,7 @@ def run_stage(stage: StageConfig, raw: dict, base_problem: Problem, cfg: Config,
     max_steps = stage.max_steps or cfg.fit.max_steps
     pix = [n for n in names if _is_pixel_field(n, problem)]
     glob = [n for n in names if not _is_pixel_field(n, problem)]
-    vb = _verbose_printer(stage.name) if verbose else None
+    vb = StepPrinter(stage.name) if verbose else None
     groups = [names]
     shared = sum(int(np.size(raw[n])) for n in glob)
     if kind == "lm" and pix and glob and shared > MAX_SHARED:
@@ -392,8 +339,3 @@ def fit_level(scene: Scene, cfg: Config, template: SceneParams, stage_cfgs, log,
             raw, rep = run_stage(s, raw, problem, cfg, scale, log=log, verbose=verbose)
             reports.append(rep)
     return to_physical(raw, problem), reports
-
-
-def clear_compiled() -> None:
-    """Forget the compiled solves of this process (their executables are then freed)."""
-    _COMPILED.clear()

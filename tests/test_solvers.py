@@ -16,11 +16,12 @@ from jax.test_util import check_grads
 
 from sfs_jax.camera import OrthographicCamera
 from sfs_jax.config import SOLVERS, config_from_dict
-from sfs_jax.energy import LossWeights
+from sfs_jax.energy import LossWeights, residuals
 from sfs_jax.fitting import fit_scene
 from sfs_jax.geometry import normals_from_depth, shift
 from sfs_jax.metrics import metrics
 from sfs_jax.problem import as_dtype, build_problem
+from sfs_jax.solvers import flatten_residuals
 from sfs_jax.solvers import sparse_jacobian as SJ
 from sfs_jax.solvers.multigrid import OFFSETS, apply_stencil, block_inverse, shift_plane
 from sfs_jax.solvers.structured import PixelLayout, StructuredDescent
@@ -34,7 +35,7 @@ def _scene(camera: str, channels=None, reflectance="lambert"):
     if camera == "orthographic":
         # directional lights: the depth gauge is a global residual (one row over all depths)
         cam = OrthographicCamera(2.6 / SIZE, (SIZE - 1) / 2, (SIZE - 1) / 2)
-        return make_scene("sphere", size=SIZE, num_lights=4, light="directional", camera=cam, albedo="blobs",
+        return make_scene("sphere", size=SIZE, num_lights=4, light_type="directional", camera=cam, albedo="blobs",
                           channels=channels, reflectance=reflectance)
     return make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", channels=channels, reflectance=reflectance)
 
@@ -66,7 +67,7 @@ def _perturbed(problem, names, seed=0):
 
 
 def _flat(free, problem):
-    x, unravel, fun = SJ.flat_residuals(free)
+    x, unravel, fun = flatten_residuals(residuals, free)
     return x, unravel, lambda xx: fun(xx, problem)
 
 
@@ -126,7 +127,7 @@ def _check_structured_step(problem, y, layout, rng):
     """The stencil StructuredDescent.query assembles (plus its global rows) against JᵀJ·v, and
     its gradient against Jᵀr, with J from ``jax.linearize`` of the flattened residuals; returns
     the descent state."""
-    descent = StructuredDescent(problem, layout)
+    descent = StructuredDescent(layout).bind(problem)
     state = descent.query(y, None, descent.init(y, None))
     x, unravel, fun = _flat(y, problem)
     r, lin = jax.linearize(fun, x)
@@ -190,7 +191,8 @@ def test_structured_normal_operator_with_known_depth_prior(camera):
 
         # without the prior's term the operators differ at the known pixels: the test sees it
         plain = eqx.tree_at(lambda p: (p.known_depth, p.known_weight), problem, (None, None))
-        state0 = StructuredDescent(plain, layout).query(y, None, StructuredDescent(plain, layout).init(y, None))
+        descent0 = StructuredDescent(layout).bind(plain)
+        state0 = descent0.query(y, None, descent0.init(y, None))
         diff = np.asarray(state.stencil[12, 0, 0] - state0.stencil[12, 0, 0])
         scale = float(jnp.max(jnp.abs(state.stencil[12, 0, 0])))
         assert np.all(diff[known] > 0) and np.allclose(diff[~known], 0.0, atol=1e-12 * scale)
@@ -471,13 +473,13 @@ def test_structured_step_with_shared_variables_equals_dense_solve(case):
             names = ("depth", "albedo")
             problem = _problem(scene, names, lam_albedo)
         else:
-            scene = make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", light="sphere", light_radius=1.0)
+            scene = make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", light_type="sphere", light_radius=1.0)
             names = ("depth", "albedo", "light_radius")
             problem = _problem(scene, names, lam_albedo)
         assert (local_fields(layout, problem) is None) == (lam_albedo > 0)
         y = _perturbed(problem, names)
         lam = 0.1
-        descent = StructuredDescent(problem, layout, lambda0=lam, cg_steps=400, cg_rtol=1e-13, multigrid=0)
+        descent = StructuredDescent(layout, lambda0=lam, cg_steps=400, cg_rtol=1e-13, multigrid=0).bind(problem)
         state = descent.query(y, None, descent.init(y, None))
         got, _ = descent.step(jnp.asarray(1.0), state)
         ref = _dense_damped_step(problem, y, layout, lam)

@@ -24,26 +24,19 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import optimistix as optx
-from jax.flatten_util import ravel_pytree
 
 from .._math import small_inverse
+from .backends import flatten_residuals
 
 __all__ = ["dense_levenberg_marquardt"]
-
-
-def _flat_residuals(fn: Callable, unravel, args):
-    def r(v):
-        return jnp.concatenate([jnp.ravel(x) for x in jax.tree.leaves(fn(unravel(v), args))])
-
-    return r
 
 
 def dense_levenberg_marquardt(fn: Callable, x0, args, max_steps: int, rtol: float = 1e-5,
                               atol: float = 1e-7, lambda0: float = 1e-3):
     """Minimise Σ fn(x, args)² over the pytree ``x`` (few elements) from ``x0``; returns
     (x, number of steps).  Jittable; ``max_steps`` must be static under jit."""
-    v0, unravel = ravel_pytree(x0)
-    r = _flat_residuals(fn, unravel, args)
+    v0, unravel, flat = flatten_residuals(fn, x0)
+    r = lambda v: flat(v, args)  # noqa: E731
     eye = jnp.eye(v0.size, dtype=v0.dtype)
 
     def linearise(v):

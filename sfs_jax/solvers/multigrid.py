@@ -32,16 +32,22 @@ from .._math import small_inverse
 
 __all__ = [
     "OFFSETS",
-    "shift_plane",
-    "prolong",
-    "restrict",
-    "coarse_shape",
-    "extract_stencil",
+    "Hierarchy",
+    "Level",
+    "apply_blocks",
     "apply_stencil",
     "block_inverse",
-    "apply_blocks",
-    "Hierarchy",
     "build_hierarchy",
+    "coarse_shape",
+    "extract_stencil",
+    "galerkin_stencil",
+    "jacobi_spectral_radius",
+    "num_coarse_levels",
+    "prolong",
+    "restrict",
+    "shift_plane",
+    "smoother_damping",
+    "stencil_mask",
     "v_cycle",
 ]
 
@@ -58,6 +64,14 @@ def coarse_shape(shape):
     depth scale, the least observed mode of a near-light fit with albedo free, and LM crawled
     along it: a 128² fit stalled at depth error 8e-4 after 100 steps, now 4e-5 after 60.)"""
     return (shape[0] // 2 + 1, shape[1] // 2 + 1)
+
+
+def num_coarse_levels(shape, max_levels: int, coarsest: int = 8) -> int:
+    """Coarse grids to build: halve until the grid is about ``coarsest`` pixels across."""
+    n, k = min(shape), 0
+    while n > coarsest and k < max_levels:
+        n, k = coarse_shape((n, n))[0], k + 1
+    return k
 
 
 def shift_plane(x, du: int, dv: int):

@@ -41,25 +41,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
-from jax.flatten_util import ravel_pytree
+from scipy.optimize import least_squares
 
 from ..energy import Problem, residuals
+from .backends import flatten_residuals
 
-__all__ = ["SparseJacobian", "flat_residuals", "scipy_least_squares"]
+__all__ = ["NEIGHBOURHOOD", "SparseJacobian", "scipy_least_squares"]
 
 #: the 3 × 3 neighbourhood offsets (dv, du) a residual of pixel i may reach
 NEIGHBOURHOOD = [(dv, du) for dv in (-1, 0, 1) for du in (-1, 0, 1)]
-
-
-def flat_residuals(free0: dict):
-    """(x0, unravel, fun): the free variables as one vector and the residual vector
-    fun(x, problem) = concatenation of the raveled arrays of :func:`~sfs_jax.energy.residuals`."""
-    x0, unravel = ravel_pytree(free0)
-
-    def fun(x, problem):
-        return jnp.concatenate([jnp.ravel(r) for r in residuals(unravel(x), problem)])
-
-    return x0, unravel, fun
 
 
 def _column_layout(free0: dict, hw):
@@ -117,7 +107,7 @@ class SparseJacobian:
 
     def __init__(self, free0: dict, problem: Problem, probes: int = 2, probe_scale: float = 1e-2,
                  seed: int = 0, check: bool = True):
-        x0, unravel, fun = flat_residuals(free0)
+        x0, unravel, fun = flatten_residuals(residuals, free0)
         self.x0, self.unravel, self.problem = x0, unravel, problem
         self.dtype = x0.dtype
         hw = tuple(problem.mask.shape)
@@ -237,17 +227,15 @@ class SparseJacobian:
                              "use another fit.solver")
 
 
-def scipy_least_squares(free0: dict, problem: Problem, cfg, max_steps: int):
+def scipy_least_squares(free0: dict, problem: Problem, max_steps: int, rtol: float):
     """Minimise Σ r² over ``free0`` with ``scipy.optimize.least_squares`` (TRF, Jacobian
     scaling ``x_scale="jac"``, LSMR trust-region subproblems) and the exact sparse Jacobian.
 
-    ``ftol = xtol = cfg.fit.rtol``; ``max_nfev = max_steps + 1`` (one residual evaluation per
-    trial step, accepted or not, plus the start — what optimistix counts as ``max_steps``).
+    ``ftol = xtol = rtol``; ``max_nfev = max_steps + 1`` (one residual evaluation per trial
+    step, accepted or not, plus the start — what optimistix counts as ``max_steps``).
     Returns (value like ``free0``, residual evaluations, ``"successful"`` or scipy's message)."""
-    from scipy.optimize import least_squares
-
     J = SparseJacobian(free0, problem)
     res = least_squares(J.fun, np.asarray(J.x0, np.float64), jac=J.jac, method="trf", x_scale="jac",
-                        tr_solver="lsmr", ftol=cfg.fit.rtol, xtol=cfg.fit.rtol, max_nfev=max_steps + 1)
+                        tr_solver="lsmr", ftol=rtol, xtol=rtol, max_nfev=max_steps + 1)
     value = J.unravel(jnp.asarray(res.x, J.dtype))
     return value, int(res.nfev), "successful" if res.success else str(res.message)

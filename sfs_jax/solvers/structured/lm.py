@@ -1,0 +1,85 @@
+"""The structured Levenberg–Marquardt solver: optimistix's Gauss–Newton loop (its trust-region
+search and termination) with the structured damped step of :mod:`.descent`.
+
+The solver holds hyperparameters only; the problem is optimistix's ``args``:
+
+    solver = StructuredLevenbergMarquardt(PixelLayout(("depth", "albedo"), 1))
+    sol = optx.least_squares(residuals, solver, y0, args=problem)
+
+so one solver serves every problem of that layout, and ``jax.vmap`` of that call over a stacked
+batch of problems solves each.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from ...energy import Problem
+from .descent import StructuredDescent
+from .layout import PixelLayout
+
+__all__ = ["StructuredLevenbergMarquardt", "quiet"]
+
+
+def quiet(**kwargs):
+    """No per-step printing (a module-level function, so solvers compare equal and jit caches hit)."""
+
+
+class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
+    """optimistix's Gauss–Newton loop with the structured damped step and a trust-region
+    search that lowers λ quickly after good steps.
+
+    ``layout`` the free pixel fields; ``rtol``, ``atol`` the termination; ``lambda0``,
+    ``cg_steps``, ``cg_rtol``, ``multigrid`` the step's (:class:`StructuredDescent`).  Its
+    ``init`` and ``step`` bind the solve's ``args`` (the problem) to the descent."""
+
+    rtol: float
+    atol: float
+    norm: Callable
+    descent: StructuredDescent
+    search: optx.ClassicalTrustRegion
+    verbose: Callable
+
+    def __init__(self, layout: PixelLayout, rtol=1e-5, atol=1e-6, lambda0=1e-3, cg_steps=20, cg_rtol=3e-3,
+                 multigrid=6, verbose=None, norm=optx.rms_norm):
+        self.rtol, self.atol, self.norm = rtol, atol, norm
+        self.descent = StructuredDescent(layout, lambda0, cg_steps, cg_rtol, multigrid)
+        self.search = optx.ClassicalTrustRegion(high_cutoff=0.5, low_cutoff=0.01, high_constant=4.0, low_constant=0.25)
+        self.verbose = verbose if verbose is not None else quiet
+
+    def bind(self, args: Problem) -> StructuredLevenbergMarquardt:
+        """This solver with its descent bound to the problem ``args`` of one solve."""
+        return eqx.tree_at(lambda s: s.descent, self, self.descent.bind(args))
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags):
+        return optx.AbstractGaussNewton.init(self.bind(args), fn, y, args, options, f_struct, aux_struct, tags)
+
+    def step(self, fn, y, args, options, state, tags):
+        """optimistix's step, and a stop once an accepted step is small in y alone.
+
+        optimistix stops when the step *and* each residual's change are within
+        ``atol + rtol·|·|``; scipy's TRF (and MINPACK) stop when either is.  The residual test
+        is absolute per residual: once a fit reaches the floor of its residuals (discretisation,
+        float32 rounding) they keep moving by ~atol per step while the cost creeps down 2–4 %
+        per step, and a 512² depth fit whose error was final by step 10 ran 34 steps."""
+        y_new, new_state, aux = optx.AbstractGaussNewton.step(self.bind(args), fn, y, args, options, state, tags)
+        accepted = new_state.num_accepted_steps > state.num_accepted_steps
+        moved = self.norm(jax.tree.map(lambda a, b, r: jnp.abs(a - b) / (self.atol + self.rtol * jnp.abs(r)), y_new, y,
+                                       self._step_scale(y_new, args)))
+        small = accepted & ~state.first_step & (moved < 1)  # the first step only evaluates y
+        new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | small)
+        return y_new, new_state, aux
+
+    def _step_scale(self, y, problem: Problem):
+        """What rtol scales in the step test: y, with a depth measured from z₀ (u near 0) as
+        log z = u + log z₀, so it is the test log z gets."""
+        ref = problem.depth_ref
+        if ref is None or "depth" not in y:
+            return y
+        z0 = ref[0]
+        return {**y, "depth": y["depth"] + jnp.log(jnp.where(z0 > 0, z0, 1.0))}
