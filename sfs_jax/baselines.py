@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from ._math import det3, dot, safe_normalize, small_inverse
 from .camera import backproject
 from .integration import integrate_normals
+from .lights import num_lights
 
 __all__ = ["woodham", "near_light_ps", "light_rows"]
 
@@ -203,8 +204,6 @@ def near_light_ps(images, lights, camera, mask, depth_init, iterations: int = 5,
     normals (H, W, 3), albedo (H, W[, C]), depth (H, W): the normals and albedo solved at the
     last points, and the depth integrated from them.
     """
-    from .lights import num_lights
-
     images = jnp.asarray(images)
     mask = jnp.asarray(mask, bool)
     if images.ndim not in (3, 4):

@@ -16,6 +16,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import binary_erosion
+from scipy.optimize import minimize_scalar
 
 from .scene import DataError
 
@@ -197,16 +199,12 @@ class ResponseCalibration:
 def _erode(mask, pixels: int):
     if pixels <= 0:
         return mask
-    from scipy.ndimage import binary_erosion
-
     return binary_erosion(mask, iterations=int(pixels))
 
 
 def _fit_power(c, s, group, ngroups, bounds=(0.1, 10.0)):
     """min over β and per-group A of Σ (c - A_group s^β)²; A eliminated in closed form (variable
     projection), β by a bounded scalar search on log β.  Returns β, A (ngroups,), residuals."""
-    from scipy.optimize import minimize_scalar
-
     logs = np.log(s)
     cc = np.bincount(group, c * c, ngroups)
 

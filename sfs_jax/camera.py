@@ -11,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
+from skimage.transform import warp
 
 from ._math import safe_normalize
 
@@ -174,8 +175,6 @@ def undistort_image(camera: PinholeCamera, image, order: int = 1):
 
     Output pixel (u, v) takes the value imaged at ``distort_points(u, v)``.
     """
-    from skimage.transform import warp
-
     image = np.asarray(image)
     h, w = image.shape[:2]
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))

@@ -4,18 +4,18 @@ an explicit opt-in) and attached to the scene, and the report of their use."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 
 from .config import Config
+from .preprocess import downsample_known_depth
 from .scene import DataError, Scene
 
 __all__ = ["attach_depth_prior", "depth_prior_report"]
 
 
 def _read_prior_map(path, key: str) -> np.ndarray:
-    from pathlib import Path
-
     p = Path(path)
     if not p.is_file():
         raise DataError(f"depth_prior.{key} {str(p)!r} not found: give the path of an (H, W) .npy file")
@@ -32,8 +32,6 @@ def _read_prior_map(path, key: str) -> np.ndarray:
 
 
 def _prior_from_file(scene: Scene, dp) -> tuple[np.ndarray, np.ndarray | None, dict]:
-    from .preprocess import downsample_known_depth
-
     z = _read_prior_map(dp.path, "path")
     bad = np.isinf(z) | (z < 0)
     if bad.any():

@@ -24,10 +24,10 @@ from jaxtyping import Array, Bool, Float
 from ._math import safe_normalize
 from .camera import backproject, view_directions
 from .geometry import (
-    _safe_reciprocal,
     depth_gradients,
     neighbour_distances,
     normals_from_gradients,
+    safe_reciprocal,
 )
 from .losses import robust_residual, smoothness_residuals
 from .render import SceneParams, as_channels, shade_images
@@ -236,7 +236,7 @@ def to_physical(raw: dict, problem: Problem) -> SceneParams:
 def differenced_depth(camera, depth):
     """The field whose finite differences give the normals (as :func:`normals_from_depth`):
     the inverse depth 1/z under perspective (exact for planes), z itself orthographically."""
-    return depth if camera.orthographic else _safe_reciprocal(depth)
+    return depth if camera.orthographic else safe_reciprocal(depth)
 
 
 def local_quantities(depth, mask, camera):
@@ -275,7 +275,7 @@ def depth_local_quantities(raw: dict, params: SceneParams, problem: Problem):
         return local_quantities(params.depth, problem.mask, problem.camera)
     z0, gu0, gv0 = problem.depth_ref
     u = jnp.where(problem.mask, raw["depth"], 0.0)
-    dg = z0 * jnp.expm1(u) if problem.camera.orthographic else jnp.expm1(-u) * _safe_reciprocal(z0)
+    dg = z0 * jnp.expm1(u) if problem.camera.orthographic else jnp.expm1(-u) * safe_reciprocal(z0)
     du, dv = depth_gradients(dg, problem.mask)
     return params.depth, gu0 + du, gv0 + dv
 

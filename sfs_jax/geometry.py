@@ -74,7 +74,7 @@ def normals_from_gradients(camera, depth, zu, zv):
     return safe_normalize(m, fallback=jnp.array([0.0, 0.0, -1.0]))
 
 
-def _safe_reciprocal(z):
+def safe_reciprocal(z):
     """1/z, with 0 (and a zero derivative) where z = 0 (pixels that carry no depth)."""
     ok = z != 0
     where = _np(z).where
@@ -93,7 +93,7 @@ def normals_from_depth(camera, depth, mask=None):
     if camera.orthographic:
         zu, zv = depth_gradients(depth, mask)
     else:
-        wu, wv = depth_gradients(_safe_reciprocal(depth), mask)
+        wu, wv = depth_gradients(safe_reciprocal(depth), mask)
         zu, zv = -wu * depth**2, -wv * depth**2
     return normals_from_gradients(camera, depth, zu, zv)
 

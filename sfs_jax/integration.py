@@ -32,6 +32,9 @@ import jax
 import jax.numpy as jnp
 import jax.scipy.fft as jfft
 import numpy as np
+import scipy.ndimage as ndi
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from .camera import pixel_grid
 from .geometry import shift
@@ -180,9 +183,6 @@ def _masked_cg(p, q, mask, tol, maxiter):
 def _masked_spsolve(p, q, mask):
     """Sparse direct solve of the masked least-squares problem (SciPy, float64), pinning one
     pixel per connected component to 0 (adding e_i e_iᵀ to DᵀD leaves Dᵀb's solution intact)."""
-    import scipy.ndimage as ndi
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as spla
 
     p, q, mask = (np.asarray(a) for a in (p, q, mask))
     p, q = p.astype(np.float64), q.astype(np.float64)

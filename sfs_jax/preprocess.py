@@ -7,8 +7,11 @@ modifies its input.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 
 import numpy as np
+from scipy import ndimage
+from skimage import filters, measure, morphology
 
 from .camera import Distortion, OrthographicCamera, PinholeCamera, undistort_image
 from .scene import DataError, Scene
@@ -23,9 +26,6 @@ def auto_mask(images, threshold=None, min_size: int = 64, closing: int = 2, fill
     over images (and channels) — at ``threshold``, or Otsu's if None — then a morphological
     closing with a disc of radius ``closing``, small objects (< ``min_size`` pixels) removed,
     holes filled, and (``largest``) only the largest connected component kept."""
-    from scipy import ndimage
-    from skimage import filters, measure, morphology
-
     a = np.asarray(images, np.float64)
     if a.ndim not in (2, 3, 4):
         raise ValueError(f"auto_mask: images must be (H, W), (K, H, W) or (K, H, W, C), got shape {a.shape}")
@@ -50,10 +50,6 @@ def auto_mask(images, threshold=None, min_size: int = 64, closing: int = 2, fill
 
 
 def _has_max_size() -> bool:
-    import inspect
-
-    from skimage import morphology
-
     return "max_size" in inspect.signature(morphology.remove_small_objects).parameters
 
 

@@ -8,7 +8,9 @@ import dataclasses
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+from scipy import ndimage
 
+from .preprocess import downsample
 from .render import SceneParams
 from .scene import DataError, Scene
 
@@ -77,8 +79,6 @@ def crop_params(params: SceneParams, box) -> SceneParams:
 def _fill_outside(a, mask):
     """``a`` (H, W[, C]) with every pixel outside ``mask`` set to its nearest inside pixel's
     value, so interpolation near the silhouette reads object values only."""
-    from scipy import ndimage
-
     a = np.asarray(a)
     idx = ndimage.distance_transform_edt(~np.asarray(mask, bool), return_distances=False, return_indices=True)
     return a[idx[0], idx[1]]
@@ -117,8 +117,6 @@ def upsample_field(a, coarse_mask, fine_shape, factor: int = 2, extrapolate: boo
     beyond the coarse silhouette keep its slope — depth, whose nearest-value fill made the fine
     border flat (normals off by tens of degrees there; a Blinn–Phong fit then ran its border
     albedos away)."""
-    from scipy import ndimage
-
     a = np.asarray(a, np.float64)
     if extrapolate:
         a, coarse_mask = _extrapolate_ring(a, coarse_mask)
@@ -135,8 +133,6 @@ def upsample_field(a, coarse_mask, fine_shape, factor: int = 2, extrapolate: boo
 def pyramid(scene: Scene, levels: int) -> list[Scene]:
     """The scene at 1/2^levels, …, 1/2, 1 resolution (coarsest first); a level whose mask would
     vanish or fall under 16 pixels is left out."""
-    from .preprocess import downsample
-
     out = [scene]
     for lvl in range(1, levels + 1):
         f = 2**lvl

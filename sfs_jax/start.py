@@ -12,12 +12,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import lights as L
+from .baselines import near_light_ps, woodham
 from .config import Config
 from .distance import observes_scale, working_distance
+from .integration import integrate_normals
 from .light_model import model_lights
 from .problem import as_dtype, material_from_config, valid_weights
 from .reflectance import Material
-from .render import SceneParams
+from .render import SceneParams, render
 from .scene import DataError, Scene
 from .stages import default_stages, fit_level
 
@@ -27,8 +29,6 @@ __all__ = ["DISTANCE_TRIALS", "DISTANCE_TRIAL_STEPS", "GIVEN_DISTANCE_TRIALS", "
 def initial_params(scene: Scene, cfg: Config, lights, log: Callable | None = None) -> tuple[SceneParams, dict]:
     """Starting depth and albedo: the baseline (least squares + integration), a plane, or (for
     tests) the truth.  Returns the parameters and facts about the start."""
-    from .baselines import near_light_ps, woodham
-    from .integration import integrate_normals
 
     mask = jnp.asarray(scene.mask)
     images = jnp.asarray(scene.images)
@@ -95,8 +95,6 @@ def initial_params(scene: Scene, cfg: Config, lights, log: Callable | None = Non
     if albedo is None:
         # a plane start: the uniform albedo that best matches the images at the starting depth
         ones = Material(jnp.ones(scene.shape), lobe="none")
-        from .render import render
-
         pred = render(SceneParams(depth, ones, lights, jnp.ones(k)), scene.camera, mask)
         pim = pred if pred.ndim == 3 else pred[..., 0]
         im = images if images.ndim == 3 else images.mean(-1)
@@ -201,8 +199,6 @@ def _without_highlights(images, valid, cfg: Config):
 @eqx.filter_jit
 def _lobe_images(depth, shininess, lights, camera, mask, lobe: str):
     """The images of the lobe alone, s = 1, albedo 0 (grey: (K, H, W)); one compile for every α."""
-    from .render import render
-
     ones = jnp.ones(depth.shape, depth.dtype)
     k = jnp.shape(jax.tree.leaves(lights)[0])[0]
     on = render(SceneParams(depth, Material(ones, 1.0, shininess, lobe=lobe), lights, jnp.ones(k, depth.dtype)), camera, mask)
@@ -229,8 +225,6 @@ def _estimate_lobe(scene: Scene, cfg: Config, depth, albedo, lights, valid, retu
 
     ``return_image``: (s, α, the lobe images f at α, the residual Σ(y − a·E − s·f)²).  None
     where no α gives s > 0."""
-    from .render import render
-
     fixed = cfg.model.model_fields_set & {"specular_init", "shininess_init"}
     if fixed == {"specular_init", "shininess_init"}:
         return None

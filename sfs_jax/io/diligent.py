@@ -20,6 +20,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import scipy.io
 
 from ..camera import OrthographicCamera
 from ..lights import DirectionalLight, stack
@@ -43,8 +44,6 @@ def read_diligent_normals(folder, mask) -> np.ndarray | None:
     folder = Path(folder)
     mat, png = folder / "Normal_gt.mat", folder / "Normal_gt.png"
     if mat.is_file():
-        import scipy.io
-
         try:
             n = np.asarray(scipy.io.loadmat(mat)["Normal_gt"], np.float64)
         except (KeyError, ValueError, OSError) as e:

@@ -45,6 +45,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from ..camera import Distortion, OrthographicCamera, PinholeCamera
 from ..lights import DirectionalLight, PointLight, PowerFalloff, SphereLight, stack
@@ -73,8 +74,6 @@ def read_light_file(path) -> dict:
         if path.suffix.lower() == ".json":
             cfg = json.loads(text)
         else:
-            import yaml
-
             cfg = yaml.safe_load(text)
     except Exception as e:  # yaml and json raise their own error types
         raise DataError(f"cannot parse light file {path}: {e}; fix its syntax") from e

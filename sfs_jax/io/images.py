@@ -16,7 +16,10 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+import imageio.v3 as iio
 import numpy as np
+import png
+from PIL import Image
 
 from ..scene import DataError
 
@@ -46,8 +49,6 @@ def png_bit_depth(path) -> int:
 
 def read_png16(path) -> np.ndarray:
     """A 16-bit PNG as uint16 (H, W[, C]) with every bit kept (see the module docstring)."""
-    from PIL import Image
-
     path = _require_file(path)
     with Image.open(path) as im:
         if im.mode in ("I;16", "I;16B", "I;16L", "I"):  # 16-bit grey: Pillow keeps it whole
@@ -65,10 +66,6 @@ def read_png16(path) -> np.ndarray:
 
 
 def _read_png16_pypng(path) -> np.ndarray:
-    try:
-        import png
-    except ImportError as e:
-        raise DataError(f"{path}: this 16-bit PNG layout needs the 'pypng' package: pip install pypng") from e
     width, height, rows, info = png.Reader(filename=str(path)).asDirect()
     a = np.vstack([np.asarray(r, np.uint16) for r in rows])
     planes = info["planes"]
@@ -77,8 +74,6 @@ def _read_png16_pypng(path) -> np.ndarray:
 
 def _read_other(path: Path) -> np.ndarray:
     """TIFF (tifffile, any depth, float too), EXR (if a plugin is there), TGA/JPEG/8-bit PNG."""
-    import imageio.v3 as iio
-
     suffix = path.suffix.lower()
     try:
         if suffix in (".tif", ".tiff"):

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import lights as L
 from ..camera import PinholeCamera
 from ..lights import BeamFalloff, PointLight, stack
 from ..reflectance import Material
@@ -93,8 +94,6 @@ def _white(light: dict, path: Path, k: int) -> float:
 
 def _lights(J: dict, w2c: np.ndarray, path: Path, point_lights: bool):
     """Mitsuba emitters → one stacked light module in the OpenCV camera frame (intensity I/π)."""
-    from .. import lights as L
-
     entries = _field(J, "lights", str(path))
     if not entries:
         raise DataError(f"{path}: the 'lights' list is empty; one light per image is needed")
