@@ -10,6 +10,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 from jax.flatten_util import ravel_pytree
 from jax.test_util import check_grads
@@ -21,7 +22,16 @@ from sfs_jax.fitting import fit_scene
 from sfs_jax.geometry import normals_from_depth, shift
 from sfs_jax.metrics import metrics
 from sfs_jax.problem import as_dtype, build_problem
-from sfs_jax.solvers import flatten_residuals
+from sfs_jax.solvers import (
+    StepPrinter,
+    StructuredLevenbergMarquardt,
+    clear_compiled,
+    compiled_solve,
+    flatten_residuals,
+    num_compiled,
+    program_key,
+    solve_least_squares,
+)
 from sfs_jax.solvers import sparse_jacobian as SJ
 from sfs_jax.solvers.multigrid import OFFSETS, apply_stencil, block_inverse, shift_plane
 from sfs_jax.solvers.structured import PixelLayout, StructuredDescent
@@ -255,6 +265,104 @@ def test_structured_and_generic_lm_agree(tiny_fit_scene):
     # float32 fits of depth ≈ 4–5: a few ulps × the conditioning of the depth scale
     assert np.max(np.abs(a.depth - b.depth)[m]) < 5e-5
     assert np.max(np.abs(a.albedo - b.albedo)[m] / scene.truth.albedo[m]) < 5e-5
+
+
+# --------------------------------------------------------------------------- one solver, many problems
+
+BATCH_NAMES = ("depth", "albedo")
+BATCH_STEPS = 30
+
+
+def _batch_solver(**kw):
+    return StructuredLevenbergMarquardt(PixelLayout(BATCH_NAMES, 1), rtol=1e-9, atol=1e-12, **kw)
+
+
+@pytest.fixture(scope="module")
+def two_problems():
+    """Two noise-free float64 problems of one structure with different images (other albedo
+    blobs and lights), no prior (so the truth is the minimum), each with its own perturbed start."""
+    with jax.enable_x64(True):
+        scenes = [make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", seed=0),
+                  make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", seed=1, light_polar_deg=25.0)]
+        problems = [_problem(s, BATCH_NAMES) for s in scenes]
+        starts = [_perturbed(p, BATCH_NAMES, seed=i) for i, p in enumerate(problems)]
+    return problems, starts
+
+
+def test_one_structured_solver_serves_different_problems(two_problems):
+    """The solver holds hyperparameters only: one instance (and one compiled program) solves two
+    problems with different images and lights, each to what a freshly built solver gives, and
+    each to its own truth."""
+    problems, starts = two_problems
+    assert not np.allclose(np.asarray(problems[0].images), np.asarray(problems[1].images))
+    with jax.enable_x64(True):
+        solver = _batch_solver()
+        assert not any(isinstance(x, jax.Array) for x in jax.tree.leaves(solver))  # no problem data inside
+        clear_compiled()
+        assert program_key((solver, starts[0], problems[0], BATCH_STEPS)) == \
+            program_key((solver, starts[1], problems[1], BATCH_STEPS))
+        shared = []
+        for y0, p in zip(starts, problems):
+            value, steps, result = compiled_solve(solver, y0, p, BATCH_STEPS)(solver, y0, p, BATCH_STEPS)
+            assert result == optx.RESULTS.successful and int(steps) < BATCH_STEPS
+            shared.append(value)
+        assert num_compiled() == 1  # one program for both problems
+        for y0, p, got in zip(starts, problems, shared):
+            fresh, _, _ = solve_least_squares(_batch_solver(), y0, p, BATCH_STEPS)
+            for n in BATCH_NAMES:
+                np.testing.assert_allclose(np.asarray(got[n]), np.asarray(fresh[n]), rtol=1e-12, atol=1e-12, err_msg=n)
+                truth = np.asarray(p.init_raw[n])[np.asarray(p.mask)]
+                np.testing.assert_allclose(np.asarray(got[n])[np.asarray(p.mask)], truth, rtol=0, atol=1e-5, err_msg=n)
+        assert not np.allclose(np.asarray(shared[0]["albedo"]), np.asarray(shared[1]["albedo"]))
+
+
+def test_vmap_of_one_structured_solver_solves_a_batch_of_problems(two_problems):
+    """``jax.vmap`` of ``optx.least_squares`` with one solver over a stacked batch of two
+    problems (their arrays stacked, their static structure shared) gives each problem's own
+    solution."""
+    problems, starts = two_problems
+    with jax.enable_x64(True):
+        solver = _batch_solver()
+        single = [solve_least_squares(solver, y0, p, BATCH_STEPS)[0] for y0, p in zip(starts, problems)]
+        stack = lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]) if eqx.is_array(xs[0]) else xs[0]  # noqa: E731
+        batch_p = jax.tree.map(stack, *problems)
+        batch_y = jax.tree.map(stack, *starts)
+        p_axes = jax.tree.map(lambda x: 0 if eqx.is_array(x) else None, problems[0])
+
+        @jax.jit
+        def solve_batch(ys, ps):
+            def one(y0, p):
+                sol = optx.least_squares(residuals, solver, y0, args=p, max_steps=BATCH_STEPS, throw=False)
+                return sol.value, sol.result
+            return jax.vmap(one, in_axes=(0, p_axes))(ys, ps)
+
+        values, results = solve_batch(batch_y, batch_p)
+        assert np.all(np.asarray(results == optx.RESULTS.successful))
+        for i, ref in enumerate(single):
+            for n in BATCH_NAMES:
+                scale = float(np.max(np.abs(np.asarray(ref[n]))))
+                np.testing.assert_allclose(np.asarray(values[n][i]), np.asarray(ref[n]), rtol=0, atol=1e-8 * scale,
+                                           err_msg=f"{n}[{i}]")
+
+
+def test_program_key_is_structural():
+    """The compile cache keys on structure: equal hyperparameters and shapes give one key whatever
+    the objects and values; a changed static field, shape, dtype or scalar gives another; a leaf
+    known only by its identity (a lambda) makes the solve uncacheable rather than id()-keyed."""
+    layout = PixelLayout(BATCH_NAMES, 1)
+    a = jnp.zeros((3, 4))
+    key = program_key((StructuredLevenbergMarquardt(layout, verbose=StepPrinter("s")), {"depth": a}, 5))
+    assert key is not None
+    assert key == program_key((StructuredLevenbergMarquardt(PixelLayout(BATCH_NAMES, 1), verbose=StepPrinter("s")),
+                               {"depth": jnp.ones((3, 4))}, 5))
+    for other in [(StructuredLevenbergMarquardt(layout, verbose=StepPrinter("t")), {"depth": a}, 5),
+                  (StructuredLevenbergMarquardt(layout, cg_steps=7, verbose=StepPrinter("s")), {"depth": a}, 5),
+                  (StructuredLevenbergMarquardt(layout, rtol=1e-3, verbose=StepPrinter("s")), {"depth": a}, 5),
+                  (StructuredLevenbergMarquardt(layout, verbose=StepPrinter("s")), {"depth": jnp.zeros((4, 3))}, 5),
+                  (StructuredLevenbergMarquardt(layout, verbose=StepPrinter("s")), {"depth": a.astype(jnp.int32)}, 5),
+                  (StructuredLevenbergMarquardt(layout, verbose=StepPrinter("s")), {"depth": a}, 6)]:
+        assert program_key(other) != key
+    assert program_key((StructuredLevenbergMarquardt(layout, verbose=lambda **kw: None), {"depth": a}, 5)) is None
 
 
 # --------------------------------------------------------------------------- closed-form stencils
