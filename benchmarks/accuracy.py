@@ -36,7 +36,7 @@ import common  # noqa: E402
 
 TARGET_DEG, TARGET_DEPTH = 0.05, 1e-4
 #: the noise of 16-bit quantisation: a uniform error of one level in 65535
-NOISE_16BIT = 1.0 / (65535 * 12 ** 0.5)
+NOISE_16BIT = 1.0 / (65535 * 12**0.5)
 DATA = {"num_lights": 8, "albedo": "blobs", "light_type": "point", "reflectance": "lambert", "noise": 0.0, "seed": 0}
 
 
@@ -72,35 +72,63 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="*", default=[128])
     ap.add_argument("--scenes", nargs="*", default=["sphere", "heightfield"])
-    ap.add_argument("--noise", type=float, nargs="*", default=[0.0, NOISE_16BIT],
-                    help="image noise σ (default: none, and 16-bit quantisation's 1/(65535·√12))")
+    ap.add_argument(
+        "--noise",
+        type=float,
+        nargs="*",
+        default=[0.0, NOISE_16BIT],
+        help="image noise σ (default: none, and 16-bit quantisation's 1/(65535·√12))",
+    )
     ap.add_argument("--repeats", type=int, default=3, help="post-compile fits per row (median)")
     ap.add_argument("--out", type=Path, default=common.RESULTS / "accuracy.json")
     args = ap.parse_args(argv)
     common.setup_jax()
-    res = common.Results("accuracy", "default", args.out, sizes=args.sizes, scenes=args.scenes, noise=args.noise,
-                         data=DATA, targets={"model_mean_angular_error_deg": TARGET_DEG, "depth_rel_rmse": TARGET_DEPTH})
-    cases = [{**DATA, "scene": sc, "size": n, "noise": sigma} for n in args.sizes for sigma in args.noise
-             for sc in args.scenes]
+    res = common.Results(
+        "accuracy",
+        "default",
+        args.out,
+        sizes=args.sizes,
+        scenes=args.scenes,
+        noise=args.noise,
+        data=DATA,
+        targets={"model_mean_angular_error_deg": TARGET_DEG, "depth_rel_rmse": TARGET_DEPTH},
+    )
+    cases = [
+        {**DATA, "scene": sc, "size": n, "noise": sigma}
+        for n in args.sizes
+        for sigma in args.noise
+        for sc in args.scenes
+    ]
     scenes = [make(d) for d in cases]
     for dtype in ("float32", "float64"):
         for data, (scene, cfg) in zip(cases, scenes):
             cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"dtype": dtype})})
-            row = {"label": f"{data['scene']} {dtype}", "scene": data["scene"], "size": data["size"],
-                   "noise": data["noise"], "dtype": dtype, "seed": data["seed"], "config": {"data": data}}
+            row = {
+                "label": f"{data['scene']} {dtype}",
+                "scene": data["scene"],
+                "size": data["size"],
+                "noise": data["noise"],
+                "dtype": dtype,
+                "seed": data["seed"],
+                "config": {"data": data},
+            }
             row.update(common.run_fit(scene, cfg, repeats=args.repeats, keep_result=True))
             result = row.pop("_result", None)
             if not row.get("failed"):
                 row["cost"] = result.stages[-1].cost
-                row["meets_targets"] = bool(row["model_mean_angular_error_deg"] <= TARGET_DEG
-                                            and row["depth_rel_rmse"] <= TARGET_DEPTH)
+                row["meets_targets"] = bool(
+                    row["model_mean_angular_error_deg"] <= TARGET_DEG and row["depth_rel_rmse"] <= TARGET_DEPTH
+                )
                 if dtype == "float64":
                     row.update(evaluation_floor(scene, cfg, result.params))
             res.add(row)
             common.print_row(row, keys=("label", "size", "noise"))
             if "energy_at_float64_optimum_float32" in row:
-                print(f"    energy at the float64 optimum {row['energy_at_float64_optimum_float64']:.3g}, evaluated "
-                      f"in float32 {row['energy_at_float64_optimum_float32']:.3g}", flush=True)
+                print(
+                    f"    energy at the float64 optimum {row['energy_at_float64_optimum_float64']:.3g}, evaluated "
+                    f"in float32 {row['energy_at_float64_optimum_float32']:.3g}",
+                    flush=True,
+                )
     res.save()
     print(f"wrote {args.out} in {res.doc['wall_s']:.0f} s")
 

@@ -28,8 +28,18 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-DATA = {"scene": "sphere", "num_lights": 8, "albedo": "blobs", "light_type": "point", "light_distance": 5.0,
-        "reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0, "noise": 0.0, "seed": 0}
+DATA = {
+    "scene": "sphere",
+    "num_lights": 8,
+    "albedo": "blobs",
+    "light_type": "point",
+    "light_distance": 5.0,
+    "reflectance": "blinn_phong",
+    "specular": 0.5,
+    "shininess": 30.0,
+    "noise": 0.0,
+    "seed": 0,
+}
 #: (label, model, loss)
 VARIANTS = [
     ("Blinn-Phong L2", {"reflectance": "blinn_phong"}, {"data": "l2"}),
@@ -52,18 +62,29 @@ def one(size: int, label: str, model: dict, loss: dict, repeats: int) -> dict:
         runs.append((time.perf_counter() - t0, res))
     res = runs[-1][1]
     mat = res.params.material
-    row = {"label": label, "size": size, "mask_pixels": int(np.asarray(scene.mask).sum()), "config": raw,
-           **{k: res.metrics.get(k) for k in common.METRIC_KEYS},
-           "fit_s": common.median([r.timing["fit_s"] for _, r in runs]),
-           "init_s": common.median([r.timing["init_s"] for _, r in runs]),
-           "compile_s": runs[0][1].timing["compile_s"], "first_wall_s": runs[0][0],
-           "fit_runs_s": [r.timing["fit_s"] for _, r in runs], "repeats": repeats,
-           "steps": sum(s.steps for s in res.stages),
-           "stages": [f"{s.name}:{s.solver}:{s.steps}:{s.result}" for s in res.stages]}
+    row = {
+        "label": label,
+        "size": size,
+        "mask_pixels": int(np.asarray(scene.mask).sum()),
+        "config": raw,
+        **{k: res.metrics.get(k) for k in common.METRIC_KEYS},
+        "fit_s": common.median([r.timing["fit_s"] for _, r in runs]),
+        "init_s": common.median([r.timing["init_s"] for _, r in runs]),
+        "compile_s": runs[0][1].timing["compile_s"],
+        "first_wall_s": runs[0][0],
+        "fit_runs_s": [r.timing["fit_s"] for _, r in runs],
+        "repeats": repeats,
+        "steps": sum(s.steps for s in res.stages),
+        "stages": [f"{s.name}:{s.solver}:{s.steps}:{s.result}" for s in res.stages],
+    }
     if mat.lobe != "none":
-        row.update(specular=float(np.mean(np.asarray(mat.specular))), shininess=float(mat.shininess),
-                   specular_start=res.init.get("specular_init"), shininess_start=res.init.get("shininess_init"),
-                   accepted=bool(row["model_mean_angular_error_deg"] <= ACCEPT_DEG))
+        row.update(
+            specular=float(np.mean(np.asarray(mat.specular))),
+            shininess=float(mat.shininess),
+            specular_start=res.init.get("specular_init"),
+            shininess_start=res.init.get("shininess_init"),
+            accepted=bool(row["model_mean_angular_error_deg"] <= ACCEPT_DEG),
+        )
     return row
 
 
@@ -75,8 +96,14 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=common.RESULTS / "blinn_phong.json")
     args = ap.parse_args(argv)
     common.setup_jax()
-    res = common.Results("blinn_phong", "custom" if args.only else "default", args.out, sizes=args.sizes, data=DATA,
-                         accept_deg=ACCEPT_DEG)
+    res = common.Results(
+        "blinn_phong",
+        "custom" if args.only else "default",
+        args.out,
+        sizes=args.sizes,
+        data=DATA,
+        accept_deg=ACCEPT_DEG,
+    )
     for size in args.sizes:
         for label, model, loss in VARIANTS:
             if args.only and label not in args.only:
@@ -86,13 +113,15 @@ def main(argv=None):
             except Exception as e:  # noqa: BLE001 - a sweep records failures as rows
                 row = {"label": label, "size": size, "failed": f"exception: {type(e).__name__}: {e}"[:300]}
             res.add(row)
-            print(f"{label} {size}²: err {common.fmt(row.get('mean_angular_error_deg'), '.3f')}°  "
-                  f"model err {common.fmt(row.get('model_mean_angular_error_deg'), '.3f')}°  "
-                  f"depth rel {common.fmt(row.get('depth_rel_rmse'), '.2e')}  "
-                  f"s {common.fmt(row.get('specular'), '.4f')} α {common.fmt(row.get('shininess'), '.3f')}  "
-                  f"fit {common.fmt(row.get('fit_s'))} s  compile {common.fmt(row.get('compile_s'))} s  "
-                  f"init {common.fmt(row.get('init_s'))} s  steps {row.get('steps')}  {row.get('failed') or ''}",
-                  flush=True)
+            print(
+                f"{label} {size}²: err {common.fmt(row.get('mean_angular_error_deg'), '.3f')}°  "
+                f"model err {common.fmt(row.get('model_mean_angular_error_deg'), '.3f')}°  "
+                f"depth rel {common.fmt(row.get('depth_rel_rmse'), '.2e')}  "
+                f"s {common.fmt(row.get('specular'), '.4f')} α {common.fmt(row.get('shininess'), '.3f')}  "
+                f"fit {common.fmt(row.get('fit_s'))} s  compile {common.fmt(row.get('compile_s'))} s  "
+                f"init {common.fmt(row.get('init_s'))} s  steps {row.get('steps')}  {row.get('failed') or ''}",
+                flush=True,
+            )
     res.save()
     print(f"wrote {args.out} in {res.doc['wall_s']:.0f} s")
 

@@ -26,8 +26,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-DATA = {"scene": "heightfield", "num_lights": 8, "albedo": "blobs", "light_type": "point", "light_distance": 5.0,
-        "noise": 0.01, "seed": 0}
+DATA = {
+    "scene": "heightfield",
+    "num_lights": 8,
+    "albedo": "blobs",
+    "light_type": "point",
+    "light_distance": 5.0,
+    "noise": 0.01,
+    "seed": 0,
+}
 LOSSES = {"l2": {"data": "l2"}, "gm": {"data": "geman_mcclure"}}
 #: the acceptance: Geman–McClure within this factor of the shadow-free error …
 ACCEPT_RATIO = 2.0
@@ -74,8 +81,9 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=common.RESULTS / "cast_shadows.json")
     args = ap.parse_args(argv)
     common.setup_jax()
-    res = common.Results("cast_shadows", "default", args.out, data=DATA, accept_ratio=ACCEPT_RATIO,
-                         min_shadowed=MIN_SHADOWED)
+    res = common.Results(
+        "cast_shadows", "default", args.out, data=DATA, accept_ratio=ACCEPT_RATIO, min_shadowed=MIN_SHADOWED
+    )
     for polar in args.polars:
         try:
             row = one(args.size, polar)
@@ -83,12 +91,15 @@ def main(argv=None):
             row = {"size": args.size, "light_polar_deg": polar, "failed": f"exception: {type(e).__name__}: {e}"[:300]}
         res.add(row)
         f = common.fmt
-        print(f"{args.size}² polar {polar:g}°: shadowed pixels {f(row.get('shadowed_pixels'), '.0%')} "
-              f"(observations {f(row.get('shadowed_observations'), '.1%')})  L2 {f(row.get('l2_deg'), '.3f')}°  "
-              f"GM {f(row.get('gm_deg'), '.3f')}°  without shadows: L2 {f(row.get('l2_no_shadows_deg'), '.3f')}° "
-              f"GM {f(row.get('gm_no_shadows_deg'), '.3f')}°  GM ratio {f(row.get('gm_ratio'), '.2f')}  "
-              f"{'' if 'accepted' not in row else ('accepted' if row['accepted'] else 'NOT accepted')} "
-              f"{row.get('failed') or ''}", flush=True)
+        print(
+            f"{args.size}² polar {polar:g}°: shadowed pixels {f(row.get('shadowed_pixels'), '.0%')} "
+            f"(observations {f(row.get('shadowed_observations'), '.1%')})  L2 {f(row.get('l2_deg'), '.3f')}°  "
+            f"GM {f(row.get('gm_deg'), '.3f')}°  without shadows: L2 {f(row.get('l2_no_shadows_deg'), '.3f')}° "
+            f"GM {f(row.get('gm_no_shadows_deg'), '.3f')}°  GM ratio {f(row.get('gm_ratio'), '.2f')}  "
+            f"{'' if 'accepted' not in row else ('accepted' if row['accepted'] else 'NOT accepted')} "
+            f"{row.get('failed') or ''}",
+            flush=True,
+        )
     res.save()
     print(f"wrote {args.out} in {res.doc['wall_s']:.0f} s")
 

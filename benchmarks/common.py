@@ -37,8 +37,15 @@ if str(ROOT) not in sys.path:
 FAIL_DEG = 5.0
 
 #: the metrics a fit row keeps
-METRIC_KEYS = ("mean_angular_error_deg", "median_angular_error_deg", "model_mean_angular_error_deg",
-               "depth_rel_rmse", "depth_rmse_after_shift", "albedo_rel_error_after_scale", "image_rmse")
+METRIC_KEYS = (
+    "mean_angular_error_deg",
+    "median_angular_error_deg",
+    "model_mean_angular_error_deg",
+    "depth_rel_rmse",
+    "depth_rmse_after_shift",
+    "albedo_rel_error_after_scale",
+    "image_rmse",
+)
 
 
 def setup_jax(cache: bool = True):
@@ -78,7 +85,9 @@ def _cpu_name() -> str:
 
 def git_commit() -> str | None:
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10)
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10
+        )
         return out.stdout.strip() or None
     except Exception:
         return None
@@ -87,8 +96,13 @@ def git_commit() -> str | None:
 def git_dirty() -> list | None:
     """Tracked files of the package with uncommitted changes (the figures were measured on them)."""
     try:
-        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", "sfs_jax"], cwd=ROOT,
-                             capture_output=True, text=True, timeout=10)
+        out = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", "sfs_jax"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         return [ln[3:] for ln in out.stdout.splitlines() if ln.strip()]
     except Exception:
         return None
@@ -130,8 +144,15 @@ class Results:
     def __init__(self, name: str, preset: str, path: Path | None = None, **extra):
         self.path = Path(path) if path else RESULTS / f"{name}.json"
         self.t0 = time.perf_counter()
-        self.doc = {"benchmark": name, "preset": preset, "machine": machine(), "started": now(),
-                    "wall_s": 0.0, **extra, "rows": []}
+        self.doc = {
+            "benchmark": name,
+            "preset": preset,
+            "machine": machine(),
+            "started": now(),
+            "wall_s": 0.0,
+            **extra,
+            "rows": [],
+        }
 
     @property
     def rows(self) -> list:
@@ -214,8 +235,12 @@ def scene_and_config(data: dict, model: dict | None = None, fit: dict | None = N
     from sfs_jax.config import config_from_dict
     from sfs_jax.synthetic import make_scene
 
-    raw = {"data": {"format": "synthetic", **data}, "model": dict(model or {}), "fit": dict(fit or {}),
-           "loss": dict(loss or {})}
+    raw = {
+        "data": {"format": "synthetic", **data},
+        "model": dict(model or {}),
+        "fit": dict(fit or {}),
+        "loss": dict(loss or {}),
+    }
     cfg = config_from_dict(raw)
     scene = make_scene(**cfg.data.scene_options())
     return scene, cfg, raw
@@ -243,8 +268,11 @@ def init_transform(fn):
 
 def failure_reason(metrics: dict, stages: list, threshold: float = FAIL_DEG) -> str | None:
     err = metrics.get("mean_angular_error_deg")
-    if err is None or not math.isfinite(err) or any(
-            v is not None and isinstance(v, float) and math.isnan(v) for v in metrics.values()):
+    if (
+        err is None
+        or not math.isfinite(err)
+        or any(v is not None and isinstance(v, float) and math.isnan(v) for v in metrics.values())
+    ):
         return "nan"
     if any("diverg" in str(s) for s in stages):
         return "divergence"
@@ -267,22 +295,27 @@ def run_fit(scene, cfg, repeats: int = 3, transform=None, keep_result: bool = Fa
     warm = cfg.fit.refine and cfg.fit.solver in ("jaxopt_lm", "scipy_trf")
     runs, first = [], None
     try:
-        with (init_transform(transform) if transform else contextlib.nullcontext()):
+        with init_transform(transform) if transform else contextlib.nullcontext():
             for i in range(repeats + (1 if warm else 0)):
                 t0 = time.perf_counter()
                 res = fit_scene(scene, cfg, log=None)
                 wall = time.perf_counter() - t0
-                rec = {"wall_s": wall, **res.timing,
-                       "stages": [f"{s.name}:{s.solver}:{s.steps}:{s.result}" for s in res.stages],
-                       "steps": sum(s.steps for s in res.stages)}
+                rec = {
+                    "wall_s": wall,
+                    **res.timing,
+                    "stages": [f"{s.name}:{s.solver}:{s.steps}:{s.result}" for s in res.stages],
+                    "steps": sum(s.steps for s in res.stages),
+                }
                 if first is None:
                     first = rec
                     if warm:
                         continue
                 runs.append(rec)
     except Exception as e:  # noqa: BLE001 - a sweep records failures as rows
-        return {"failed": f"exception: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"[:300],
-                "traceback": traceback.format_exc(limit=3)[-1500:]}
+        return {
+            "failed": f"exception: {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"[:300],
+            "traceback": traceback.format_exc(limit=3)[-1500:],
+        }
     fit_s = median([r["fit_s"] for r in runs])
     init_s = median([r["init_s"] for r in runs])
     compile_s = first["compile_s"]
@@ -290,11 +323,17 @@ def run_fit(scene, cfg, repeats: int = 3, transform=None, keep_result: bool = Fa
         compile_s = max(first["fit_s"] - fit_s, 0.0)
     m = {k: res.metrics.get(k) for k in METRIC_KEYS}
     row = {
-        "fit_s": fit_s, "init_s": init_s, "solve_s": (fit_s or 0.0) + (init_s or 0.0),
-        "compile_s": compile_s, "first_wall_s": first["wall_s"],
-        "fit_runs_s": [r["fit_s"] for r in runs], "repeats": len(runs),
-        "steps": runs[-1]["steps"], "stages": runs[-1]["stages"],
-        "model": res.model, **m,
+        "fit_s": fit_s,
+        "init_s": init_s,
+        "solve_s": (fit_s or 0.0) + (init_s or 0.0),
+        "compile_s": compile_s,
+        "first_wall_s": first["wall_s"],
+        "fit_runs_s": [r["fit_s"] for r in runs],
+        "repeats": len(runs),
+        "steps": runs[-1]["steps"],
+        "stages": runs[-1]["stages"],
+        "model": res.model,
+        **m,
     }
     row["failed"] = failure_reason(m, row["stages"])
     if keep_result:
@@ -302,8 +341,17 @@ def run_fit(scene, cfg, repeats: int = 3, transform=None, keep_result: bool = Fa
     return row
 
 
-def synthetic_fit(data: dict, model: dict | None = None, fit: dict | None = None, loss: dict | None = None,
-                  repeats: int = 3, transform=None, scene_hook=None, keep_result: bool = False, **tags) -> dict:
+def synthetic_fit(
+    data: dict,
+    model: dict | None = None,
+    fit: dict | None = None,
+    loss: dict | None = None,
+    repeats: int = 3,
+    transform=None,
+    scene_hook=None,
+    keep_result: bool = False,
+    **tags,
+) -> dict:
     """Make the scene, fit it ``repeats`` times, return the row: ``tags``, the config as given,
     the seed, the figures (:func:`run_fit`).  ``scene_hook(scene) -> scene`` edits the data
     (e.g. perturbs the lights the fit is told about) before the fit."""
@@ -313,11 +361,21 @@ def synthetic_fit(data: dict, model: dict | None = None, fit: dict | None = None
         if scene_hook is not None:
             scene = scene_hook(scene)
     except Exception as e:  # noqa: BLE001
-        return {**tags, "config": {"data": data, "model": model, "fit": fit, "loss": loss},
-                "failed": f"exception: {type(e).__name__}: {e}"[:300]}
-    row = {**tags, "size": cfg.data.size, "num_lights": cfg.data.num_lights, "seed": cfg.data.seed,
-           "method": "lm" if cfg.fit.refine else "baseline", "solver": cfg.fit.solver if cfg.fit.refine else None,
-           "mask_pixels": int(np.asarray(scene.mask).sum()), "config": raw}
+        return {
+            **tags,
+            "config": {"data": data, "model": model, "fit": fit, "loss": loss},
+            "failed": f"exception: {type(e).__name__}: {e}"[:300],
+        }
+    row = {
+        **tags,
+        "size": cfg.data.size,
+        "num_lights": cfg.data.num_lights,
+        "seed": cfg.data.seed,
+        "method": "lm" if cfg.fit.refine else "baseline",
+        "solver": cfg.fit.solver if cfg.fit.refine else None,
+        "mask_pixels": int(np.asarray(scene.mask).sum()),
+        "config": raw,
+    }
     row.update(run_fit(scene, cfg, repeats=repeats, transform=transform, keep_result=keep_result))
     row["row_wall_s"] = time.perf_counter() - t0
     return row
@@ -333,6 +391,9 @@ def fmt(x, spec=".3g", none="–"):
 
 def print_row(row: dict, keys=("label", "size")):
     head = " ".join(f"{row.get(k)}" for k in keys)
-    print(f"{head}: fit {fmt(row.get('fit_s'))} s  compile {fmt(row.get('compile_s'))} s  "
-          f"err {fmt(row.get('mean_angular_error_deg'), '.3f')}°  depth rel {fmt(row.get('depth_rel_rmse'), '.2e')}  "
-          f"steps {row.get('steps')}  {row.get('failed') or 'ok'}", flush=True)
+    print(
+        f"{head}: fit {fmt(row.get('fit_s'))} s  compile {fmt(row.get('compile_s'))} s  "
+        f"err {fmt(row.get('mean_angular_error_deg'), '.3f')}°  depth rel {fmt(row.get('depth_rel_rmse'), '.2e')}  "
+        f"steps {row.get('steps')}  {row.get('failed') or 'ok'}",
+        flush=True,
+    )

@@ -73,11 +73,25 @@ def one(size, solver, problem_kind, max_steps=40, seed=0, tol=None, repeats=1):
     params = to_physical(raw, problem)
     n = np.asarray(normals_from_depth(sc.camera, params.depth, jnp.asarray(sc.mask)))
     m = metrics(sc, np.asarray(params.depth), n, np.asarray(params.material.albedo))
-    return {"size": size, "solver": solver, "problem": problem_kind, "steps": rep.steps, "result": rep.result,
-            "fit_s": float(np.median(runs)), "fit_runs_s": runs, "repeats": repeats, "compile_s": compile_s,
-            "cost": rep.cost, "rtol": cfg.fit.rtol, "atol": cfg.fit.atol, "cg_steps": cfg.fit.cg_steps,
-            "model_mean_angular_error_deg": m["model_mean_angular_error_deg"],
-            "depth_rel_rmse": m["depth_rel_rmse"], "seed": seed, "max_steps": max_steps}
+    return {
+        "size": size,
+        "solver": solver,
+        "problem": problem_kind,
+        "steps": rep.steps,
+        "result": rep.result,
+        "fit_s": float(np.median(runs)),
+        "fit_runs_s": runs,
+        "repeats": repeats,
+        "compile_s": compile_s,
+        "cost": rep.cost,
+        "rtol": cfg.fit.rtol,
+        "atol": cfg.fit.atol,
+        "cg_steps": cfg.fit.cg_steps,
+        "model_mean_angular_error_deg": m["model_mean_angular_error_deg"],
+        "depth_rel_rmse": m["depth_rel_rmse"],
+        "seed": seed,
+        "max_steps": max_steps,
+    }
 
 
 def main():
@@ -85,8 +99,13 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--sizes", type=int, nargs="*")
     ap.add_argument("--solvers", nargs="*")
-    ap.add_argument("--tol", type=float, nargs=2, metavar=("RTOL", "ATOL"),
-                    help="fit.rtol and fit.atol for every solver (scipy: ftol = xtol = RTOL); default the config's")
+    ap.add_argument(
+        "--tol",
+        type=float,
+        nargs=2,
+        metavar=("RTOL", "ATOL"),
+        help="fit.rtol and fit.atol for every solver (scipy: ftol = xtol = RTOL); default the config's",
+    )
     ap.add_argument("--repeats", type=int, default=3, help="timed runs of each lm fit (median; scipy_trf runs once)")
     args = ap.parse_args()
     sizes = args.sizes or ([64, 128] if args.quick else [64, 128, 256, 512])
@@ -103,9 +122,12 @@ def main():
                 rows.append(row)
                 RESULTS.mkdir(parents=True, exist_ok=True)  # rows so far survive an interrupted run
                 (RESULTS / "fit_speed.json").write_text(json.dumps(rows, indent=1))
-                print(f"{size:5d}² {kind:13s} {solver:10s} steps {row['steps']:4d}  fit {row['fit_s']:8.2f} s  "
-                      f"compile {row['compile_s']:6.2f} s  error {row['model_mean_angular_error_deg']:.4f}°  "
-                      f"depth rel rmse {row['depth_rel_rmse']:.2e}  ({row['result']})", flush=True)
+                print(
+                    f"{size:5d}² {kind:13s} {solver:10s} steps {row['steps']:4d}  fit {row['fit_s']:8.2f} s  "
+                    f"compile {row['compile_s']:6.2f} s  error {row['model_mean_angular_error_deg']:.4f}°  "
+                    f"depth rel rmse {row['depth_rel_rmse']:.2e}  ({row['result']})",
+                    flush=True,
+                )
     # ratios measured in this run
     for size in sizes:
         for kind in ("depth", "depth+albedo"):

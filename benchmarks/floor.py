@@ -23,14 +23,27 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-BASE = {"scene": "sphere", "num_lights": 8, "albedo": "blobs", "light_type": "point", "light_distance": 5.0,
-        "reflectance": "lambert", "noise": 0.0, "seed": 0}
+BASE = {
+    "scene": "sphere",
+    "num_lights": 8,
+    "albedo": "blobs",
+    "light_type": "point",
+    "light_distance": 5.0,
+    "reflectance": "lambert",
+    "noise": 0.0,
+    "seed": 0,
+}
 PROBLEMS = {
     "point Lambert": ({}, {}),
     "sphere Lambert": ({"light_type": "sphere", "light_radius": 0.5}, {}),
-    "point Blinn-Phong": ({"reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0}, {"reflectance": "blinn_phong"}),
-    "sphere Blinn-Phong": ({"light_type": "sphere", "light_radius": 0.5, "reflectance": "blinn_phong", "specular": 0.5,
-                            "shininess": 30.0}, {"reflectance": "blinn_phong"}),
+    "point Blinn-Phong": (
+        {"reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0},
+        {"reflectance": "blinn_phong"},
+    ),
+    "sphere Blinn-Phong": (
+        {"light_type": "sphere", "light_radius": 0.5, "reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0},
+        {"reflectance": "blinn_phong"},
+    ),
 }
 
 
@@ -78,10 +91,19 @@ def time_residuals(data: dict, model: dict, repeats: int) -> dict:
     h, w = problem.mask.shape
     k = problem.images.shape[0]
     px_lights = h * w * k
-    return {"fit_grid": [h, w], "num_lights": k, "mask_pixels": int(problem.mask.sum()),
-            "compile_forward_s": c_f, "compile_forward_vjp_s": c_v,
-            "forward_s": t_f, "forward_vjp_s": t_v, "forward_runs_s": runs_f, "forward_vjp_runs_s": runs_v,
-            "forward_ns_per_pixel_light": 1e9 * t_f / px_lights, "forward_vjp_ns_per_pixel_light": 1e9 * t_v / px_lights}
+    return {
+        "fit_grid": [h, w],
+        "num_lights": k,
+        "mask_pixels": int(problem.mask.sum()),
+        "compile_forward_s": c_f,
+        "compile_forward_vjp_s": c_v,
+        "forward_s": t_f,
+        "forward_vjp_s": t_v,
+        "forward_runs_s": runs_f,
+        "forward_vjp_runs_s": runs_v,
+        "forward_ns_per_pixel_light": 1e9 * t_f / px_lights,
+        "forward_vjp_ns_per_pixel_light": 1e9 * t_v / px_lights,
+    }
 
 
 def _key(size, problem):
@@ -113,9 +135,15 @@ def plot(doc, path: Path):
         if not pr:
             continue
         px = [r["size"] ** 2 for r in pr]
-        l, = ax.loglog(px, [r["forward_vjp_ns_per_pixel_light"] for r in pr], "o-", label=f"{name} forward+VJP")
-        ax.loglog(px, [r["forward_ns_per_pixel_light"] for r in pr], "s--", color=l.get_color(), alpha=0.6,
-                  label=f"{name} forward")
+        (l,) = ax.loglog(px, [r["forward_vjp_ns_per_pixel_light"] for r in pr], "o-", label=f"{name} forward+VJP")
+        ax.loglog(
+            px,
+            [r["forward_ns_per_pixel_light"] for r in pr],
+            "s--",
+            color=l.get_color(),
+            alpha=0.6,
+            label=f"{name} forward",
+        )
     ax.set_xlabel("pixels (image size²)")
     ax.set_ylabel("ns per pixel·light (median)")
     ax.set_title("the model's own cost: residuals forward and forward+VJP")
@@ -125,9 +153,19 @@ def plot(doc, path: Path):
     fits = sorted(fits, key=lambda r: (r["size"], r["label"]))
     names = [f"{r['label']} {r['size']}²{' *' if r['source'] != 'this run' else ''}" for r in fits]
     y = np.arange(len(fits))
-    ax.barh(y, [r["equivalents"] for r in fits], color=["tab:blue" if r["source"] == "this run" else "tab:gray" for r in fits])
+    ax.barh(
+        y,
+        [r["equivalents"] for r in fits],
+        color=["tab:blue" if r["source"] == "this run" else "tab:gray" for r in fits],
+    )
     for yi, r in zip(y, fits):
-        ax.text(r["equivalents"], yi, f" {r['equivalents']:.0f} ({r['equivalents_per_step']:.1f}/step)", va="center", fontsize=7)
+        ax.text(
+            r["equivalents"],
+            yi,
+            f" {r['equivalents']:.0f} ({r['equivalents_per_step']:.1f}/step)",
+            va="center",
+            fontsize=7,
+        )
     ax.set_yticks(y)
     ax.set_yticklabels(names, fontsize=7)
     ax.invert_yaxis()
@@ -160,28 +198,49 @@ def main(argv=None):
     wanted |= {(r["size"], problem_name(r)) for r in sa_rows}
     if args.quick:  # the other problems at 64² only
         wanted |= {(64, p) for p in PROBLEMS}
-    res = common.Results("floor", "quick" if args.quick else "full", args.out, base_data=BASE,
-                         speed_accuracy_source=str(args.speed_accuracy) if sa else None)
+    res = common.Results(
+        "floor",
+        "quick" if args.quick else "full",
+        args.out,
+        base_data=BASE,
+        speed_accuracy_source=str(args.speed_accuracy) if sa else None,
+    )
     floor = {}
     for size, name in sorted(wanted):
         d, m = PROBLEMS[name]
         try:
-            row = {"kind": "residuals", "problem": name, "size": size, **time_residuals({**BASE, **d, "size": size}, m, args.repeats)}
+            row = {
+                "kind": "residuals",
+                "problem": name,
+                "size": size,
+                **time_residuals({**BASE, **d, "size": size}, m, args.repeats),
+            }
         except Exception as e:  # noqa: BLE001
             row = {"kind": "residuals", "problem": name, "size": size, "failed": f"{type(e).__name__}: {e}"[:300]}
         row["config"] = {"data": {**BASE, **d, "size": size}, "model": m}
         row["seed"] = BASE["seed"]
         res.add(row)
         floor[_key(size, name)] = row
-        print(f"{name:>20} {size:4d}²: forward {common.fmt(row.get('forward_s'))} s, fwd+VJP "
-              f"{common.fmt(row.get('forward_vjp_s'))} s, {common.fmt(row.get('forward_vjp_ns_per_pixel_light'))} "
-              f"ns/(px·light)  {row.get('failed') or ''}", flush=True)
+        print(
+            f"{name:>20} {size:4d}²: forward {common.fmt(row.get('forward_s'))} s, fwd+VJP "
+            f"{common.fmt(row.get('forward_vjp_s'))} s, {common.fmt(row.get('forward_vjp_ns_per_pixel_light'))} "
+            f"ns/(px·light)  {row.get('failed') or ''}",
+            flush=True,
+        )
 
     def convert(fit_row, source):
         fl = floor.get(_key(fit_row["size"], problem_name(fit_row)))
-        out = {"kind": "fit", "source": source, "label": fit_row.get("label"), "size": fit_row["size"],
-               "problem": problem_name(fit_row), "solver": fit_row.get("solver"), "fit_s": fit_row.get("fit_s"),
-               "steps": fit_row.get("steps"), "failed": fit_row.get("failed")}
+        out = {
+            "kind": "fit",
+            "source": source,
+            "label": fit_row.get("label"),
+            "size": fit_row["size"],
+            "problem": problem_name(fit_row),
+            "solver": fit_row.get("solver"),
+            "fit_s": fit_row.get("fit_s"),
+            "steps": fit_row.get("steps"),
+            "failed": fit_row.get("failed"),
+        }
         if fl and fl.get("forward_vjp_s") and fit_row.get("fit_s"):
             out["forward_vjp_s"] = fl["forward_vjp_s"]
             out["equivalents"] = fit_row["fit_s"] / fl["forward_vjp_s"]
@@ -189,18 +248,28 @@ def main(argv=None):
         return out
 
     for size in fit_sizes:
-        fr = common.synthetic_fit({**BASE, "size": size}, {}, {"solver": "lm"}, {"data": "l2"}, repeats=3,
-                                  label="lm point Lambert")
+        fr = common.synthetic_fit(
+            {**BASE, "size": size}, {}, {"solver": "lm"}, {"data": "l2"}, repeats=3, label="lm point Lambert"
+        )
         row = convert(fr, "this run")
-        row["fit_row"] = {k: fr.get(k) for k in ("fit_s", "compile_s", "fit_runs_s", "stages", "mean_angular_error_deg", "config", "seed")}
+        row["fit_row"] = {
+            k: fr.get(k)
+            for k in ("fit_s", "compile_s", "fit_runs_s", "stages", "mean_angular_error_deg", "config", "seed")
+        }
         res.add(row)
-        print(f"lm point Lambert {size}²: fit {common.fmt(row.get('fit_s'))} s = {common.fmt(row.get('equivalents'), '.0f')} "
-              f"forward+VJP ({common.fmt(row.get('equivalents_per_step'), '.1f')} per step)", flush=True)
+        print(
+            f"lm point Lambert {size}²: fit {common.fmt(row.get('fit_s'))} s = {common.fmt(row.get('equivalents'), '.0f')} "
+            f"forward+VJP ({common.fmt(row.get('equivalents_per_step'), '.1f')} per step)",
+            flush=True,
+        )
     for r in sa_rows:
         row = convert(r, f"speed_accuracy.json ({sa.get('started')})")
         res.add(row)
-        print(f"{row['label']} {row['size']}²: {common.fmt(row.get('equivalents'), '.0f')} forward+VJP "
-              f"({common.fmt(row.get('equivalents_per_step'), '.1f')} per step)", flush=True)
+        print(
+            f"{row['label']} {row['size']}²: {common.fmt(row.get('equivalents'), '.0f')} forward+VJP "
+            f"({common.fmt(row.get('equivalents_per_step'), '.1f')} per step)",
+            flush=True,
+        )
     res.save()
     plot(res.doc, args.out.with_suffix(".png"))
     print(f"wrote {args.out} and {args.out.with_suffix('.png')} in {res.doc['wall_s']:.0f} s")

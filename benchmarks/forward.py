@@ -132,19 +132,26 @@ def main(argv=None):
     sizes = [256] if args.quick else [256, 512]
     info = machine()
     stamp = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-    print(f"# {info['cpu']}, {info['cores_usable']}/{info['cores']} cores, {info['backend']} ({info['device']}), "
-          f"jax {info['jax']}, {jnp.dtype(dtype).name}, K={args.lights}, median of {args.repeats}")
-    print(f"{'size':>5} {'lobe':>12} {'compile f':>10} {'compile f+vjp':>14} {'forward':>9} {'fwd+vjp':>9} "
-          f"{'fwd s/(Mpx·light)':>18} {'f+vjp s/(Mpx·light)':>20}")
+    print(
+        f"# {info['cpu']}, {info['cores_usable']}/{info['cores']} cores, {info['backend']} ({info['device']}), "
+        f"jax {info['jax']}, {jnp.dtype(dtype).name}, K={args.lights}, median of {args.repeats}"
+    )
+    print(
+        f"{'size':>5} {'lobe':>12} {'compile f':>10} {'compile f+vjp':>14} {'forward':>9} {'fwd+vjp':>9} "
+        f"{'fwd s/(Mpx·light)':>18} {'f+vjp s/(Mpx·light)':>20}"
+    )
     rows = []
     for size in sizes:
         for lobe in ("none", "blinn_phong"):
             r = bench(size, args.lights, lobe, dtype, args.repeats)
             r.update(info, dtype=jnp.dtype(dtype).name, repeats=args.repeats, timestamp=stamp)
             rows.append(r)
-            print(f"{size:>5} {lobe:>12} {r['compile_forward_s']:>9.2f}s {r['compile_forward_vjp_s']:>13.2f}s "
-                  f"{r['forward_s'] * 1e3:>7.1f}ms {r['forward_vjp_s'] * 1e3:>7.1f}ms "
-                  f"{r['forward_s_per_mpx_light']:>18.4f} {r['forward_vjp_s_per_mpx_light']:>20.4f}", flush=True)
+            print(
+                f"{size:>5} {lobe:>12} {r['compile_forward_s']:>9.2f}s {r['compile_forward_vjp_s']:>13.2f}s "
+                f"{r['forward_s'] * 1e3:>7.1f}ms {r['forward_vjp_s'] * 1e3:>7.1f}ms "
+                f"{r['forward_s_per_mpx_light']:>18.4f} {r['forward_vjp_s_per_mpx_light']:>20.4f}",
+                flush=True,
+            )
     args.output.parent.mkdir(parents=True, exist_ok=True)
     old = json.loads(args.output.read_text()) if args.output.exists() else []
     args.output.write_text(json.dumps(old + rows, indent=1) + "\n")

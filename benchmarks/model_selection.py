@@ -40,18 +40,34 @@ ALBEDO_ORDER = {"uniform": 0, "per_pixel": 1}
 #: scenes' albedo is textured (``blobs``: per pixel) and has no ambient offset unless they say so
 CASES = {
     "point_lambert": ({"light_type": "point"}, ("point", "lambert")),
-    "point_lambert_uniform_albedo": ({"light_type": "point", "albedo": "uniform"}, ("point", "lambert", "uniform", False)),
+    "point_lambert_uniform_albedo": (
+        {"light_type": "point", "albedo": "uniform"},
+        ("point", "lambert", "uniform", False),
+    ),
     "point_lambert_ambient": ({"light_type": "point", "ambient": 0.05}, ("point", "lambert", "per_pixel", True)),
-    "sphere_R0.3_lambert": ({"light_type": "sphere", "light_radius": 1.5, "light_distance": 5.0}, ("sphere", "lambert")),
-    "point_blinn_phong": ({"light_type": "point", "reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0},
-                          ("point", "blinn_phong")),
+    "sphere_R0.3_lambert": (
+        {"light_type": "sphere", "light_radius": 1.5, "light_distance": 5.0},
+        ("sphere", "lambert"),
+    ),
+    "point_blinn_phong": (
+        {"light_type": "point", "reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0},
+        ("point", "blinn_phong"),
+    ),
     "directional_lambert": ({"light_type": "directional"}, ("directional", "lambert")),
     "spot_lambert": ({"light_type": "spot"}, ("spot", "lambert")),
     # a rig that declares its disc lights (R/d = 0.3): auto climbs from their point limit
     "disc_R0.3_lambert": ({"light_type": "disc", "light_radius": 1.5, "light_distance": 5.0}, ("disc", "lambert")),
-    "sphere_R0.3_blinn_phong": ({"light_type": "sphere", "light_radius": 1.5, "light_distance": 5.0,
-                                 "reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0},
-                                ("sphere", "blinn_phong")),
+    "sphere_R0.3_blinn_phong": (
+        {
+            "light_type": "sphere",
+            "light_radius": 1.5,
+            "light_distance": 5.0,
+            "reflectance": "blinn_phong",
+            "specular": 0.5,
+            "shininess": 30.0,
+        },
+        ("sphere", "blinn_phong"),
+    ),
 }
 #: the Mitsuba 3 renders of ../shared/data/mitsuba_dev (full preset, when the folder exists):
 #: name → (scene folder, generating model); fitted at downsample 2 (64²)
@@ -92,24 +108,35 @@ def _fit(scene, cfg_raw, label):
         except Exception as e:  # noqa: BLE001 - a sweep records failures
             return {"label": label, "failed": f"{type(e).__name__}: {e}"[:300]}
         walls.append(time.perf_counter() - t0)
-    row = {"label": label, "wall_s": walls[-1], "first_wall_s": walls[0], "fit_s": res.timing["fit_s"],
-           "compile_s": res.timing["compile_s"], "model": {k: res.model.get(k) for k in ("light", "reflectance", "specular", "albedo", "ambient")},
-           **{k: res.metrics.get(k) for k in common.METRIC_KEYS}}
+    row = {
+        "label": label,
+        "wall_s": walls[-1],
+        "first_wall_s": walls[0],
+        "fit_s": res.timing["fit_s"],
+        "compile_s": res.timing["compile_s"],
+        "model": {k: res.model.get(k) for k in ("light", "reflectance", "specular", "albedo", "ambient")},
+        **{k: res.metrics.get(k) for k in common.METRIC_KEYS},
+    }
     if res.model.get("ladder"):
-        row["ladder"] = [{k: r[k] for k in ("name", "parameters", "held_out_error", "kept", "seconds")}
-                         for r in res.model["ladder"]]
+        row["ladder"] = [
+            {k: r[k] for k in ("name", "parameters", "held_out_error", "kept", "seconds")} for r in res.model["ladder"]
+        ]
     row["failed"] = common.failure_reason(row, [], threshold=90.0)
     return row
 
 
 def _full(gen) -> tuple:
     """(light, reflectance, albedo, ambient): a textured albedo and no offset unless given."""
-    return tuple(gen) + ("per_pixel", False)[len(gen) - 2:]
+    return tuple(gen) + ("per_pixel", False)[len(gen) - 2 :]
 
 
 def _simpler_or_equal(chosen, gen) -> bool:
-    return (LIGHT_ORDER[chosen[0]] <= LIGHT_ORDER[gen[0]] and REFL_ORDER[chosen[1]] <= REFL_ORDER[gen[1]]
-            and ALBEDO_ORDER[chosen[2]] <= ALBEDO_ORDER[gen[2]] and chosen[3] <= gen[3])
+    return (
+        LIGHT_ORDER[chosen[0]] <= LIGHT_ORDER[gen[0]]
+        and REFL_ORDER[chosen[1]] <= REFL_ORDER[gen[1]]
+        and ALBEDO_ORDER[chosen[2]] <= ALBEDO_ORDER[gen[2]]
+        and chosen[3] <= gen[3]
+    )
 
 
 def _radius_unknown(scene):
@@ -141,20 +168,46 @@ def run_case(name, data_kw, gen, size, base_fit, loss_data):
     gen = _full(gen)
     base = {"fit": dict(base_fit), "loss": {"data": loss_data}}
     auto = _fit(scene, {**base, "model": {"light": "auto", "reflectance": "auto", "albedo": "auto"}}, "auto")
-    oracle_free = (["depth", "albedo"] + (["specular", "shininess"] if gen[1] == "blinn_phong" else [])
-                   + (["ambient"] if gen[3] else []))
-    oracle = _fit(scene, {**base, "model": {"light": "data", "reflectance": gen[1], "albedo": gen[2]},
-                          "fit": {**base_fit, "stages": _stages(oracle_free, loss_data)}}, "oracle")
+    oracle_free = (
+        ["depth", "albedo"]
+        + (["specular", "shininess"] if gen[1] == "blinn_phong" else [])
+        + (["ambient"] if gen[3] else [])
+    )
+    oracle = _fit(
+        scene,
+        {
+            **base,
+            "model": {"light": "data", "reflectance": gen[1], "albedo": gen[2]},
+            "fit": {**base_fit, "stages": _stages(oracle_free, loss_data)},
+        },
+        "oracle",
+    )
     # (a rig that declares discs: the discs themselves, their size given)
     rich_light = gen[0] if gen[0] in ("directional", "disc") else "sphere"
-    rich_free = (["depth", "albedo", "specular", "shininess", "ambient"]
-                 + (["light_radius"] if rich_light == "sphere" else []))
+    rich_free = ["depth", "albedo", "specular", "shininess", "ambient"] + (
+        ["light_radius"] if rich_light == "sphere" else []
+    )
     # the richest fit knows what auto knows: the lights' positions, not their radii (it starts
     # from model.light_radius_init, as auto's sphere rung does)
-    richest = _fit(_radius_unknown(scene), {**base, "model": {"light": rich_light, "reflectance": "blinn_phong", "specular": "per_pixel"},
-                           "fit": {**base_fit, "stages": _stages(rich_free, loss_data)}}, "richest")
-    row = {"case": name, "generating": list(gen), "size": size, "seed": 0, "scene": kw,
-           "auto": auto, "oracle": oracle, "richest": richest}
+    richest = _fit(
+        _radius_unknown(scene),
+        {
+            **base,
+            "model": {"light": rich_light, "reflectance": "blinn_phong", "specular": "per_pixel"},
+            "fit": {**base_fit, "stages": _stages(rich_free, loss_data)},
+        },
+        "richest",
+    )
+    row = {
+        "case": name,
+        "generating": list(gen),
+        "size": size,
+        "seed": 0,
+        "scene": kw,
+        "auto": auto,
+        "oracle": oracle,
+        "richest": richest,
+    }
     if not auto.get("failed") and not oracle.get("failed"):
         chosen = tuple(auto["model"][k] for k in ("light", "reflectance", "albedo")) + (bool(auto["model"]["ambient"]),)
         err = lambda r: r.get("model_mean_angular_error_deg")
@@ -175,11 +228,14 @@ def summarize(rows) -> dict:
     if not ok:
         return {}
     given = [r["error_given_up_deg"] for r in ok if r.get("error_given_up_deg") is not None]
-    return {"cases": len(ok), "correct_fraction": sum(r["correct"] for r in ok) / len(ok),
-            "max_error_given_up_vs_richest_deg": max(given) if given else None,
-            "max_error_vs_oracle_deg": max(r["error_vs_oracle_deg"] for r in ok),
-            "median_time_vs_oracle": common.median([r.get("time_vs_oracle") for r in ok]),
-            "median_time_vs_richest": common.median([r.get("time_vs_richest") for r in ok])}
+    return {
+        "cases": len(ok),
+        "correct_fraction": sum(r["correct"] for r in ok) / len(ok),
+        "max_error_given_up_vs_richest_deg": max(given) if given else None,
+        "max_error_vs_oracle_deg": max(r["error_vs_oracle_deg"] for r in ok),
+        "median_time_vs_oracle": common.median([r.get("time_vs_oracle") for r in ok]),
+        "median_time_vs_richest": common.median([r.get("time_vs_richest") for r in ok]),
+    }
 
 
 def main(argv=None):
@@ -187,7 +243,9 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="3 scenes at 32²")
     ap.add_argument("--cases", nargs="*", choices=list(CASES) + list(MITSUBA), help="run only these")
     ap.add_argument("--size", type=int, default=None)
-    ap.add_argument("--out", type=Path, default=None, help="result file (default benchmarks/results/model_selection.json)")
+    ap.add_argument(
+        "--out", type=Path, default=None, help="result file (default benchmarks/results/model_selection.json)"
+    )
     args = ap.parse_args(argv)
     common.setup_jax(cache=True)
     names = args.cases or (QUICK if args.quick else tuple(CASES) + (tuple(MITSUBA) if MITSUBA_ROOT.is_dir() else ()))
@@ -203,16 +261,20 @@ def main(argv=None):
             data_kw, gen = CASES[name]
         row = res.add(run_case(name, data_kw, gen, size, {"max_steps": 30}, "geman_mcclure"))
         a = row["auto"]
-        print(f"{name:<26} auto chose {row.get('chosen')} (generating {gen}): correct {row.get('correct')}; "
-              f"error auto {common.fmt(a.get('model_mean_angular_error_deg'), '.3f')}° "
-              f"oracle {common.fmt(row['oracle'].get('model_mean_angular_error_deg'), '.3f')}° "
-              f"richest {common.fmt(row['richest'].get('model_mean_angular_error_deg'), '.3f')}°; "
-              f"time auto/oracle {common.fmt(row.get('time_vs_oracle'), '.2f')} "
-              f"auto/richest {common.fmt(row.get('time_vs_richest'), '.2f')}", flush=True)
+        print(
+            f"{name:<26} auto chose {row.get('chosen')} (generating {gen}): correct {row.get('correct')}; "
+            f"error auto {common.fmt(a.get('model_mean_angular_error_deg'), '.3f')}° "
+            f"oracle {common.fmt(row['oracle'].get('model_mean_angular_error_deg'), '.3f')}° "
+            f"richest {common.fmt(row['richest'].get('model_mean_angular_error_deg'), '.3f')}°; "
+            f"time auto/oracle {common.fmt(row.get('time_vs_oracle'), '.2f')} "
+            f"auto/richest {common.fmt(row.get('time_vs_richest'), '.2f')}",
+            flush=True,
+        )
     if any("correct" in r for r in res.rows):
         res.doc["summary"] = summarize(res.rows)
         res.save()
         print(res.doc["summary"])
+
 
 if __name__ == "__main__":
     main()

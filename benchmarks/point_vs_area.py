@@ -66,18 +66,27 @@ def deviation_map(kind: str, r_over_d: np.ndarray, omegas: np.ndarray):
         e_a, e_p, e_f = np.asarray(e_a, np.float64)[0, 0], np.asarray(e_p, np.float64)[0, 0], float(e_f[0])
         dev = np.asarray(R.relative_deviation(e_a, e_p, e_f))
         out[i] = dev
-        summary.append({"kind": "deviation", "light": kind, "r_over_d": float(q),
-                        "worst_of_facing": float(np.abs(e_a - e_p).max() / e_f),
-                        "axis_relative": float(dev[0]),
-                        "worst_relative_60deg": float(np.abs(dev[omegas <= np.radians(60) + 1e-9]).max()),
-                        "horizon_of_facing": float(e_a[np.argmin(np.abs(omegas - np.pi / 2))] / e_f)})
+        summary.append(
+            {
+                "kind": "deviation",
+                "light": kind,
+                "r_over_d": float(q),
+                "worst_of_facing": float(np.abs(e_a - e_p).max() / e_f),
+                "axis_relative": float(dev[0]),
+                "worst_relative_60deg": float(np.abs(dev[omegas <= np.radians(60) + 1e-9]).max()),
+                "horizon_of_facing": float(e_a[np.argmin(np.abs(omegas - np.pi / 2))] / e_f),
+            }
+        )
     return out, summary
 
 
 def ring_rig(kind: str, r_over_d: float, size: int, max_steps: int):
-    return {"ring": {"type": kind, "num_lights": 8, "distance": 5.0, "polar_deg": 40.0, "radius": 5.0 * r_over_d},
-            "object": {"distance": 5.0, "radius": 1.0}, "camera": {"size": size},
-            "analysis": {"max_steps": max_steps, "tolerance_deg": TOL_DEG}}
+    return {
+        "ring": {"type": kind, "num_lights": 8, "distance": 5.0, "polar_deg": 40.0, "radius": 5.0 * r_over_d},
+        "object": {"distance": 5.0, "radius": 1.0},
+        "camera": {"size": size},
+        "analysis": {"max_steps": max_steps, "tolerance_deg": TOL_DEG},
+    }
 
 
 def threshold(qs, errs, tol=TOL_DEG):
@@ -102,14 +111,29 @@ def plot_summary(path, dev_rows, fit_rows, thresholds, preset):
     for kind, c in colours.items():
         rows = [r for r in dev_rows if r["light"] == kind]
         q = np.array([r["r_over_d"] for r in rows])
-        a.loglog(q, [100 * r["worst_of_facing"] for r in rows], color=c, lw=2,
-                 label=f"{kind}: worst |E_area − E_point| / E_facing (all ω)")
+        a.loglog(
+            q,
+            [100 * r["worst_of_facing"] for r in rows],
+            color=c,
+            lw=2,
+            label=f"{kind}: worst |E_area − E_point| / E_facing (all ω)",
+        )
         if kind == "disc":
-            a.loglog(q, [100 * abs(r["axis_relative"]) for r in rows], color=c, ls="--",
-                     label="disc: |δ| facing the light (ω = 0), = (R/d)²/(1+(R/d)²)")
+            a.loglog(
+                q,
+                [100 * abs(r["axis_relative"]) for r in rows],
+                color=c,
+                ls="--",
+                label="disc: |δ| facing the light (ω = 0), = (R/d)²/(1+(R/d)²)",
+            )
         else:
-            a.loglog(q, [100 * r["horizon_of_facing"] for r in rows], color=c, ls=":",
-                     label="sphere: E_area/E_facing at ω = 90° (point: 0)")
+            a.loglog(
+                q,
+                [100 * r["horizon_of_facing"] for r in rows],
+                color=c,
+                ls=":",
+                label="sphere: E_area/E_facing at ω = 90° (point: 0)",
+            )
     a.set_xlabel("R/d (light radius / distance to the surface point)")
     a.set_ylabel("irradiance deviation (% of the facing irradiance)")
     a.set_title("Irradiance: a sphere light deviates only at the horizon,\na disc everywhere", fontsize=9)
@@ -117,18 +141,33 @@ def plot_summary(path, dev_rows, fit_rows, thresholds, preset):
     a.legend(fontsize=7)
     for kind, c in colours.items():
         for model, ls, mk in (("point", "-", "o"), ("area", "--", "s")):
-            rows = sorted((r for r in fit_rows if r["light"] == kind and r["model"] == model), key=lambda r: r["r_over_d"])
+            rows = sorted(
+                (r for r in fit_rows if r["light"] == kind and r["model"] == model), key=lambda r: r["r_over_d"]
+            )
             rows = [r for r in rows if r.get("model_mean_angular_error_deg") is not None]
             if not rows:
                 continue
-            b.loglog([r["r_over_d"] for r in rows], [r["model_mean_angular_error_deg"] for r in rows], color=c, ls=ls,
-                     marker=mk, ms=4, label=f"{kind} lights, fitted with {'point lights' if model == 'point' else 'the true ' + kind + ' model'}")
+            b.loglog(
+                [r["r_over_d"] for r in rows],
+                [r["model_mean_angular_error_deg"] for r in rows],
+                color=c,
+                ls=ls,
+                marker=mk,
+                ms=4,
+                label=f"{kind} lights, fitted with {'point lights' if model == 'point' else 'the true ' + kind + ' model'}",
+            )
         t = thresholds.get(kind)
         if t:
             b.axvline(t, color=c, lw=0.8, ls=":")
             up = kind == "sphere"
-            b.annotate(f"{kind}: {TOL_DEG}° at R/d = {t:.3f}", (t, TOL_DEG), textcoords="offset points",
-                       xytext=(4, 6 if up else -14), color=c, fontsize=8)
+            b.annotate(
+                f"{kind}: {TOL_DEG}° at R/d = {t:.3f}",
+                (t, TOL_DEG),
+                textcoords="offset points",
+                xytext=(4, 6 if up else -14),
+                color=c,
+                fontsize=8,
+            )
     from matplotlib.ticker import FixedLocator, NullFormatter, ScalarFormatter
 
     b.xaxis.set_major_locator(FixedLocator([0.01, 0.02, 0.05, 0.1, 0.2, 0.5]))
@@ -154,18 +193,30 @@ def main():
     if args.plot_only:
         doc = common.read_json(common.RESULTS / f"{name}.json")
         rows = doc["rows"]
-        plot_summary(common.RESULTS / f"{name}.png", [r for r in rows if r["kind"] == "deviation"],
-                     [r for r in rows if r["kind"] == "fit"], doc.get("threshold_r_over_d") or {}, doc.get("preset"))
+        plot_summary(
+            common.RESULTS / f"{name}.png",
+            [r for r in rows if r["kind"] == "deviation"],
+            [r for r in rows if r["kind"] == "fit"],
+            doc.get("threshold_r_over_d") or {},
+            doc.get("preset"),
+        )
         return
     preset = "quick" if args.quick else "full"
     qs = [0.02, 0.05, 0.1, 0.2, 0.35, 0.5] if args.quick else list(np.geomspace(0.01, 0.5, 12))
     size = 32 if args.quick else 48
     max_steps = 30
-    res = common.Results(name, preset, tolerance_deg=TOL_DEG, seed=SEED,
-                         setup={"deviation": "one light, surface point on its axis at distance d",
-                                "fit": "sphere r=1 at depth 5, ring of 8 lights 5 from its centre at 40 deg, Lambert "
-                                       "albedo 0.7, noise-free, rendered from the depth map; depth+albedo free, L2, "
-                                       f"structured LM {max_steps} steps; error vs the true depth map's normals"})
+    res = common.Results(
+        name,
+        preset,
+        tolerance_deg=TOL_DEG,
+        seed=SEED,
+        setup={
+            "deviation": "one light, surface point on its axis at distance d",
+            "fit": "sphere r=1 at depth 5, ring of 8 lights 5 from its centre at 40 deg, Lambert "
+            "albedo 0.7, noise-free, rendered from the depth map; depth+albedo free, L2, "
+            f"structured LM {max_steps} steps; error vs the true depth map's normals",
+        },
+    )
     t0 = time.perf_counter()
 
     # 1. deviation maps
@@ -182,12 +233,18 @@ def main():
         for target in (0.01, 0.1, 0.5):
             i = int(np.argmin(np.abs(q - target)))
             r = rows[i]
-            print(f"  {kind:6s} R/d {r['r_over_d']:.3f}: worst deviation {100 * r['worst_of_facing']:.3f}% of facing, "
-                  f"on axis {100 * r['axis_relative']:+.3f}%, |δ| for ω ≤ 60° ≤ {100 * r['worst_relative_60deg']:.3g}%")
-    R.plot_deviation(common.RESULTS / "point_vs_area_deviation.png",
-                     [(f"{kind} light, surface point on its axis", np.degrees(om), dmaps[kind][0], dmaps[kind][1])
-                      for kind in ("sphere", "disc")],
-                     "Irradiance deviation of an area light from its point light: δ over the normal's angle and R/d")
+            print(
+                f"  {kind:6s} R/d {r['r_over_d']:.3f}: worst deviation {100 * r['worst_of_facing']:.3f}% of facing, "
+                f"on axis {100 * r['axis_relative']:+.3f}%, |δ| for ω ≤ 60° ≤ {100 * r['worst_relative_60deg']:.3g}%"
+            )
+    R.plot_deviation(
+        common.RESULTS / "point_vs_area_deviation.png",
+        [
+            (f"{kind} light, surface point on its axis", np.degrees(om), dmaps[kind][0], dmaps[kind][1])
+            for kind in ("sphere", "disc")
+        ],
+        "Irradiance deviation of an area light from its point light: δ over the normal's angle and R/d",
+    )
 
     # 2. fit cost
     fit_rows = []
@@ -204,21 +261,37 @@ def main():
                     # common's failure threshold is about solvers; a large error is this benchmark's result
                     row["note"] = row.pop("failed")
                 row["fitted_model"] = row.pop("model", None)
-                row = {"kind": "fit", "light": kind, "model": model, "r_over_d": float(q), "size": size, "num_lights": 8,
-                       "seed": SEED, "config": raw, **row}
+                row = {
+                    "kind": "fit",
+                    "light": kind,
+                    "model": model,
+                    "r_over_d": float(q),
+                    "size": size,
+                    "num_lights": 8,
+                    "seed": SEED,
+                    "config": raw,
+                    **row,
+                }
                 fit_rows.append(res.add(row))
-                print(f"  fit {kind:6s} R/d {q:.3f} {model:5s} model: error {common.fmt(row.get('model_mean_angular_error_deg'), '.3f')}° "
-                      f"(median {common.fmt(row.get('median_angular_error_deg'), '.3f')}° vs analytic), fit {common.fmt(row.get('fit_s'))} s, "
-                      f"compile {common.fmt(row.get('compile_s'))} s  {row.get('failed') or ''}", flush=True)
+                print(
+                    f"  fit {kind:6s} R/d {q:.3f} {model:5s} model: error {common.fmt(row.get('model_mean_angular_error_deg'), '.3f')}° "
+                    f"(median {common.fmt(row.get('median_angular_error_deg'), '.3f')}° vs analytic), fit {common.fmt(row.get('fit_s'))} s, "
+                    f"compile {common.fmt(row.get('compile_s'))} s  {row.get('failed') or ''}",
+                    flush=True,
+                )
     thresholds, below = {}, {}
     for kind in ("sphere", "disc"):
-        rows = sorted((r for r in fit_rows if r["light"] == kind and r["model"] == "point"), key=lambda r: r["r_over_d"])
+        rows = sorted(
+            (r for r in fit_rows if r["light"] == kind and r["model"] == "point"), key=lambda r: r["r_over_d"]
+        )
         e = [r.get("model_mean_angular_error_deg") for r in rows]
         ok = [r["r_over_d"] for r, x in zip(rows, e) if x is not None and x < TOL_DEG]
         thresholds[kind] = threshold([r["r_over_d"] for r in rows], e) if None not in e else None
         below[kind] = max(ok) if ok else None
-        print(f"{kind}: the point model is within {TOL_DEG}° below R/d ≈ {common.fmt(thresholds[kind], '.3f')} "
-              f"(largest measured R/d within: {common.fmt(below[kind], '.3f')})")
+        print(
+            f"{kind}: the point model is within {TOL_DEG}° below R/d ≈ {common.fmt(thresholds[kind], '.3f')} "
+            f"(largest measured R/d within: {common.fmt(below[kind], '.3f')})"
+        )
     res.doc["threshold_r_over_d"] = thresholds
     res.doc["largest_measured_r_over_d_within_tolerance"] = below
     res.save()

@@ -81,23 +81,42 @@ def run_one(name: str, config: str, overrides: list, out_root: Path | None) -> d
     base = fit_scene(scene, base_cfg, log=None)
     res = base if not cfg.fit.refine else fit_scene(scene, cfg, log=lambda s: print(f"  {name}: {s.strip()}"))
     if out_root is not None:
-        write_outputs(res, scene, cfg, out_root / name.replace("@", "_ds"), overwrite=True, extra_report={"load_s": load_s})
+        write_outputs(
+            res, scene, cfg, out_root / name.replace("@", "_ds"), overwrite=True, extra_report={"load_s": load_s}
+        )
     bm, bmed = _errors(base.metrics)
     fm, fmed = _errors(res.metrics)
     return {
-        "name": name, "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "name": name,
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
         # rows of earlier runs are kept beside new ones: each says what code measured it
-        "commit": common.git_commit(), "uncommitted": common.git_dirty(), "config": f"configs/fit/{config}", "overrides": overrides,
-        "images": scene.num_images, "height": scene.shape[0], "width": scene.shape[1],
-        "mask_pixels": int(scene.mask.sum()), "light": res.model["light"], "reflectance": res.model["reflectance"],
-        "method": "lm" if cfg.fit.refine else "baseline", "gamma": cfg.data.gamma, "response": cfg.data.response,
-        "baseline_mean_deg": bm, "baseline_median_deg": bmed, "mean_deg": fm, "median_deg": fmed,
+        "commit": common.git_commit(),
+        "uncommitted": common.git_dirty(),
+        "config": f"configs/fit/{config}",
+        "overrides": overrides,
+        "images": scene.num_images,
+        "height": scene.shape[0],
+        "width": scene.shape[1],
+        "mask_pixels": int(scene.mask.sum()),
+        "light": res.model["light"],
+        "reflectance": res.model["reflectance"],
+        "method": "lm" if cfg.fit.refine else "baseline",
+        "gamma": cfg.data.gamma,
+        "response": cfg.data.response,
+        "baseline_mean_deg": bm,
+        "baseline_median_deg": bmed,
+        "mean_deg": fm,
+        "median_deg": fmed,
         "model_mean_deg": res.metrics.get("model_mean_angular_error_deg"),
         "depth_rmse_after_shift": res.metrics.get("depth_rmse_after_shift"),
         # sanity where there is no ground truth: a runaway albedo shows here (and makes image_rmse inf)
-        "image_rmse": res.metrics.get("image_rmse"), "albedo_max": _masked_max(res.albedo, scene.mask),
-        "load_s": load_s, "fit_s": res.timing["fit_s"], "compile_s": res.timing["compile_s"],
-        "total_s": res.timing["total_s"], "steps": sum(s.steps for s in res.stages),
+        "image_rmse": res.metrics.get("image_rmse"),
+        "albedo_max": _masked_max(res.albedo, scene.mask),
+        "load_s": load_s,
+        "fit_s": res.timing["fit_s"],
+        "compile_s": res.timing["compile_s"],
+        "total_s": res.timing["total_s"],
+        "steps": sum(s.steps for s in res.stages),
         "stages": [f"{s.name}:{s.steps}:{s.result}" for s in res.stages],
     }
 
@@ -111,9 +130,11 @@ def print_table(rows):
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['name']:<28} {r['images']:>3} {r['width']:>4}x{r['height']:<4} {_fmt(r['baseline_mean_deg']):>8} "
-              f"{_fmt(r['baseline_median_deg']):>7} {_fmt(r['mean_deg']):>7} {_fmt(r['median_deg']):>7} "
-              f"{r['fit_s']:>7.1f} {r['compile_s']:>9.1f} {r['steps']:>5}")
+        print(
+            f"{r['name']:<28} {r['images']:>3} {r['width']:>4}x{r['height']:<4} {_fmt(r['baseline_mean_deg']):>8} "
+            f"{_fmt(r['baseline_median_deg']):>7} {_fmt(r['mean_deg']):>7} {_fmt(r['median_deg']):>7} "
+            f"{r['fit_s']:>7.1f} {r['compile_s']:>9.1f} {r['steps']:>5}"
+        )
 
 
 def save(rows):
@@ -127,10 +148,15 @@ def save(rows):
         except (json.JSONDecodeError, AttributeError):
             old = {}
     names = {r["name"] for r in rows}
-    record = {"date": datetime.datetime.now().isoformat(timespec="seconds"), "machine": platform.machine(),
-              "processor": platform.processor(), "cpus": os.cpu_count(), "jax": jax.__version__,
-              "backend": jax.default_backend(),
-              "rows": [*(r for n, r in old.items() if n not in names), *rows]}
+    record = {
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "machine": platform.machine(),
+        "processor": platform.processor(),
+        "cpus": os.cpu_count(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "rows": [*(r for n, r in old.items() if n not in names), *rows],
+    }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     tmp = RESULTS.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(record, indent=1))
@@ -160,8 +186,11 @@ def main(argv=None) -> int:
     for name, config, overrides in runs:
         print(f"{name}: {config} {' '.join(overrides)}", flush=True)
         rows.append(run_one(name, config, overrides, out_root))
-        print(f"  {name}: LS {_fmt(rows[-1]['baseline_mean_deg'])} deg, fit {_fmt(rows[-1]['mean_deg'])} deg "
-              f"(median {_fmt(rows[-1]['median_deg'])}), fit {rows[-1]['fit_s']:.1f} s", flush=True)
+        print(
+            f"  {name}: LS {_fmt(rows[-1]['baseline_mean_deg'])} deg, fit {_fmt(rows[-1]['mean_deg'])} deg "
+            f"(median {_fmt(rows[-1]['median_deg'])}), fit {rows[-1]['fit_s']:.1f} s",
+            flush=True,
+        )
         save(rows)  # after every run: a long benchmark stopped part-way keeps what it measured
     print()
     print_table(rows)

@@ -29,8 +29,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-BASE = {"scene": "sphere", "num_lights": 8, "albedo": "blobs", "light_type": "point", "light_distance": 5.0,
-        "reflectance": "lambert", "noise": 0.0, "seed": 0}
+BASE = {
+    "scene": "sphere",
+    "num_lights": 8,
+    "albedo": "blobs",
+    "light_type": "point",
+    "light_distance": 5.0,
+    "reflectance": "lambert",
+    "noise": 0.0,
+    "seed": 0,
+}
 
 
 def _rss_mb() -> float | None:
@@ -59,19 +67,30 @@ def child(spec: dict) -> dict:
 
 def run_point(axis: str, size: int, k: int, repeats: int, timeout: float) -> dict:
     spec = {"data": {**BASE, "size": size, "num_lights": k}, "fit": {"solver": "lm"}, "repeats": repeats}
-    tags = {"axis": axis, "size": size, "pixels": size * size, "num_lights": k, "seed": BASE["seed"],
-            "solver": "lm", "config": {"data": spec["data"], "fit": spec["fit"], "loss": {"data": "l2"}}}
+    tags = {
+        "axis": axis,
+        "size": size,
+        "pixels": size * size,
+        "num_lights": k,
+        "seed": BASE["seed"],
+        "solver": "lm",
+        "config": {"data": spec["data"], "fit": spec["fit"], "loss": {"data": "l2"}},
+    }
     t0 = time.perf_counter()
     try:
-        out = subprocess.run([sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True,
-                             timeout=timeout)
+        out = subprocess.run(
+            [sys.executable, __file__, "--child", json.dumps(spec)], capture_output=True, text=True, timeout=timeout
+        )
     except subprocess.TimeoutExpired:
         return {**tags, "failed": f"timeout after {timeout:.0f} s", "process_wall_s": time.perf_counter() - t0}
     wall = time.perf_counter() - t0
     lines = [ln for ln in out.stdout.splitlines() if ln.startswith("ROW ")]
     if out.returncode != 0 or not lines:
-        return {**tags, "failed": f"exit {out.returncode}: {out.stderr.strip().splitlines()[-1:] or ''}"[:300],
-                "process_wall_s": wall}
+        return {
+            **tags,
+            "failed": f"exit {out.returncode}: {out.stderr.strip().splitlines()[-1:] or ''}"[:300],
+            "process_wall_s": wall,
+        }
     return {**tags, **json.loads(lines[-1][4:]), "process_wall_s": wall}
 
 
@@ -90,8 +109,10 @@ def plot(rows, path: Path, expo: dict):
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
-    for ax, axis, xkey, xlab in ((axes[0], "pixels", "pixels", "pixels (image size²)"),
-                                 (axes[1], "images", "num_lights", "number of images (lights)")):
+    for ax, axis, xkey, xlab in (
+        (axes[0], "pixels", "pixels", "pixels (image size²)"),
+        (axes[1], "images", "num_lights", "number of images (lights)"),
+    ):
         pr = sorted((r for r in rows if r["axis"] == axis and not r.get("failed")), key=lambda r: r[xkey])
         if not pr:
             ax.set_title(f"{axis}: no successful point")
@@ -99,15 +120,26 @@ def plot(rows, path: Path, expo: dict):
         x = np.array([r[xkey] for r in pr], float)
         t = np.array([r["fit_s"] for r in pr])
         ax.loglog(x, t, "o-", label=f"fit time (median), ∝ x^{expo.get(axis + '_time', float('nan')):.2f}")
-        ax.loglog(x, [r["fit_s"] / max(r.get("steps") or 1, 1) for r in pr], "o:", color="tab:blue", alpha=0.6,
-                  label=f"fit time per LM step, ∝ x^{expo.get(axis + '_time_per_step', float('nan')):.2f}")
+        ax.loglog(
+            x,
+            [r["fit_s"] / max(r.get("steps") or 1, 1) for r in pr],
+            "o:",
+            color="tab:blue",
+            alpha=0.6,
+            label=f"fit time per LM step, ∝ x^{expo.get(axis + '_time_per_step', float('nan')):.2f}",
+        )
         ax.loglog(x, [r["compile_s"] for r in pr], "s--", alpha=0.7, label="compile time (first fit)")
         ax.set_xlabel(xlab)
         ax.set_ylabel("seconds")
         ax.grid(True, which="both", alpha=0.3)
         ax2 = ax.twinx()
-        ax2.loglog(x, [r["peak_rss_mb"] for r in pr], "^:", color="tab:red",
-                   label=f"peak RSS (its growth above the pre-fit RSS ∝ x^{expo.get(axis + '_memory', float('nan')):.2f})")
+        ax2.loglog(
+            x,
+            [r["peak_rss_mb"] for r in pr],
+            "^:",
+            color="tab:red",
+            label=f"peak RSS (its growth above the pre-fit RSS ∝ x^{expo.get(axis + '_memory', float('nan')):.2f})",
+        )
         ax2.set_ylabel("peak resident memory (MiB)", color="tab:red")
         h1, l1 = ax.get_legend_handles_labels()
         h2, l2 = ax2.get_legend_handles_labels()
@@ -134,7 +166,11 @@ def main(argv=None):
     ap.add_argument("--plot-only", action="store_true", help="redraw the chart from the JSON")
     args = ap.parse_args(argv)
     if args.plot_only:
-        return plot(common.read_json(args.out)["rows"], args.out.with_suffix(".png"), {k: v for k, v in common.read_json(args.out).get("exponents", {}).items() if v is not None})
+        return plot(
+            common.read_json(args.out)["rows"],
+            args.out.with_suffix(".png"),
+            {k: v for k, v in common.read_json(args.out).get("exponents", {}).items() if v is not None},
+        )
     if args.child:
         print("ROW " + json.dumps(common._clean(child(json.loads(args.child)))), flush=True)
         return
@@ -155,10 +191,12 @@ def main(argv=None):
     for axis, xkey in (("pixels", "pixels"), ("images", "num_lights")):
         pr = [r for r in res.rows if r["axis"] == axis and not r.get("failed")]
         expo[axis + "_time"] = fit_exponent([r[xkey] for r in pr], [r["fit_s"] for r in pr])
-        expo[axis + "_time_per_step"] = fit_exponent([r[xkey] for r in pr],
-                                                     [r["fit_s"] / max(r.get("steps") or 1, 1) for r in pr])
-        expo[axis + "_memory"] = fit_exponent([r[xkey] for r in pr],
-                                              [r["peak_rss_mb"] - r["rss_before_fit_mb"] for r in pr])
+        expo[axis + "_time_per_step"] = fit_exponent(
+            [r[xkey] for r in pr], [r["fit_s"] / max(r.get("steps") or 1, 1) for r in pr]
+        )
+        expo[axis + "_memory"] = fit_exponent(
+            [r[xkey] for r in pr], [r["peak_rss_mb"] - r["rss_before_fit_mb"] for r in pr]
+        )
     res.doc["exponents"] = expo
     res.save()
     print("fitted exponents (log–log slope):", {k: None if v is None else round(v, 2) for k, v in expo.items()})

@@ -32,8 +32,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-BASE_DATA = {"scene": "sphere", "num_lights": 8, "albedo": "blobs", "light_type": "point", "light_distance": 5.0,
-             "reflectance": "lambert", "noise": 0.0, "seed": 0}
+BASE_DATA = {
+    "scene": "sphere",
+    "num_lights": 8,
+    "albedo": "blobs",
+    "light_type": "point",
+    "light_distance": 5.0,
+    "reflectance": "lambert",
+    "noise": 0.0,
+    "seed": 0,
+}
 SPHERE = {"light_type": "sphere", "light_radius": 0.5}
 BP_DATA = {"reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0}
 BP_MODEL = {"reflectance": "blinn_phong"}
@@ -51,6 +59,8 @@ VARIANTS = [
     ("jaxopt_lm point Lambert", "jaxopt", {}, {}, {"solver": "jaxopt_lm"}),
     ("scipy_trf point Lambert", "scipy", {}, {}, {"solver": "scipy_trf"}),
 ]
+
+
 def c2f_levels(size: int) -> int:
     """Coarse-to-fine levels down to a 16² coarsest level (64²: 2, 512²: 5)."""
     return max(1, (size // 16).bit_length() - 1)
@@ -58,9 +68,19 @@ def c2f_levels(size: int) -> int:
 
 #: the quick preset leaves out jaxopt_lm (over 5 min for its warm-up and first fit at 64² here) and
 #: the Blinn–Phong fit with sphere lights
-QUICK = {"sizes": [64], "labels": {"LS + integration", "lm point Lambert", "lm sphere Lambert", "lm point Blinn-Phong",
-                                  "lm_generic point Lambert", "gauss_newton point Lambert", "dogleg point Lambert",
-                                  "scipy_trf point Lambert"}}
+QUICK = {
+    "sizes": [64],
+    "labels": {
+        "LS + integration",
+        "lm point Lambert",
+        "lm sphere Lambert",
+        "lm point Blinn-Phong",
+        "lm_generic point Lambert",
+        "gauss_newton point Lambert",
+        "dogleg point Lambert",
+        "scipy_trf point Lambert",
+    },
+}
 
 
 def over_budget(last, size: int, budget: float) -> str | None:
@@ -73,8 +93,10 @@ def over_budget(last, size: int, budget: float) -> str | None:
     expect = wall * (size / n) ** 2
     if expect <= budget:
         return None
-    return (f"over the per-row budget of {budget:.0f} s: its {n}² row took {wall:.0f} s, so ≥ {expect:.0f} s expected "
-            f"at {size}² (rerun with a larger --budget to include it)")
+    return (
+        f"over the per-row budget of {budget:.0f} s: its {n}² row took {wall:.0f} s, so ≥ {expect:.0f} s expected "
+        f"at {size}² (rerun with a larger --budget to include it)"
+    )
 
 
 def coarse_to_fine_key() -> str | None:
@@ -105,23 +127,34 @@ def plot(rows, path: Path):
 
     ok = [r for r in rows if not r.get("skipped") and r.get("solve_s") is not None]  # failed fits too, marked
     sizes = sorted({r["size"] for r in ok})
-    labels = sorted({r["label"] for r in ok}, key=lambda s: [v[0] for v in VARIANTS].index(s.replace(" c2f", "")) + (0.5 if "c2f" in s else 0))
+    labels = sorted(
+        {r["label"] for r in ok},
+        key=lambda s: [v[0] for v in VARIANTS].index(s.replace(" c2f", "")) + (0.5 if "c2f" in s else 0),
+    )
     markers = "osD^v<>pP*hX"
     cmap = plt.get_cmap("viridis")
     fig, axes = plt.subplots(1, 3, figsize=(17, 6.4), gridspec_kw={"width_ratios": [1, 1, 0.8]})
-    for ax, key, ylab in ((axes[0], "model_mean_angular_error_deg", "mean angular error vs true depth map's normals (°)"),
-                          (axes[1], "depth_rel_rmse", "depth relative RMSE")):
+    for ax, key, ylab in (
+        (axes[0], "model_mean_angular_error_deg", "mean angular error vs true depth map's normals (°)"),
+        (axes[1], "depth_rel_rmse", "depth relative RMSE"),
+    ):
         for i, lab in enumerate(labels):
             for j, s in enumerate(sizes):
                 rr = [r for r in ok if r["label"] == lab and r["size"] == s and r.get(key)]
                 if not rr:
                     continue
                 bad = any(r.get("failed") for r in rr)
-                ax.scatter([r["solve_s"] for r in rr], [r[key] for r in rr], marker=markers[i % len(markers)], s=60,
-                           color=cmap(j / max(len(sizes) - 1, 1)), edgecolor="red" if bad else "k",
-                           linewidth=2.0 if bad else 0.5,
-                           label=(lab + (" (failed: " + rr[0]["failed"] + ")" if bad else "")) if j == 0 else None,
-                           zorder=3)
+                ax.scatter(
+                    [r["solve_s"] for r in rr],
+                    [r[key] for r in rr],
+                    marker=markers[i % len(markers)],
+                    s=60,
+                    color=cmap(j / max(len(sizes) - 1, 1)),
+                    edgecolor="red" if bad else "k",
+                    linewidth=2.0 if bad else 0.5,
+                    label=(lab + (" (failed: " + rr[0]["failed"] + ")" if bad else "")) if j == 0 else None,
+                    zorder=3,
+                )
         for j, s in enumerate(sizes):  # the Pareto front of each size
             pts = sorted((r["solve_s"], r[key]) for r in ok if r["size"] == s and r.get(key) and not r.get("failed"))
             front, best = [], float("inf")
@@ -130,8 +163,14 @@ def plot(rows, path: Path):
                     front.append((t, e))
                     best = e
             if front:
-                ax.step(*zip(*front), where="post", color=cmap(j / max(len(sizes) - 1, 1)), lw=1, alpha=0.7,
-                        label=f"Pareto front {s}²")
+                ax.step(
+                    *zip(*front),
+                    where="post",
+                    color=cmap(j / max(len(sizes) - 1, 1)),
+                    lw=1,
+                    alpha=0.7,
+                    label=f"Pareto front {s}²",
+                )
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("wall time per fit, LS start + solve (s, median; compile apart)")
@@ -144,7 +183,11 @@ def plot(rows, path: Path):
     ax = axes[2]
     comp = [(r["label"], r["size"], r.get("compile_s") or 0.0) for r in ok if r["method"] != "baseline"]
     names = [f"{lab} {s}²" for lab, s, _ in comp]
-    ax.barh(range(len(comp)), [c for *_, c in comp], color=[cmap(sizes.index(s) / max(len(sizes) - 1, 1)) for _, s, _ in comp])
+    ax.barh(
+        range(len(comp)),
+        [c for *_, c in comp],
+        color=[cmap(sizes.index(s) / max(len(sizes) - 1, 1)) for _, s, _ in comp],
+    )
     ax.set_yticks(range(len(comp)))
     ax.set_yticklabels(names, fontsize=7)
     ax.invert_yaxis()
@@ -164,12 +207,19 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3, help="post-compile fits per row (median; at least 3)")
     ap.add_argument("--only", nargs="*", help="labels to run (default: the preset's)")
     ap.add_argument("--out", type=Path, default=common.RESULTS / "speed_accuracy.json")
-    ap.add_argument("--append", action="store_true",
-                    help="keep the rows already in --out (another run's; each row says its run_started)")
-    ap.add_argument("--budget", type=float, default=300.0,
-                    help="seconds one row (a method at one size: warm-up, repeats, compile) may take; a method whose "
-                         "smaller-size row, scaled by the pixel count, would exceed it is skipped at the larger sizes, "
-                         "the reason in its row (0: no budget)")
+    ap.add_argument(
+        "--append",
+        action="store_true",
+        help="keep the rows already in --out (another run's; each row says its run_started)",
+    )
+    ap.add_argument(
+        "--budget",
+        type=float,
+        default=300.0,
+        help="seconds one row (a method at one size: warm-up, repeats, compile) may take; a method whose "
+        "smaller-size row, scaled by the pixel count, would exceed it is skipped at the larger sizes, "
+        "the reason in its row (0: no budget)",
+    )
     ap.add_argument("--preset", help=argparse.SUPPRESS)  # the preset's name, for the per-size processes
     ap.add_argument("--plot-only", action="store_true", help="redraw the chart from the JSON")
     args = ap.parse_args(argv)
@@ -184,8 +234,20 @@ def main(argv=None):
         # variant at every size ran out of memory mappings (LLVM "Cannot allocate memory", then
         # a segfault) while compiling the coarse-to-fine fits at 256²
         for i, size in enumerate(sizes):
-            cmd = [sys.executable, str(Path(__file__).resolve()), "--sizes", str(size), "--repeats", str(args.repeats),
-                   "--budget", str(args.budget), "--out", str(args.out), "--preset", preset]
+            cmd = [
+                sys.executable,
+                str(Path(__file__).resolve()),
+                "--sizes",
+                str(size),
+                "--repeats",
+                str(args.repeats),
+                "--budget",
+                str(args.budget),
+                "--out",
+                str(args.out),
+                "--preset",
+                preset,
+            ]
             cmd += ["--quick"] if args.quick else []
             cmd += ["--only", *args.only] if args.only else []
             cmd += ["--append"] if (i > 0 or args.append) else []
@@ -201,10 +263,13 @@ def main(argv=None):
         # add this run's rows to an earlier run's file; rows of the same (label, size) are replaced
         old = common.read_json(args.out)
         redo = {(v[0], s) for v in vs for s in sizes}
-        res.rows.extend({"run_started": old.get("started"), **r} for r in old["rows"]
-                        if (r.get("label"), r.get("size")) not in redo)
-        runs = old.get("runs", [{"started": old.get("started"), "preset": old.get("preset"),
-                                 "wall_s": old.get("wall_s")}]) + runs
+        res.rows.extend(
+            {"run_started": old.get("started"), **r} for r in old["rows"] if (r.get("label"), r.get("size")) not in redo
+        )
+        runs = (
+            old.get("runs", [{"started": old.get("started"), "preset": old.get("preset"), "wall_s": old.get("wall_s")}])
+            + runs
+        )
         res.doc["preset"] = "+".join(dict.fromkeys(str(r.get("preset")) for r in runs))
     res.doc["runs"] = runs
     # label → (size, wall time) of its row at the largest smaller size, from the rows this run appends to
@@ -216,18 +281,27 @@ def main(argv=None):
         for label, fam, d, m, f in vs:
             over = over_budget(last_wall.get(label), size, args.budget)
             if over:
-                res.add({"label": label, "family": fam, "size": size, "skipped": over, "run_started": res.doc["started"]})
+                res.add(
+                    {"label": label, "family": fam, "size": size, "skipped": over, "run_started": res.doc["started"]}
+                )
                 print(f"{label} {size}²: skipped ({over})", flush=True)
                 continue
             if f is None:
-                res.add({"label": label, "family": fam, "size": size,
-                         "skipped": "coarse-to-fine is not built yet: sfs_jax.config has no fit.coarse_to_fine key"})
+                res.add(
+                    {
+                        "label": label,
+                        "family": fam,
+                        "size": size,
+                        "skipped": "coarse-to-fine is not built yet: sfs_jax.config has no fit.coarse_to_fine key",
+                    }
+                )
                 print(f"{label} {size}²: skipped (no coarse-to-fine key)", flush=True)
                 continue
             if f.get(key) == "auto":
                 f = {**f, key: c2f_levels(size)}
-            row = common.synthetic_fit({**BASE_DATA, **d, "size": size}, m, f, {"data": "l2"}, repeats=args.repeats,
-                                       label=label, family=fam)
+            row = common.synthetic_fit(
+                {**BASE_DATA, **d, "size": size}, m, f, {"data": "l2"}, repeats=args.repeats, label=label, family=fam
+            )
             row["run_started"] = res.doc["started"]
             res.add(row)
             runs[-1]["wall_s"] = res.doc["wall_s"]
@@ -238,8 +312,12 @@ def main(argv=None):
         by = {r["label"]: r for r in res.rows if r["size"] == size and r.get("fit_s")}
         ref = by.get("lm point Lambert")
         for lab, r in by.items():
-            if ref and lab != "lm point Lambert" and r["method"] != "baseline" and \
-                    r.get("run_started") == ref.get("run_started"):  # one run, same residuals
+            if (
+                ref
+                and lab != "lm point Lambert"
+                and r["method"] != "baseline"
+                and r.get("run_started") == ref.get("run_started")
+            ):  # one run, same residuals
                 ratios.append({"size": size, "label": lab, "fit_time_ratio_to_lm": r["fit_s"] / ref["fit_s"]})
                 print(f"{size}²: {lab} / lm point Lambert fit-time ratio {r['fit_s'] / ref['fit_s']:.2f}")
     res.doc["ratios_to_lm"] = ratios

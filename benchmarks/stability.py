@@ -40,8 +40,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import common  # noqa: E402
 
 SIZE = 64
-BASE = {"scene": "sphere", "size": SIZE, "num_lights": 8, "albedo": "blobs", "light_type": "point", "light_distance": 5.0,
-        "noise": 0.0, "seed": 0}
+BASE = {
+    "scene": "sphere",
+    "size": SIZE,
+    "num_lights": 8,
+    "albedo": "blobs",
+    "light_type": "point",
+    "light_distance": 5.0,
+    "noise": 0.0,
+    "seed": 0,
+}
 L2 = {"data": "l2"}
 GM = {"data": "geman_mcclure"}
 
@@ -76,8 +84,18 @@ def light_size(quick):
     for panel, model in (("point model", {"light": "point"}), ("sphere model (true R)", {"light": "data"})):
         for d in dists:
             for q in ratios:
-                yield Cell("light_size", panel, "light radius / distance", q, "light distance", d,
-                           {**BASE, "light_type": "sphere", "light_radius": q * d, "light_distance": d}, model, {}, L2)
+                yield Cell(
+                    "light_size",
+                    panel,
+                    "light radius / distance",
+                    q,
+                    "light distance",
+                    d,
+                    {**BASE, "light_type": "sphere", "light_radius": q * d, "light_distance": d},
+                    model,
+                    {},
+                    L2,
+                )
 
 
 def noise_lights(quick):
@@ -85,8 +103,18 @@ def noise_lights(quick):
     ks = grid(quick, [4, 16], [4, 8, 16, 32, 64])
     for k in ks:
         for s in noises:
-            yield Cell("noise_lights", "Lambert, L2", "noise σ (fraction of max)", s, "number of lights", k,
-                       {**BASE, "num_lights": k, "noise": s}, {}, {}, L2)
+            yield Cell(
+                "noise_lights",
+                "Lambert, L2",
+                "noise σ (fraction of max)",
+                s,
+                "number of lights",
+                k,
+                {**BASE, "num_lights": k, "noise": s},
+                {},
+                {},
+                L2,
+            )
 
 
 def specular(quick):
@@ -94,21 +122,43 @@ def specular(quick):
     shins = grid(quick, [30.0], [5.0, 15.0, 30.0, 60.0, 120.0])
     panels = [("Lambert model, L2", "lambert", L2), ("Blinn-Phong model, L2", "blinn_phong", L2)]
     if not quick:
-        panels += [("Lambert model, Geman-McClure", "lambert", GM), ("Blinn-Phong model, Geman-McClure", "blinn_phong", GM)]
+        panels += [
+            ("Lambert model, Geman-McClure", "lambert", GM),
+            ("Blinn-Phong model, Geman-McClure", "blinn_phong", GM),
+        ]
     for panel, refl, loss in panels:
         for a in shins:
             for s in specs:
-                yield Cell("specular", panel, "specular strength", s, "shininess", a,
-                           {**BASE, "reflectance": "blinn_phong", "specular": s, "shininess": a},
-                           {"reflectance": refl}, {}, loss)
+                yield Cell(
+                    "specular",
+                    panel,
+                    "specular strength",
+                    s,
+                    "shininess",
+                    a,
+                    {**BASE, "reflectance": "blinn_phong", "specular": s, "shininess": a},
+                    {"reflectance": refl},
+                    {},
+                    loss,
+                )
 
 
 def shadows(quick):
     polars = grid(quick, [20.0, 40.0, 60.0], [10.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0])
     for panel, loss in (("heightfield, cast shadows", L2), ("heightfield, cast shadows", GM)):
         for p in polars:
-            yield Cell("shadows", panel, "light polar angle (°)", p, "loss", loss["data"],
-                       {**BASE, "scene": "heightfield", "shadows": True, "light_polar_deg": p}, {}, {}, loss)
+            yield Cell(
+                "shadows",
+                panel,
+                "light polar angle (°)",
+                p,
+                "loss",
+                loss["data"],
+                {**BASE, "scene": "heightfield", "shadows": True, "light_polar_deg": p},
+                {},
+                {},
+                loss,
+            )
 
 
 def _scale_offset(scale, offset):
@@ -130,16 +180,47 @@ def init(quick):
     scales = grid(quick, [0.9, 1.5], [0.8, 0.9, 1.0, 1.2, 1.5, 2.0])
     for s in scales:
         for o in offsets:
-            yield Cell("init", "LS start, depth × scale + offset × mean depth", "depth offset (× mean depth)", o,
-                       "depth scale", s, dict(BASE), {}, {}, L2, transform=_scale_offset(s, o))
+            yield Cell(
+                "init",
+                "LS start, depth × scale + offset × mean depth",
+                "depth offset (× mean depth)",
+                o,
+                "depth scale",
+                s,
+                dict(BASE),
+                {},
+                {},
+                L2,
+                transform=_scale_offset(s, o),
+            )
     for z0 in grid(quick, [4.0], [3.0, 4.0, 4.5, 5.0, 5.5, 6.0, 8.0]):
-        yield Cell("init", "plane start", "plane depth", z0, "start", "plane", dict(BASE), {},
-                   {"init": "plane", "init_depth": z0}, L2)
+        yield Cell(
+            "init",
+            "plane start",
+            "plane depth",
+            z0,
+            "start",
+            "plane",
+            dict(BASE),
+            {},
+            {"init": "plane", "init_depth": z0},
+            L2,
+        )
     # a working distance the user measured roughly (the object's centre is 5 away): the fit's
     # distance trials around it (fit.start_distance) must find the basin from ×0.5 to ×2
     for f in grid(quick, [0.5, 2.0], [0.5, 0.7, 0.85, 1.0, 1.2, 1.5, 2.0]):
-        yield Cell("init", "LS start, data.working_distance × factor", "working distance (× true)", f,
-                   "start", "given distance", {**BASE, "working_distance": 5.0 * f}, {}, {}, L2)
+        yield Cell(
+            "init",
+            "LS start, data.working_distance × factor",
+            "working distance (× true)",
+            f,
+            "start",
+            "given distance",
+            {**BASE, "working_distance": 5.0 * f},
+            {},
+            {},
+            L2,
+        )
 
 
 def _displace_lights(sigma, seed=1):
@@ -163,13 +244,33 @@ def light_calibration(quick):
     sigmas = grid(quick, [0.01, 0.05, 0.15], [0.0, 0.01, 0.02, 0.05, 0.1, 0.15, 0.25])
     panels = [("lights as given", {}, L2)]
     if not quick:
-        panels.append(("light positions refined", {"stages": [
-            {"name": "warm", "free": ["depth", "albedo"], "loss": "l2"},
-            {"name": "lights", "free": ["depth", "albedo", "light_position"], "loss": "l2"}]}, L2))
+        panels.append(
+            (
+                "light positions refined",
+                {
+                    "stages": [
+                        {"name": "warm", "free": ["depth", "albedo"], "loss": "l2"},
+                        {"name": "lights", "free": ["depth", "albedo", "light_position"], "loss": "l2"},
+                    ]
+                },
+                L2,
+            )
+        )
     for panel, fit, loss in panels:
         for s in sigmas:
-            yield Cell("light_calibration", panel, "light position error σ (× light distance)", s, "lights",
-                       panel, dict(BASE), {}, fit, loss, scene_hook=_displace_lights(s))
+            yield Cell(
+                "light_calibration",
+                panel,
+                "light position error σ (× light distance)",
+                s,
+                "lights",
+                panel,
+                dict(BASE),
+                {},
+                fit,
+                loss,
+                scene_hook=_displace_lights(s),
+            )
 
 
 def _albedo_contrast(contrast, noise=0.01, seed=2):
@@ -198,13 +299,30 @@ def albedo(quick):
     lams = grid(quick, [0.0, 0.1], [0.0, 0.01, 0.03, 0.1, 0.3, 1.0])
     for lam in lams:
         for c in contrasts:
-            yield Cell("albedo", "albedo contrast × λ (1 % noise)", "albedo contrast (max−min)/(max+min)", c,
-                       "λ albedo", lam, dict(BASE), {}, {}, {**L2, "lambda_albedo": lam},
-                       scene_hook=_albedo_contrast(c))
+            yield Cell(
+                "albedo",
+                "albedo contrast × λ (1 % noise)",
+                "albedo contrast (max−min)/(max+min)",
+                c,
+                "λ albedo",
+                lam,
+                dict(BASE),
+                {},
+                {},
+                {**L2, "lambda_albedo": lam},
+                scene_hook=_albedo_contrast(c),
+            )
 
 
-SWEEPS = {"light_size": light_size, "noise_lights": noise_lights, "specular": specular, "shadows": shadows,
-          "init": init, "light_calibration": light_calibration, "albedo": albedo}
+SWEEPS = {
+    "light_size": light_size,
+    "noise_lights": noise_lights,
+    "specular": specular,
+    "shadows": shadows,
+    "init": init,
+    "light_calibration": light_calibration,
+    "albedo": albedo,
+}
 
 
 def _shadow_fraction(data):
@@ -230,8 +348,9 @@ def plot(rows, path: Path):
     sweeps = [s for s in SWEEPS if any(r["sweep"] == s for r in rows)]
     panels = {s: list(dict.fromkeys(r["panel"] for r in rows if r["sweep"] == s)) for s in sweeps}
     ncol = max(len(p) for p in panels.values())
-    fig, axes = plt.subplots(len(sweeps), ncol, figsize=(5.2 * ncol + 1.2, 3.3 * len(sweeps)), squeeze=False,
-                             layout="constrained")
+    fig, axes = plt.subplots(
+        len(sweeps), ncol, figsize=(5.2 * ncol + 1.2, 3.3 * len(sweeps)), squeeze=False, layout="constrained"
+    )
     norm = LogNorm(vmin=0.01, vmax=30.0)
     cmap = plt.get_cmap("magma_r").copy()
     for i, s in enumerate(sweeps):
@@ -258,12 +377,13 @@ def plot(rows, path: Path):
                 txt = "–" if e is None else f"{e:.2g}°"
                 if r.get("failed"):
                     reason = r["failed"].split(":")[0].replace("error>5deg", ">5°")
-                    ax.add_patch(plt.Rectangle((xi - 0.5, yi - 0.5), 1, 1, fill=False, hatch="xx", edgecolor="tab:cyan", lw=0))
+                    ax.add_patch(
+                        plt.Rectangle((xi - 0.5, yi - 0.5), 1, 1, fill=False, hatch="xx", edgecolor="tab:cyan", lw=0)
+                    )
                     txt += f"\n{reason}"
                 if r.get("shadow_fraction") is not None:
                     txt += f"\n{100 * r['shadow_fraction']:.0f}% shadow"
-                ax.text(xi, yi, txt, ha="center", va="center", fontsize=9,
-                        color="white" if (e or 0) > 1 else "black")
+                ax.text(xi, yi, txt, ha="center", va="center", fontsize=9, color="white" if (e or 0) > 1 else "black")
             ax.set_xticks(range(len(xs)))
             ax.set_xticklabels([f"{x:g}" for x in xs], fontsize=7)
             ax.set_yticks(range(len(ys)))
@@ -273,8 +393,11 @@ def plot(rows, path: Path):
             ax.set_title(f"{s}: {panels[s][j]}", fontsize=9)
     sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
     fig.colorbar(sm, ax=axes, shrink=0.3, aspect=30, label="mean angular error (°, log); hatched = failed")
-    fig.suptitle(f"stability: mean angular error against the true normals, {SIZE}², 8 lights unless varied; "
-                 "failures (NaN, divergence, > 5°) hatched", fontsize=10)
+    fig.suptitle(
+        f"stability: mean angular error against the true normals, {SIZE}², 8 lights unless varied; "
+        "failures (NaN, divergence, > 5°) hatched",
+        fontsize=10,
+    )
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
@@ -290,14 +413,30 @@ def main(argv=None):
         return plot(common.read_json(args.out)["rows"], args.out.with_suffix(".png"))
     common.setup_jax()
     names = args.sweeps or list(SWEEPS)
-    res = common.Results("stability", "quick" if args.quick else "full", args.out, size=SIZE,
-                         fail_threshold_deg=common.FAIL_DEG, base_data=BASE, sweeps=names)
+    res = common.Results(
+        "stability",
+        "quick" if args.quick else "full",
+        args.out,
+        size=SIZE,
+        fail_threshold_deg=common.FAIL_DEG,
+        base_data=BASE,
+        sweeps=names,
+    )
     for name in names:
         for c in SWEEPS[name](args.quick):
-            tags = {"sweep": c.sweep, "panel": c.panel, "x_name": c.x_name, "x": c.x, "y_name": c.y_name, "y": c.y,
-                    "label": f"{c.sweep}/{c.panel}", **c.extra}
-            row = common.synthetic_fit(c.data, c.model, c.fit, c.loss, repeats=1, transform=c.transform,
-                                       scene_hook=c.scene_hook, **tags)
+            tags = {
+                "sweep": c.sweep,
+                "panel": c.panel,
+                "x_name": c.x_name,
+                "x": c.x,
+                "y_name": c.y_name,
+                "y": c.y,
+                "label": f"{c.sweep}/{c.panel}",
+                **c.extra,
+            }
+            row = common.synthetic_fit(
+                c.data, c.model, c.fit, c.loss, repeats=1, transform=c.transform, scene_hook=c.scene_hook, **tags
+            )
             if c.data.get("shadows"):
                 row["shadow_fraction"] = _shadow_fraction(c.data)
             res.add(row)

@@ -121,6 +121,8 @@ def small_inverse(M):
 def det3(M):
     """Determinant of each 3 × 3 matrix in ``M`` (..., 3, 3), by cofactors along the first row."""
     a = lambda i, j: M[..., i, j]  # noqa: E731
-    return (a(0, 0) * (a(1, 1) * a(2, 2) - a(1, 2) * a(2, 1))
-            - a(0, 1) * (a(1, 0) * a(2, 2) - a(1, 2) * a(2, 0))
-            + a(0, 2) * (a(1, 0) * a(2, 1) - a(1, 1) * a(2, 0)))
+    return (
+        a(0, 0) * (a(1, 1) * a(2, 2) - a(1, 2) * a(2, 1))
+        - a(0, 1) * (a(1, 0) * a(2, 2) - a(1, 2) * a(2, 0))
+        + a(0, 2) * (a(1, 0) * a(2, 1) - a(1, 1) * a(2, 0))
+    )

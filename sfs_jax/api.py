@@ -33,8 +33,10 @@ def as_lights(lights, num_images: int, kind: str = "directional", intensity=1.0)
     except (TypeError, ValueError):
         raise DataError(f"lights must be a light object or a (K, 3) array, got {type(lights).__name__}") from None
     if arr.ndim != 2 or arr.shape[1] != 3:
-        raise DataError(f"lights must be a (K, 3) array (one {'direction' if kind == 'directional' else 'position'} "
-                        f"per image), got shape {arr.shape}")
+        raise DataError(
+            f"lights must be a (K, 3) array (one {'direction' if kind == 'directional' else 'position'} "
+            f"per image), got shape {arr.shape}"
+        )
     if arr.shape[0] != num_images:
         raise DataError(f"{num_images} images but {arr.shape[0]} lights: give one light per image")
     if not np.isfinite(arr).all():
@@ -45,7 +47,9 @@ def as_lights(lights, num_images: int, kind: str = "directional", intensity=1.0)
     if kind == "directional":
         norm = np.linalg.norm(arr, axis=1)
         if (norm < 1e-12).any():
-            raise DataError(f"light direction {int(np.argmin(norm))} has zero length: give a direction towards the light")
+            raise DataError(
+                f"light direction {int(np.argmin(norm))} has zero length: give a direction towards the light"
+            )
         return DirectionalLight(arr / norm[:, None], inten)
     return stack([PointLight(p, i) for p, i in zip(arr, inten)])
 
@@ -53,14 +57,24 @@ def as_lights(lights, num_images: int, kind: str = "directional", intensity=1.0)
 def _default_camera(shape, kind: str):
     h, w = shape
     if kind == "point":
-        raise DataError("point lights need a pinhole camera in the lights' units: pass "
-                        "camera=sfs_jax.PinholeCamera(fx, fy, cx, cy)")
+        raise DataError(
+            "point lights need a pinhole camera in the lights' units: pass camera=sfs_jax.PinholeCamera(fx, fy, cx, cy)"
+        )
     # directional lights: an orthographic view whose unit is one pixel (the image's centre at 0)
     return OrthographicCamera(1.0, (w - 1) / 2.0, (h - 1) / 2.0)
 
 
-def fit(images, mask=None, *, lights, camera=None, light_kind: str = "directional", intensity=1.0,
-        log: Callable | None = None, **sections) -> FitResult:
+def fit(
+    images,
+    mask=None,
+    *,
+    lights,
+    camera=None,
+    light_kind: str = "directional",
+    intensity=1.0,
+    log: Callable | None = None,
+    **sections,
+) -> FitResult:
     """Fit depth, albedo (and what the config frees) to ``images`` (K, H, W) or (K, H, W, C).
 
     ``mask`` (H, W) bool selects the object (default: every pixel); ``lights`` is a light object
@@ -83,13 +97,17 @@ def fit(images, mask=None, *, lights, camera=None, light_kind: str = "directiona
         raise DataError("sfs_jax.fit takes arrays; fit a Scene with sfs_jax.fit_scene(scene, config)")
     unknown = sorted(set(sections) - set(SECTIONS))
     if unknown:
-        raise ConfigError(f"sfs_jax.fit got unknown keyword {unknown[0]!r}: give config sections as "
-                          f"dictionaries ({', '.join(SECTIONS)}) or one of images, mask, lights, camera, "
-                          "light_kind, intensity, log")
+        raise ConfigError(
+            f"sfs_jax.fit got unknown keyword {unknown[0]!r}: give config sections as "
+            f"dictionaries ({', '.join(SECTIONS)}) or one of images, mask, lights, camera, "
+            "light_kind, intensity, log"
+        )
     try:
         ims = np.asarray(images, np.float32)
     except (TypeError, ValueError):
-        raise DataError(f"images must be a numeric array (K, H, W) or (K, H, W, C), got {type(images).__name__}") from None
+        raise DataError(
+            f"images must be a numeric array (K, H, W) or (K, H, W, C), got {type(images).__name__}"
+        ) from None
     if ims.ndim not in (3, 4):
         raise DataError(f"images must be (K, H, W) or (K, H, W, C), got shape {ims.shape}")
     m = np.ones(ims.shape[1:3], bool) if mask is None else np.asarray(mask)

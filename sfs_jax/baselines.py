@@ -87,8 +87,10 @@ def _check_woodham_inputs(images, light_dirs, mask, valid, intensities):
         raise ValueError(f"images must be (K, H, W) or (K, H, W, C), got shape {images.shape}")
     k, h, w = images.shape[:3]
     if light_dirs.shape not in ((k, 3), (k, h, w, 3)):
-        raise ValueError(f"light_dirs must be (K, 3) or (K, H, W, 3) = ({k}, 3) or ({k}, {h}, {w}, 3), "
-                         f"got shape {light_dirs.shape}: give one light per image")
+        raise ValueError(
+            f"light_dirs must be (K, 3) or (K, H, W, 3) = ({k}, 3) or ({k}, {h}, {w}, 3), "
+            f"got shape {light_dirs.shape}: give one light per image"
+        )
     if mask is not None and mask.shape != (h, w):
         raise ValueError(f"mask must be (H, W) = ({h}, {w}), got shape {mask.shape}")
     if valid is not None and valid.shape != (k, h, w):
@@ -99,7 +101,9 @@ def _check_woodham_inputs(images, light_dirs, mask, valid, intensities):
         raise ValueError(f"intensities must be (K,) or (K, C), got shape {intensities.shape} for images {images.shape}")
 
 
-def woodham(images, light_dirs, mask=None, valid=None, intensities=None, rcond: float = 1e-6, return_flags: bool = False):
+def woodham(
+    images, light_dirs, mask=None, valid=None, intensities=None, rcond: float = 1e-6, return_flags: bool = False
+):
     """Least-squares Lambertian photometric stereo, I_k = a · (n · L_k).
 
     Parameters
@@ -179,7 +183,9 @@ def _near_light_iterations(images, lights, camera, mask, valid, depth0, median_d
     return jax.lax.fori_loop(0, iterations, step, (depth0, n0, a0))
 
 
-def near_light_ps(images, lights, camera, mask, depth_init, iterations: int = 5, valid=None, method: str = "masked_poisson"):
+def near_light_ps(
+    images, lights, camera, mask, depth_init, iterations: int = 5, valid=None, method: str = "masked_poisson"
+):
     """Photometric stereo under near point / spot lights, by iterated least squares.
 
     Each iteration: back-project the current depth to points X; evaluate each light's rows
@@ -221,5 +227,7 @@ def near_light_ps(images, lights, camera, mask, depth_init, iterations: int = 5,
         raise ValueError("depth_init must be > 0 inside the mask for a pinhole camera (depth along the optical axis)")
     median_depth = jnp.median(depth0[mask])
     valid = None if valid is None else jnp.asarray(valid, bool)
-    z, n, a = _near_light_iterations(images.astype(dtype), lights, camera, mask, valid, depth0, median_depth, iterations, method)
+    z, n, a = _near_light_iterations(
+        images.astype(dtype), lights, camera, mask, valid, depth0, median_depth, iterations, method
+    )
     return n, a, z

@@ -131,7 +131,9 @@ def light_directions_from_chrome_sphere(images, mask, fraction: float = 0.9) -> 
     return l / np.linalg.norm(l, axis=-1, keepdims=True)
 
 
-def light_intensities_from_reference(images, normals, albedo_mask, dirs, min_cos: float = 0.1, saturation: float = 0.99) -> np.ndarray:
+def light_intensities_from_reference(
+    images, normals, albedo_mask, dirs, min_cos: float = 0.1, saturation: float = 0.99
+) -> np.ndarray:
     """Relative light intensities from a diffuse reference of uniform albedo (a matte sphere).
 
     Lambert's law, I_k = E_k · max(n·l_k, 0) with the albedo folded into E_k, fitted by least
@@ -222,18 +224,29 @@ def _fit_power(c, s, group, ngroups, bounds=(0.1, 10.0)):
     grid = np.linspace(lo, hi, 41)  # coarse scan first: the cost need not be unimodal on the whole range
     t0 = grid[int(np.argmin([cost(t) for t in grid]))]
     step = grid[1] - grid[0]
-    t = minimize_scalar(cost, bounds=(max(lo, t0 - step), min(hi, t0 + step)), method="bounded",
-                        options={"xatol": 1e-10}).x
+    t = minimize_scalar(
+        cost, bounds=(max(lo, t0 - step), min(hi, t0 + step)), method="bounded", options={"xatol": 1e-10}
+    ).x
     beta = float(np.exp(t))
     p, cp, pp = parts(beta)
     A = cp / np.maximum(pp, 1e-300)
     return beta, A, c - A[group] * p
 
 
-def response_exponent_from_reference(images, mask, dirs, *, valid=None, min_cos: float = 0.2,
-                                     saturation: float | None = 0.99, min_value: float = 0.0,
-                                     erode: int = 2, rounds: int = 4, clip: float = 3.0,
-                                     check_cos: float | None = 0.6) -> ResponseCalibration:
+def response_exponent_from_reference(
+    images,
+    mask,
+    dirs,
+    *,
+    valid=None,
+    min_cos: float = 0.2,
+    saturation: float | None = 0.99,
+    min_value: float = 0.0,
+    erode: int = 2,
+    rounds: int = 4,
+    clip: float = 3.0,
+    check_cos: float | None = 0.6,
+) -> ResponseCalibration:
     """The camera-response exponent g from images of a matte sphere of known shape.
 
     images: (K, H, W[, C]) pixel values as the files store them (no response applied; a
@@ -291,8 +304,10 @@ def response_exponent_from_reference(images, mask, dirs, *, valid=None, min_cos:
     ok = ok[..., None] & np.isfinite(pix) & (pix > min_value)  # (K, N, C)
     kk, nn, ch = np.nonzero(ok)
     if len(kk) < 100:
-        raise DataError(f"only {len(kk)} sphere pixels are lit (n·l > {min_cos}) and unsaturated: "
-                        "check the light directions, the mask and the saturation threshold")
+        raise DataError(
+            f"only {len(kk)} sphere pixels are lit (n·l > {min_cos}) and unsaturated: "
+            "check the light directions, the mask and the saturation threshold"
+        )
     c_all, s_all, g_all = pix[kk, nn, ch], s[kk, nn], kk * C + ch
 
     def fit(sel):
@@ -315,15 +330,23 @@ def response_exponent_from_reference(images, mask, dirs, *, valid=None, min_cos:
     rms_linear = float(np.sqrt(np.mean((c1 - A1[g1] * s1) ** 2)))
     per_channel = None
     if C > 1:
-        per_channel = tuple(1.0 / _fit_power(c1[ch[sel] == j], s1[ch[sel] == j], g1[ch[sel] == j], k * C)[0]
-                            for j in range(C))
+        per_channel = tuple(
+            1.0 / _fit_power(c1[ch[sel] == j], s1[ch[sel] == j], g1[ch[sel] == j], k * C)[0] for j in range(C)
+        )
     gamma_check = None
     if check_cos is not None and check_cos > min_cos:
         bright = sel & (s_all > check_cos)
         if bright.sum() >= 100:
             gamma_check = 1.0 / _fit_power(c_all[bright], s_all[bright], g_all[bright], k * C)[0]
     A = A.reshape(k, C)
-    return ResponseCalibration(gamma=1.0 / beta, intensities=A[:, 0] if C == 1 else A,
-                               rms=float(np.sqrt(np.mean(r**2))), rms_linear=rms_linear,
-                               n_pixels=int(sel.sum()), circle=circle, per_channel=per_channel,
-                               gamma_check=gamma_check, check_cos=check_cos if gamma_check is not None else None)
+    return ResponseCalibration(
+        gamma=1.0 / beta,
+        intensities=A[:, 0] if C == 1 else A,
+        rms=float(np.sqrt(np.mean(r**2))),
+        rms_linear=rms_linear,
+        n_pixels=int(sel.sum()),
+        circle=circle,
+        per_channel=per_channel,
+        gamma_check=gamma_check,
+        check_cos=check_cos if gamma_check is not None else None,
+    )

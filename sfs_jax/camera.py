@@ -143,7 +143,11 @@ def backproject(camera, depth):
     if camera.orthographic:
         u, v = pixel_grid(h, w, depth.dtype)
         return jnp.stack(
-            [camera.scale * (u - camera.cx) * jnp.ones_like(depth), camera.scale * (v - camera.cy) * jnp.ones_like(depth), depth],
+            [
+                camera.scale * (u - camera.cx) * jnp.ones_like(depth),
+                camera.scale * (v - camera.cy) * jnp.ones_like(depth),
+                depth,
+            ],
             axis=-1,
         )
     return depth[..., None] * camera.rays(h, w).astype(depth.dtype)

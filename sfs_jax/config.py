@@ -57,8 +57,11 @@ SOLVERS = ("lm", "lm_generic", "gauss_newton", "dogleg", "jaxopt_lm", "scipy_trf
 #: keys that were renamed: old spelling → (new spelling, how to migrate)
 RENAMED_KEYS = {
     "data.light": ("data.light_type", "the synthetic generator's light type (model.light is the fitted light model)"),
-    "fit.method": ("fit.refine", "method lm is refine: true (the default), method baseline is refine: false "
-                                 "(the start is the result; fit.solver picks the solver)"),
+    "fit.method": (
+        "fit.refine",
+        "method lm is refine: true (the default), method baseline is refine: false "
+        "(the start is the result; fit.solver picks the solver)",
+    ),
 }
 
 
@@ -70,9 +73,6 @@ class StrictModel(BaseModel):
     """A config section: unknown keys are errors, assignments are validated."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
-
-
-_Strict = StrictModel  # the former name
 
 
 # --------------------------------------------------------------------------- data: one schema per format
@@ -243,8 +243,11 @@ def data_keys(fmt: str) -> set[str] | None:
 
 DataConfig = Annotated[
     Union[tuple(Annotated[cls, Tag(fmt)] for fmt, cls in DATA_FORMATS.items())],  # type: ignore[valid-type]
-    Discriminator(_data_format, custom_error_type="data_format",
-                  custom_error_message=f"data.format must be one of {', '.join(DATA_FORMATS)}"),
+    Discriminator(
+        _data_format,
+        custom_error_type="data_format",
+        custom_error_message=f"data.format must be one of {', '.join(DATA_FORMATS)}",
+    ),
 ]
 """The ``data`` section: :class:`SyntheticData` (the default), :class:`MitsubaData`,
 :class:`DiligentData`, :class:`UwPsmData` or :class:`FolderData`, chosen by ``data.format``."""
@@ -290,7 +293,7 @@ def yaml_switch(v):
     is refused with the quoted spelling (a boolean would read as either)."""
     if isinstance(v, bool):
         word = "on" if v else "off"
-        raise ValueError(f"YAML reads a bare {word} as a boolean: write \"{word}\" in quotes (or auto)")
+        raise ValueError(f'YAML reads a bare {word} as a boolean: write "{word}" in quotes (or auto)')
     return v
 
 
@@ -389,15 +392,19 @@ class LossConfig(StrictModel):
         if v[0] <= 0:
             raise ValueError(f"loss.anneal_lambda must start above 0 (it anneals a prior from large to small), got {v}")
         if any(b > a for a, b in zip(v, v[1:])):
-            raise ValueError(f"loss.anneal_lambda must be non-increasing (large to small), got {v}; "
-                             f"sorted: {sorted(v, reverse=True)}")
+            raise ValueError(
+                f"loss.anneal_lambda must be non-increasing (large to small), got {v}; "
+                f"sorted: {sorted(v, reverse=True)}"
+            )
         return v
 
     @model_validator(mode="after")
     def _anneal_pairs(self):
         if self.anneal_lambda and self.anneal_eta and len(self.anneal_lambda) != len(self.anneal_eta):
-            raise ValueError(f"loss.anneal_lambda ({len(self.anneal_lambda)} values) and loss.anneal_eta "
-                             f"({len(self.anneal_eta)} values) pair stage by stage: give both the same length")
+            raise ValueError(
+                f"loss.anneal_lambda ({len(self.anneal_lambda)} values) and loss.anneal_eta "
+                f"({len(self.anneal_eta)} values) pair stage by stage: give both the same length"
+            )
         return self
 
 
@@ -420,8 +427,10 @@ class DepthPriorConfig(StrictModel):
     @model_validator(mode="after")
     def _one_source(self):
         if (self.path is None) == (self.fraction is None):
-            raise ValueError("depth_prior needs exactly one of path (a .npy depth map, NaN where unknown) "
-                             "and fraction (samples of the true depth)")
+            raise ValueError(
+                "depth_prior needs exactly one of path (a .npy depth map, NaN where unknown) "
+                "and fraction (samples of the true depth)"
+            )
         if self.weights is not None and self.path is None:
             raise ValueError("depth_prior.weights goes with depth_prior.path (sampled depths all weigh 1)")
         if self.path is not None and self.noise > 0:
@@ -454,11 +463,15 @@ class Config(StrictModel):
     def _auto_builds_its_stages(self):
         auto = "auto" in (self.model.light, self.model.reflectance, self.model.albedo, self.model.albedo_colour)
         if auto and self.fit.stages:
-            raise ValueError("model.light/reflectance/albedo/albedo_colour 'auto' builds its own stages for each candidate model: "
-                             "remove fit.stages, or name the model (e.g. model.light: point)")
+            raise ValueError(
+                "model.light/reflectance/albedo/albedo_colour 'auto' builds its own stages for each candidate model: "
+                "remove fit.stages, or name the model (e.g. model.light: point)"
+            )
         if self.loss.anneal_lambda and self.fit.stages:
-            raise ValueError("loss.anneal_lambda generates the stages, but fit.stages declares them: remove "
-                             "fit.stages, or give each declared stage its lambda_albedo instead")
+            raise ValueError(
+                "loss.anneal_lambda generates the stages, but fit.stages declares them: remove "
+                "fit.stages, or give each declared stage its lambda_albedo instead"
+            )
         return self
 
 
@@ -476,8 +489,7 @@ def _foreign_key(key: str, fmt: str) -> str | None:
         return None
     which = f"format {takes[0]}" if len(takes) == 1 else "formats " + ", ".join(takes)
     why = _NOT_FOR.get((key, fmt)) or _NOT_FOR.get((key, None))
-    return (f"data.{key} is not an option of format {fmt!r}: it applies to {which} only"
-            + (f" ({why})" if why else ""))
+    return f"data.{key} is not an option of format {fmt!r}: it applies to {which} only" + (f" ({why})" if why else "")
 
 
 def format_error(err: ValidationError, source: str) -> str:
@@ -493,20 +505,22 @@ def format_error(err: ValidationError, source: str) -> str:
             elif fmt is not None and len(loc) == 2 and (foreign := _foreign_key(str(loc[1]), fmt)):
                 lines.append(f"{source}: {foreign}")
             else:
-                lines.append(f"{source}: unknown key '{key}' (check the spelling; see sfs_jax/config.py for the allowed keys)")
+                lines.append(
+                    f"{source}: unknown key '{key}' (check the spelling; docs/configuration.md lists every key)"
+                )
         else:
             val = e.get("input")
             val = "" if isinstance(val, dict) else f" (got {val!r})"
             msg = e["msg"].removeprefix("Value error, ")
             if e["type"] == "data_format":
                 given = e.get("input")
-                msg, val = (msg, f" (got {given.get('format')!r})") if isinstance(given, dict) else \
-                    ("must be a mapping of data keys (format, ...)", val)
+                msg, val = (
+                    (msg, f" (got {given.get('format')!r})")
+                    if isinstance(given, dict)
+                    else ("must be a mapping of data keys (format, ...)", val)
+                )
             lines.append(f"{source}: {key or 'config'}: {msg}{val}")
     return "; ".join(lines)
-
-
-_format_error = format_error  # the former name
 
 
 def _parse_value(text: str) -> Any:
@@ -547,8 +561,9 @@ def config_from_dict(raw: dict, source: str = "config") -> Config:
         raise ConfigError(format_error(err, source)) from None
 
 
-def read_yaml_mapping(path, what: str = "config file", example: str = "configs/fit/",
-                      sections: str = "sections (data, model, fit, ...)") -> dict:
+def read_yaml_mapping(
+    path, what: str = "config file", example: str = "configs/fit/", sections: str = "sections (data, model, fit, ...)"
+) -> dict:
     """A YAML file's top-level mapping, or a one-line ConfigError naming the file and the fix."""
     path = Path(path)
     if not path.is_file():

@@ -22,8 +22,10 @@ def _read_prior_map(path, key: str) -> np.ndarray:
     try:
         a = np.load(p, allow_pickle=False)
     except Exception as e:  # noqa: BLE001 - any unreadable file is the same error for the user
-        raise DataError(f"depth_prior.{key} {p}: not a readable .npy array ({type(e).__name__}: "
-                        f"{str(e).splitlines()[0] if str(e) else ''}); save it with numpy.save") from None
+        raise DataError(
+            f"depth_prior.{key} {p}: not a readable .npy array ({type(e).__name__}: "
+            f"{str(e).splitlines()[0] if str(e) else ''}); save it with numpy.save"
+        ) from None
     if a.ndim == 3 and a.shape[-1] == 1:
         a = a[..., 0]
     if a.ndim != 2 or not np.issubdtype(a.dtype, np.number):
@@ -35,20 +37,26 @@ def _prior_from_file(scene: Scene, dp) -> tuple[np.ndarray, np.ndarray | None, d
     z = _read_prior_map(dp.path, "path")
     bad = np.isinf(z) | (z < 0)
     if bad.any():
-        raise DataError(f"depth_prior.path {dp.path}: {int(bad.sum())} depths are negative or infinite; depths are "
-                        "camera-frame z > 0, with NaN or 0 where unknown")
+        raise DataError(
+            f"depth_prior.path {dp.path}: {int(bad.sum())} depths are negative or infinite; depths are "
+            "camera-frame z > 0, with NaN or 0 where unknown"
+        )
     z = np.where(z > 0, z, np.nan)
     w = None
     if dp.weights is not None:
         w = _read_prior_map(dp.weights, "weights")
         if w.shape != z.shape:
-            raise DataError(f"depth_prior.weights {dp.weights}: shape {w.shape} differs from depth_prior.path's "
-                            f"{z.shape}; give one weight per pixel of the depth map")
+            raise DataError(
+                f"depth_prior.weights {dp.weights}: shape {w.shape} differs from depth_prior.path's "
+                f"{z.shape}; give one weight per pixel of the depth map"
+            )
         known = np.isfinite(z)
         if not np.all(np.isfinite(w[known])) or np.any(w[known] < 0):
             n = int(np.sum(~np.isfinite(w[known]) | (w[known] < 0)))
-            raise DataError(f"depth_prior.weights {dp.weights}: {n} weights at known depths are negative or not "
-                            "finite; give confidences >= 0")
+            raise DataError(
+                f"depth_prior.weights {dp.weights}: {n} weights at known depths are negative or not "
+                "finite; give confidences >= 0"
+            )
         w = np.where(known, w, 0.0)
     h, wd = scene.shape
     f = int(scene.meta.get("downsample", 1))
@@ -58,8 +66,10 @@ def _prior_from_file(scene: Scene, dp) -> tuple[np.ndarray, np.ndarray | None, d
         z, w = downsample_known_depth(z, w, f)  # the files' resolution: as data.downsample did the images
     else:
         at = f" ({h * f}x{wd * f} before data.downsample {f}; {h}x{wd} after)" if f > 1 else f" ({h}x{wd})"
-        raise DataError(f"depth_prior.path {dp.path}: shape {z.shape[0]}x{z.shape[1]} differs from the images'"
-                        f"{at}; give a depth map of the image size")
+        raise DataError(
+            f"depth_prior.path {dp.path}: shape {z.shape[0]}x{z.shape[1]} differs from the images'"
+            f"{at}; give a depth map of the image size"
+        )
     return z, w, {"source": str(dp.path)} | ({"weights": str(dp.weights)} if dp.weights else {})
 
 
@@ -67,8 +77,10 @@ def _prior_from_truth(scene: Scene, dp) -> tuple[np.ndarray, None, dict]:
     """Samples of the true depth: the explicit opt-in ``depth_prior.fraction`` (for demos and
     tests), named truth-derived in the report."""
     if scene.truth is None or scene.truth.depth is None:
-        raise DataError(f"depth_prior.fraction samples the true depth, which {scene.name!r} has none of (loaded data "
-                        "without ground truth): give depth_prior.path, a .npy depth map, instead")
+        raise DataError(
+            f"depth_prior.fraction samples the true depth, which {scene.name!r} has none of (loaded data "
+            "without ground truth): give depth_prior.path, a .npy depth map, instead"
+        )
     m = np.asarray(scene.mask, bool)
     idx = np.flatnonzero(m)
     n = max(1, int(round(dp.fraction * idx.size)))
@@ -76,8 +88,16 @@ def _prior_from_truth(scene: Scene, dp) -> tuple[np.ndarray, None, dict]:
     pick = rng.choice(idx, size=n, replace=False)
     z = np.full(m.shape, np.nan)
     z.flat[pick] = np.asarray(scene.truth.depth, np.float64).flat[pick] + dp.noise * rng.standard_normal(n)
-    return z, None, {"source": f"fraction {dp.fraction} of the true depth", "truth_derived": True,
-                     "noise": dp.noise, "seed": dp.seed}
+    return (
+        z,
+        None,
+        {
+            "source": f"fraction {dp.fraction} of the true depth",
+            "truth_derived": True,
+            "noise": dp.noise,
+            "seed": dp.seed,
+        },
+    )
 
 
 def attach_depth_prior(scene: Scene, cfg: Config) -> Scene:
@@ -91,14 +111,17 @@ def attach_depth_prior(scene: Scene, cfg: Config) -> Scene:
     if dp is None or scene.known_depth is not None:
         return scene
     z, w, info = _prior_from_file(scene, dp) if dp.path is not None else _prior_from_truth(scene, dp)
-    out = dataclasses.replace(scene, known_depth=np.asarray(z, np.float32),
-                              known_weight=None if w is None else np.asarray(w, np.float32))
+    out = dataclasses.replace(
+        scene, known_depth=np.asarray(z, np.float32), known_weight=None if w is None else np.asarray(w, np.float32)
+    )
     kw = out.known_depth_weights()
     n = int(np.sum(kw > 0))
     if n == 0:
         why = "all NaN or 0" if not np.isfinite(z).any() else "every known depth lies outside the mask or weighs 0"
-        raise DataError(f"depth_prior.path {dp.path}: no usable known depth inside the mask ({why}); check the file "
-                        "(NaN or 0 marks unknown depths) and depth_prior.weights")
+        raise DataError(
+            f"depth_prior.path {dp.path}: no usable known depth inside the mask ({why}); check the file "
+            "(NaN or 0 marks unknown depths) and depth_prior.weights"
+        )
     return dataclasses.replace(out, meta={**scene.meta, "depth_prior": {**info, "weight": dp.weight}})
 
 

@@ -43,8 +43,7 @@ SEARCH_STEP = 0.25
 def observes_scale(scene: Scene, lights) -> bool:
     """Whether the images observe the absolute depth scale: a pinhole camera and lights at a
     finite position (point, spot, area)."""
-    return not scene.camera.orthographic and not isinstance(
-        lights, (L.DirectionalLight, L.HemisphereLight, L.SHLight))
+    return not scene.camera.orthographic and not isinstance(lights, (L.DirectionalLight, L.HemisphereLight, L.SHLight))
 
 
 def object_centre(scene: Scene, z: float) -> np.ndarray:
@@ -65,8 +64,9 @@ def least_squares_residual(scene: Scene, lights, z0: float, valid=None, iteratio
     _, a, z = near_light_ps(images, lights, scene.camera, mask, z0, iterations=iterations, valid=valid)
     z = jnp.where(mask & jnp.isfinite(z) & (z > 0), z, z0)
     a = jnp.where(mask if a.ndim == 2 else mask[..., None], jnp.nan_to_num(a), 0.0)
-    pred = render(SceneParams(z, Material(a, lobe="none"), lights, jnp.ones(scene.num_images, z.dtype)),
-                  scene.camera, mask)
+    pred = render(
+        SceneParams(z, Material(a, lobe="none"), lights, jnp.ones(scene.num_images, z.dtype)), scene.camera, mask
+    )
     pred = pred if images.ndim == 4 or pred.ndim == 3 else pred[..., 0]
     w = jnp.broadcast_to(mask, images.shape[:3]) if valid is None else jnp.asarray(valid, bool)
     w = w if images.ndim == 3 else w[..., None]
@@ -97,13 +97,17 @@ def estimate_working_distance(scene: Scene, lights, valid=None) -> dict:
     i = int(np.argmin(res))
     x = np.log2(zs)
     best = x[i]
-    if 0 < i < len(zs) - 1 and np.all(np.isfinite(res[i - 1: i + 2])):
-        y0, y1, y2 = res[i - 1: i + 2]
+    if 0 < i < len(zs) - 1 and np.all(np.isfinite(res[i - 1 : i + 2])):
+        y0, y1, y2 = res[i - 1 : i + 2]
         den = y0 - 2.0 * y1 + y2
         if den > 0:
             best = x[i] + 0.5 * SEARCH_STEP * (y0 - y2) / den
-    return {"value": float(2.0**best), "source": "estimated", "residual": float(res[i]),
-            "grid": [float(zs[0]), float(zs[-1])]}
+    return {
+        "value": float(2.0**best),
+        "source": "estimated",
+        "residual": float(res[i]),
+        "grid": [float(zs[0]), float(zs[-1])],
+    }
 
 
 def working_distance(scene: Scene, cfg, lights, valid=None) -> dict:

@@ -52,8 +52,13 @@ class FitResult:
     depth_prior: dict | None = None
 
 
-def fit_inputs(scene: Scene, cfg: Config, log: Callable | None = print, verbose: bool = False,
-               init_params: SceneParams | None = None) -> FitResult:
+def fit_inputs(
+    scene: Scene,
+    cfg: Config,
+    log: Callable | None = print,
+    verbose: bool = False,
+    init_params: SceneParams | None = None,
+) -> FitResult:
     """Fit a scene without ground truth (:meth:`Scene.inputs`) with the model ``cfg`` states (no
     ``auto``): crop to the mask, start (:func:`initial_params`, or ``init_params`` on the whole
     grid), run the stages level by level (:func:`fit_level`), and uncrop.  Its metrics are the
@@ -67,8 +72,7 @@ def fit_inputs(scene: Scene, cfg: Config, log: Callable | None = print, verbose:
     stage_cfgs = cfg.fit.stages or default_stages(cfg)
     reports = []
     t0 = time.perf_counter()
-    levels = [scene] if (not cfg.fit.refine or init_params is not None) else \
-        pyramid(scene, cfg.fit.coarse_to_fine)
+    levels = [scene] if (not cfg.fit.refine or init_params is not None) else pyramid(scene, cfg.fit.coarse_to_fine)
     if init_params is not None:
         template = as_dtype(crop_params(init_params, box), dtype)
         init = {"init": "given"}
@@ -94,8 +98,11 @@ def fit_inputs(scene: Scene, cfg: Config, log: Callable | None = print, verbose:
                 m = np.asarray(lv.mask, bool)
                 z = np.asarray(template.depth)
                 if lv.known_depth is None:
-                    template = eqx.tree_at(lambda p: p.depth, template,
-                                           jnp.asarray(z * (start_median / np.median(z[m])), template.depth.dtype))
+                    template = eqx.tree_at(
+                        lambda p: p.depth,
+                        template,
+                        jnp.asarray(z * (start_median / np.median(z[m])), template.depth.dtype),
+                    )
             tag = "" if i == len(levels) - 1 else f"@1/{2 ** (len(levels) - 1 - i)}"
             params, reps = fit_level(lv, cfg, template, stage_cfgs, log, verbose, tag)
             reports += reps
@@ -107,7 +114,9 @@ def fit_inputs(scene: Scene, cfg: Config, log: Callable | None = print, verbose:
     if not cfg.fit.refine and ps_normals is not None:
         # plain least squares: its normals as solved, not re-derived from the integrated depth
         normals = np.where(scene.mask[..., None], np.asarray(ps_normals, np.float32), normals)
-    albedo = np.asarray(jnp.broadcast_to(params.material.albedo, scene.shape + params.material.albedo.shape[2:]), np.float32)
+    albedo = np.asarray(
+        jnp.broadcast_to(params.material.albedo, scene.shape + params.material.albedo.shape[2:]), np.float32
+    )
     lobe = params.material.lobe
     spec = None
     if lobe != "none":
@@ -116,11 +125,18 @@ def fit_inputs(scene: Scene, cfg: Config, log: Callable | None = print, verbose:
     fit_s = sum(r.seconds for r in reports) + sum(t["fit_s"] for t in trials)
     comp_s = sum(r.compile_seconds for r in reports) + sum(t["compile_s"] for t in trials)
     trial_s = sum(t["fit_s"] + t["compile_s"] for t in trials)
-    timing = {"init_s": init["seconds"] - trial_s, "fit_s": fit_s, "compile_s": comp_s,
-              "total_s": time.perf_counter() - t_start}
-    model = {"light": light_model_name(params.lights),
-             "reflectance": "lambert" if lobe == "none" else lobe,
-             "albedo": cfg.model.albedo, "specular": cfg.model.specular if lobe != "none" else None}
+    timing = {
+        "init_s": init["seconds"] - trial_s,
+        "fit_s": fit_s,
+        "compile_s": comp_s,
+        "total_s": time.perf_counter() - t_start,
+    }
+    model = {
+        "light": light_model_name(params.lights),
+        "reflectance": "lambert" if lobe == "none" else lobe,
+        "albedo": cfg.model.albedo,
+        "specular": cfg.model.specular if lobe != "none" else None,
+    }
     if scene.images.ndim == 4:  # colour images: one albedo for every channel, or one per channel
         model["albedo_colour"] = "grey" if params.material.albedo.ndim == 2 else "rgb"
     if any("ambient" in st.free for st in stage_cfgs):  # an ambient offset was fitted
@@ -128,8 +144,10 @@ def fit_inputs(scene: Scene, cfg: Config, log: Callable | None = print, verbose:
     scores = metrics(scene, depth, normals, albedo, pred)
     prior = depth_prior_report(scene, depth, start_depth)
     if prior is not None and log:
-        log(f"  depth prior: {prior['known_depths']} known depths, RMSE {prior['rmse']:.4g} against them"
-            + (f" (start {prior['start_rmse']:.4g})" if "start_rmse" in prior else ""))
+        log(
+            f"  depth prior: {prior['known_depths']} known depths, RMSE {prior['rmse']:.4g} against them"
+            + (f" (start {prior['start_rmse']:.4g})" if "start_rmse" in prior else "")
+        )
     params = uncrop_params(params, box, full_shape)
     depth = uncrop(depth, box, full_shape, fill=float(np.median(depth)))
     normals, albedo, spec = (uncrop(a, box, full_shape) for a in (normals, albedo, spec))

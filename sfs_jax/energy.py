@@ -80,23 +80,37 @@ class LossWeights(eqx.Module):
     depth_prior_weight: Array
     terms: tuple = eqx.field(static=True)
 
-    def __init__(self, eta=None, lambda_albedo=0.0, eta_albedo=None, lambda_specular=0.0, eta_specular=None,
-                 lambda_depth=0.0, depth_prior_weight=1.0, dtype=None):
+    def __init__(
+        self,
+        eta=None,
+        lambda_albedo=0.0,
+        eta_albedo=None,
+        lambda_specular=0.0,
+        eta_specular=None,
+        lambda_depth=0.0,
+        depth_prior_weight=1.0,
+        dtype=None,
+    ):
         # host arrays: a device array per weight cost a dispatch each, most of a rung's scoring
         dt = jnp.result_type(float) if dtype is None else dtype
         f = lambda x: None if x is None else np.asarray(x, dt)  # noqa: E731
         for name, val in (("eta", eta), ("eta_albedo", eta_albedo), ("eta_specular", eta_specular)):
             if val is not None and not val > 0:
                 raise ValueError(f"loss.{name} must be > 0 (or null for L2), got {val}")
-        for name, val in (("lambda_albedo", lambda_albedo), ("lambda_specular", lambda_specular),
-                          ("lambda_depth", lambda_depth), ("depth_prior_weight", depth_prior_weight)):
+        for name, val in (
+            ("lambda_albedo", lambda_albedo),
+            ("lambda_specular", lambda_specular),
+            ("lambda_depth", lambda_depth),
+            ("depth_prior_weight", depth_prior_weight),
+        ):
             if not val >= 0:
                 raise ValueError(f"loss.{name} must be >= 0, got {val}")
         self.eta, self.eta_albedo, self.eta_specular = f(eta), f(eta_albedo), f(eta_specular)
         self.lambda_albedo, self.lambda_specular = f(lambda_albedo), f(lambda_specular)
         self.lambda_depth, self.depth_prior_weight = f(lambda_depth), f(depth_prior_weight)
-        self.terms = tuple(n for n, v in (("albedo", lambda_albedo), ("specular", lambda_specular),
-                                          ("depth", lambda_depth)) if v > 0)
+        self.terms = tuple(
+            n for n, v in (("albedo", lambda_albedo), ("specular", lambda_specular), ("depth", lambda_depth)) if v > 0
+        )
 
 
 class Problem(eqx.Module):
@@ -186,8 +200,10 @@ def gauge_anchors(names) -> tuple[str, ...]:
     both be free: they multiply each image alike."""
     names = set(names)
     if {"gain", "light_intensity"} <= names:
-        raise ValueError("fit variables 'gain' and 'light_intensity' cannot both be free: each image has "
-                         "one light, so only their product is observed; free one of them")
+        raise ValueError(
+            "fit variables 'gain' and 'light_intensity' cannot both be free: each image has "
+            "one light, so only their product is observed; free one of them"
+        )
     if "albedo" in names:
         return tuple(n for n in ("gain", "light_intensity") if n in names)
     return ()

@@ -33,8 +33,13 @@ from .start import truth_start
 __all__ = ["FitResult", "fit_scene"]
 
 
-def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: bool = False,
-              init_params: SceneParams | None = None) -> FitResult:
+def fit_scene(
+    scene: Scene,
+    cfg: Config,
+    log: Callable | None = print,
+    verbose: bool = False,
+    init_params: SceneParams | None = None,
+) -> FitResult:
     """Fit ``scene`` as ``cfg`` says; ``log`` receives one line per stage.  The fit runs on the
     mask's bounding box (:func:`crop_to_mask`); the results are on the whole image grid.
 
@@ -54,8 +59,12 @@ def fit_scene(scene: Scene, cfg: Config, log: Callable | None = print, verbose: 
         init_params = truth_start(scene, cfg)
         truth_inputs.append("fit.init: truth")
     inputs = scene.inputs()
-    if init_params is None and "auto" in (cfg.model.light, cfg.model.reflectance, cfg.model.albedo,
-                                          cfg.model.albedo_colour):
+    if init_params is None and "auto" in (
+        cfg.model.light,
+        cfg.model.reflectance,
+        cfg.model.albedo,
+        cfg.model.albedo_colour,
+    ):
         result = select_model(inputs, cfg, log=log)
     else:
         result = fit_inputs(inputs, cfg, log, verbose, init_params)

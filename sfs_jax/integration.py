@@ -240,7 +240,9 @@ def _masked_median(x, mask):
     return jnp.nanmedian(jnp.where(mask, x, jnp.nan))
 
 
-def integrate_normals(normals, mask, camera, method: str = "poisson", median_depth=None, solver: str = "spsolve", eps: float = 1e-3):
+def integrate_normals(
+    normals, mask, camera, method: str = "poisson", median_depth=None, solver: str = "spsolve", eps: float = 1e-3
+):
     """Depth (H, W) from unit normals (H, W, 3) facing the camera.
 
     Orthographic cameras: z is integrated directly (up to a shift); the median of z over the

@@ -16,8 +16,7 @@ def model_lights(lights, kind: str, radius_init: float = 0.1):
     ``data`` keeps them; ``point`` turns sphere lights into point lights at their centres (the
     R = 0 member of the family); ``sphere`` turns point lights into sphere lights of radius
     ``radius_init`` (a starting value, fitted when ``light_radius`` is free)."""
-    same = {"directional": L.DirectionalLight, "sphere": L.SphereLight, "disc": L.DiscLight,
-            "polygon": L.PolygonLight}
+    same = {"directional": L.DirectionalLight, "sphere": L.SphereLight, "disc": L.DiscLight, "polygon": L.PolygonLight}
     if kind in ("data", "auto") or (kind in same and isinstance(lights, same[kind])):
         return lights
     if kind == "point":
@@ -37,8 +36,10 @@ def model_lights(lights, kind: str, radius_init: float = 0.1):
             return L.SphereLight(lights.position, r, lights.intensity, lights.attenuation, lights.falloff)
     if kind == "directional" and isinstance(lights, L.DirectionalLight):
         return lights
-    raise DataError(f"model.light = {kind!r} cannot be made from the data's {type(lights).__name__}s; "
-                    f"use model.light: data, or a light file with {kind} lights")
+    raise DataError(
+        f"model.light = {kind!r} cannot be made from the data's {type(lights).__name__}s; "
+        f"use model.light: data, or a light file with {kind} lights"
+    )
 
 
 def light_model_name(lights) -> str:

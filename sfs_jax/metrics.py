@@ -52,7 +52,7 @@ def metrics(scene: Scene, depth, normals, albedo, images_pred=None) -> dict:
         out["albedo_rel_error_after_scale"] = float(np.mean(np.abs(s * a - g) / np.maximum(np.abs(g), 1e-12)))
     if images_pred is not None:
         w = np.broadcast_to(m, scene.images.shape[:3])
-        r = (np.asarray(images_pred) - scene.images)
+        r = np.asarray(images_pred) - scene.images
         r = r[w] if r.ndim == 3 else r[w]
         out["image_rmse"] = float(np.sqrt(np.mean(r**2)))
     return out

@@ -166,6 +166,7 @@ def module_to_json(module) -> dict:
 def _unstack(lights, k: int, i: int):
     """Light ``i`` of a rig stacked along a leading axis of length ``k`` (unstacked leaves are
     shared by every light and kept whole)."""
+
     def pick(x):
         if eqx.is_array(x) and x.ndim >= 1 and x.shape[0] == k:
             return x[i]
@@ -299,7 +300,7 @@ def contact_sheet(images, max_images: int = 16, gap: int = 2) -> np.ndarray:
     scaled = tone_map(im)
     for i in range(k):
         r, c = divmod(i, cols)
-        sheet[r * (h + gap): r * (h + gap) + h, c * (w + gap): c * (w + gap) + w] = scaled[i]
+        sheet[r * (h + gap) : r * (h + gap) + h, c * (w + gap) : c * (w + gap) + w] = scaled[i]
     return _to_uint8(sheet)
 
 
@@ -318,8 +319,8 @@ def mesh_from_depth(camera, depth, mask):
     points = np.asarray(backproject(camera, jnp.asarray(z, jnp.float32)), np.float32)
     index = np.full(m.shape, -1, np.int64)
     index[m] = np.arange(int(m.sum()))
-    a, b = index[:-1, :-1], index[:-1, 1:]   # (v, u), (v, u+1)
-    c, d = index[1:, :-1], index[1:, 1:]     # (v+1, u), (v+1, u+1)
+    a, b = index[:-1, :-1], index[:-1, 1:]  # (v, u), (v, u+1)
+    c, d = index[1:, :-1], index[1:, 1:]  # (v+1, u), (v+1, u+1)
     full = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
     a, b, c, d = a[full], b[full], c[full], d[full]
     # (u,v) → (u,v+1) → (u+1,v): cross((0,1,0), (1,0,0)) = (0,0,-1), towards the camera
@@ -352,8 +353,13 @@ def write_ply(path, vertices, faces, colors=None, normals=None, comments=()):
     face["n"], face["i"] = 3, f
     header = ["ply", "format binary_little_endian 1.0"]
     header += [f"comment {c}" for c in comments]
-    header += [f"element vertex {len(v)}", *props, f"element face {len(f)}",
-               "property list uchar int vertex_indices", "end_header"]
+    header += [
+        f"element vertex {len(v)}",
+        *props,
+        f"element face {len(f)}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     with open(path, "wb") as fh:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         fh.write(vert.tobytes())
@@ -399,16 +405,23 @@ def build_report(result, scene, extra_report: dict | None = None) -> dict:
         timing["total_s"] = float(load_s) + float(timing.get("total_s") or 0.0)
     steps = [dataclasses.asdict(s) for s in result.stages]
     report = {
-        "scene": {"name": scene.name, "height": scene.shape[0], "width": scene.shape[1],
-                  "num_images": scene.num_images, "mask_pixels": int(np.sum(scene.mask))},
+        "scene": {
+            "name": scene.name,
+            "height": scene.shape[0],
+            "width": scene.shape[1],
+            "num_images": scene.num_images,
+            "mask_pixels": int(np.sum(scene.mask)),
+        },
         "metrics": dict(result.metrics),
         "timing": timing,
         "steps": steps,
         "total_steps": int(sum(s["steps"] for s in steps)),
         "final_cost": steps[-1]["cost"] if steps else None,
         "termination": termination(result.stages),
-        "start": {"working_distance": result.init.get("working_distance"),
-                  "truth_inputs": list(result.init.get("truth_inputs", []))},
+        "start": {
+            "working_distance": result.init.get("working_distance"),
+            "truth_inputs": list(result.init.get("truth_inputs", [])),
+        },
         "model": {k: v for k, v in result.model.items() if k != "ladder"},
         "model_ladder": list(result.model.get("ladder", [])),
         "init": dict(result.init),
@@ -438,25 +451,39 @@ def _write_pngs(d: Path, result, scene, mask):
     _save_png(d / "albedo.png", _to_uint8(tone_map(albedo)))
     _save_png(d / "depth.png", _colormap_rgba(_masked(result.depth, mask)))
     k = result.images.shape[0]
-    _save_figure_map(d / "residuals.png", residual_rms(result.images, scene.images, mask),
-                     f"per-pixel RMS of predicted − observed over {k} images\n"
-                     "(linear image intensity, the units of the input images)",
-                     "RMS residual (image intensity)")
+    _save_figure_map(
+        d / "residuals.png",
+        residual_rms(result.images, scene.images, mask),
+        f"per-pixel RMS of predicted − observed over {k} images\n"
+        "(linear image intensity, the units of the input images)",
+        "RMS residual (image intensity)",
+    )
     if scene.truth is not None and scene.truth.normals is not None:
         err = np.full(mask.shape, np.nan)
         err[mask] = angular_error_deg(result.normals, scene.truth.normals, mask)
-        _save_figure_map(d / "angular_error.png", err,
-                         f"normal angular error vs ground truth (degrees)\nmean {np.nanmean(err):.2f}°, median {np.nanmedian(err):.2f}°",
-                         "angular error (degrees)")
+        _save_figure_map(
+            d / "angular_error.png",
+            err,
+            f"normal angular error vs ground truth (degrees)\nmean {np.nanmean(err):.2f}°, median {np.nanmedian(err):.2f}°",
+            "angular error (degrees)",
+        )
 
 
 def _write_mesh(d: Path, result, scene, mask):
     vertices, faces, _ = mesh_from_depth(scene.camera, result.depth, mask)
     colors = _to_uint8(_to_rgb(tone_map(_masked(result.albedo, mask)))[mask])
-    write_ply(d / "mesh.ply", vertices, faces, colors=colors, normals=np.asarray(result.normals)[mask],
-              comments=("sfs_jax depth map mesh: one vertex per in-mask pixel (row-major), two triangles per 2x2 block",
-                        "camera frame (OpenCV): x right, y down, z forward; scene units; faces wound towards the camera",
-                        "colour: albedo scaled to its 99th percentile"))
+    write_ply(
+        d / "mesh.ply",
+        vertices,
+        faces,
+        colors=colors,
+        normals=np.asarray(result.normals)[mask],
+        comments=(
+            "sfs_jax depth map mesh: one vertex per in-mask pixel (row-major), two triangles per 2x2 block",
+            "camera frame (OpenCV): x right, y down, z forward; scene units; faces wound towards the camera",
+            "colour: albedo scaled to its 99th percentile",
+        ),
+    )
 
 
 def _write_config(d: Path, cfg):
@@ -512,8 +539,15 @@ def write_depth_outputs(depth, mask, camera, out_dir, overwrite: bool = False, r
         z = np.where(mask, depth, np.nanmedian(depth[mask]))
         normals = np.asarray(normals_from_depth(camera, jnp.asarray(z), jnp.asarray(mask)))
         vertices, faces, _ = mesh_from_depth(camera, z, mask)
-        write_ply(d / "mesh.ply", vertices, faces, normals=normals[mask],
-                  comments=("sfs_jax integrated depth map: one vertex per in-mask pixel",
-                            "camera frame (OpenCV): x right, y down, z forward"))
+        write_ply(
+            d / "mesh.ply",
+            vertices,
+            faces,
+            normals=normals[mask],
+            comments=(
+                "sfs_jax integrated depth map: one vertex per in-mask pixel",
+                "camera frame (OpenCV): x right, y down, z forward",
+            ),
+        )
         write_json(d / "report.json", {**(report or {}), "machine": machine()})
     return out_dir

@@ -16,12 +16,19 @@ from skimage import filters, measure, morphology
 from .camera import Distortion, OrthographicCamera, PinholeCamera, undistort_image
 from .scene import DataError, Scene
 
-__all__ = ["auto_mask", "downsample", "downsample_known_depth", "block_mean", "undistort_scene",
-           "separate_direct_global"]
+__all__ = [
+    "auto_mask",
+    "downsample",
+    "downsample_known_depth",
+    "block_mean",
+    "undistort_scene",
+    "separate_direct_global",
+]
 
 
-def auto_mask(images, threshold=None, min_size: int = 64, closing: int = 2, fill_holes: bool = True,
-              largest: bool = True) -> np.ndarray:
+def auto_mask(
+    images, threshold=None, min_size: int = 64, closing: int = 2, fill_holes: bool = True, largest: bool = True
+) -> np.ndarray:
     """Object mask (H, W) from a stack (K, H, W), (K, H, W, C) or one image (H, W): threshold the per-pixel maximum
     over images (and channels) — at ``threshold``, or Otsu's if None — then a morphological
     closing with a disc of radius ``closing``, small objects (< ``min_size`` pixels) removed,
@@ -37,8 +44,11 @@ def auto_mask(images, threshold=None, min_size: int = 64, closing: int = 2, fill
     if closing > 0:
         mask = morphology.closing(mask, morphology.disk(closing)).astype(bool)
     if min_size > 0:
-        mask = morphology.remove_small_objects(mask, max_size=min_size - 1) if _has_max_size() else \
-            morphology.remove_small_objects(mask, min_size=min_size)
+        mask = (
+            morphology.remove_small_objects(mask, max_size=min_size - 1)
+            if _has_max_size()
+            else morphology.remove_small_objects(mask, min_size=min_size)
+        )
     if fill_holes:
         mask = ndimage.binary_fill_holes(mask)
     if largest and mask.any():
@@ -77,8 +87,13 @@ def _downsampled_camera(camera, factor: int):
     shift = (factor - 1) / 2.0
     if camera.orthographic:
         return OrthographicCamera(camera.scale * factor, (camera.cx - shift) / factor, (camera.cy - shift) / factor)
-    return PinholeCamera(camera.fx / factor, camera.fy / factor, (camera.cx - shift) / factor,
-                         (camera.cy - shift) / factor, camera.distortion)
+    return PinholeCamera(
+        camera.fx / factor,
+        camera.fy / factor,
+        (camera.cx - shift) / factor,
+        (camera.cy - shift) / factor,
+        camera.distortion,
+    )
 
 
 def downsample_known_depth(known_depth, known_weight, factor: int):
@@ -95,8 +110,9 @@ def downsample_known_depth(known_depth, known_weight, factor: int):
     ws, wd = block_mean(w, factor), block_mean(w * dz, factor)
     cnt, plain = block_mean(known.astype(np.float64), factor), block_mean(dz, factor)
     with np.errstate(invalid="ignore", divide="ignore"):
-        out = np.where(ws > 0, wd / np.where(ws > 0, ws, 1.0),
-                       np.where(cnt > 0, plain / np.where(cnt > 0, cnt, 1.0), np.nan))
+        out = np.where(
+            ws > 0, wd / np.where(ws > 0, ws, 1.0), np.where(cnt > 0, plain / np.where(cnt > 0, cnt, 1.0), np.nan)
+        )
     return out.astype(np.float32), ws.astype(np.float32)
 
 
@@ -113,17 +129,23 @@ def downsample(scene: Scene, factor: int) -> Scene:
         return scene
     mask = _block_all(scene.mask, factor)
     if not mask.any():
-        raise DataError(f"downsample: no block of {factor}×{factor} pixels lies wholly in the mask; use a smaller factor")
+        raise DataError(
+            f"downsample: no block of {factor}×{factor} pixels lies wholly in the mask; use a smaller factor"
+        )
 
     def normals(n):
         n = block_mean(n, factor)
-        return np.where(mask[..., None], n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12),
-                        0.0).astype(np.float32)
+        return np.where(mask[..., None], n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12), 0.0).astype(
+            np.float32
+        )
 
     truth = None
     if scene.truth is not None:
-        truth = scene.truth.map(lambda a: block_mean(a, factor).astype(np.float32),
-                                lambda v: block_mean(v, factor, (1, 2)).astype(np.float32), normals)
+        truth = scene.truth.map(
+            lambda a: block_mean(a, factor).astype(np.float32),
+            lambda v: block_mean(v, factor, (1, 2)).astype(np.float32),
+            normals,
+        )
     known_depth, known_weight = None, None
     if scene.known_depth is not None:
         known_depth, known_weight = downsample_known_depth(scene.known_depth, scene.known_weight, factor)
@@ -167,6 +189,7 @@ def undistort_scene(scene: Scene) -> Scene:
         known_depth = np.where(known, undistort_image(cam, np.nan_to_num(kd, nan=0.0), order=0), np.nan)
         if scene.known_weight is not None:
             known_weight = undistort_image(cam, np.asarray(scene.known_weight, np.float32), order=0)
+
     def normals(n):
         n = lin(n)
         return np.where(mask[..., None], n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12), 0.0)

@@ -22,7 +22,16 @@ from .reflectance import Material
 from .render import SceneParams
 from .scene import DataError, Scene
 
-__all__ = ["as_dtype", "build_problem", "check_free", "free_names", "image_scale", "material_from_config", "relative_depth", "valid_weights"]
+__all__ = [
+    "as_dtype",
+    "build_problem",
+    "check_free",
+    "free_names",
+    "image_scale",
+    "material_from_config",
+    "relative_depth",
+    "valid_weights",
+]
 
 
 def material_from_config(scene: Scene, cfg: Config, albedo):
@@ -61,11 +70,17 @@ def check_free(names, template: SceneParams):
     }
     for n, attr in need.items():
         if n in names and not hasattr(lights, attr):
-            raise DataError(f"fit variable {n!r} is not a parameter of {type(lights).__name__}; "
-                            f"remove it from the stage's free list or change model.light")
-    if ("light_axis" in names or "light_exponent" in names) and not isinstance(getattr(lights, "falloff", None), L.PowerFalloff):
-        raise DataError("light_axis / light_exponent are free but the lights have no PowerFalloff (spot) model; "
-                        "use model.light: spot or remove them from the stage")
+            raise DataError(
+                f"fit variable {n!r} is not a parameter of {type(lights).__name__}; "
+                f"remove it from the stage's free list or change model.light"
+            )
+    if ("light_axis" in names or "light_exponent" in names) and not isinstance(
+        getattr(lights, "falloff", None), L.PowerFalloff
+    ):
+        raise DataError(
+            "light_axis / light_exponent are free but the lights have no PowerFalloff (spot) model; "
+            "use model.light: spot or remove them from the stage"
+        )
 
 
 def image_scale(scene: Scene) -> float:
@@ -92,7 +107,9 @@ def build_problem(scene: Scene, cfg: Config, template: SceneParams, names) -> Pr
     kw = scene.known_depth_weights()
     if kw is not None and np.any(kw > 0):
         # 0 (not NaN) where unknown: the residual w·(z − ẑ) must be 0 there, not NaN
-        known_depth = jnp.asarray(np.where(kw > 0, np.nan_to_num(np.asarray(scene.known_depth, np.float64)), 0.0), dtype)
+        known_depth = jnp.asarray(
+            np.where(kw > 0, np.nan_to_num(np.asarray(scene.known_depth, np.float64)), 0.0), dtype
+        )
         known_weight = jnp.asarray(kw, dtype)
     albedo_per_pixel = cfg.model.albedo != "uniform"
     init_raw = to_raw(template, names, cfg.fit.log_depth)

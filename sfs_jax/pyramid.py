@@ -21,8 +21,10 @@ def _mask_box(mask, margin: int = 2) -> tuple[slice, slice]:
     """Rows and columns of the mask's bounding box grown by ``margin`` pixels (clipped)."""
     v, u = np.nonzero(mask)
     h, w = mask.shape
-    return (slice(max(int(v.min()) - margin, 0), min(int(v.max()) + margin + 1, h)),
-            slice(max(int(u.min()) - margin, 0), min(int(u.max()) + margin + 1, w)))
+    return (
+        slice(max(int(v.min()) - margin, 0), min(int(v.max()) + margin + 1, h)),
+        slice(max(int(u.min()) - margin, 0), min(int(u.max()) + margin + 1, w)),
+    )
 
 
 def crop_to_mask(scene: Scene, margin: int = 2) -> tuple[Scene, tuple[slice, slice]]:
@@ -36,8 +38,15 @@ def crop_to_mask(scene: Scene, margin: int = 2) -> tuple[Scene, tuple[slice, sli
     cam = eqx.tree_at(lambda c: (c.cx, c.cy), cam, (cam.cx - cols.start, cam.cy - rows.start))
     truth = None if scene.truth is None else scene.truth.map(cut, lambda a: cut(a, 1))
     return dataclasses.replace(
-        scene, images=cut(scene.images, 1), mask=cut(scene.mask), camera=cam, valid=cut(scene.valid, 1),
-        truth=truth, known_depth=cut(scene.known_depth), known_weight=cut(scene.known_weight)), (rows, cols)
+        scene,
+        images=cut(scene.images, 1),
+        mask=cut(scene.mask),
+        camera=cam,
+        valid=cut(scene.valid, 1),
+        truth=truth,
+        known_depth=cut(scene.known_depth),
+        known_weight=cut(scene.known_weight),
+    ), (rows, cols)
 
 
 def uncrop(a, box, shape, lead: int = 0, fill=0.0):
@@ -45,7 +54,7 @@ def uncrop(a, box, shape, lead: int = 0, fill=0.0):
     if a is None:
         return None
     a = np.asarray(a)
-    out = np.full(a.shape[:lead] + tuple(shape) + a.shape[lead + 2:], fill, a.dtype)
+    out = np.full(a.shape[:lead] + tuple(shape) + a.shape[lead + 2 :], fill, a.dtype)
     out[(slice(None),) * lead + box] = a
     return out
 

@@ -42,7 +42,11 @@ def shade_images(points, normals, view, material: Material, lights: Light, gain,
         return shade_pixel(material, normals, view, E, l, e, g), E
 
     k = jnp.shape(gain)[0]
-    vis = jnp.ones((k,) + points.shape[:-1], points.dtype) if visibility is None else jnp.asarray(visibility, points.dtype)
+    vis = (
+        jnp.ones((k,) + points.shape[:-1], points.dtype)
+        if visibility is None
+        else jnp.asarray(visibility, points.dtype)
+    )
     return jax.vmap(one)(lights, gain, vis)
 
 
@@ -121,7 +125,9 @@ def validate_params(params: SceneParams, camera, mask=None, visibility=None) -> 
         )
     hw = tuple(np.shape(depth))
     if mask is not None and tuple(np.shape(mask)) != hw:
-        raise ValueError(f"mask has shape {tuple(np.shape(mask))} but params.depth is {hw}; give a mask of the depth map's size")
+        raise ValueError(
+            f"mask has shape {tuple(np.shape(mask))} but params.depth is {hw}; give a mask of the depth map's size"
+        )
     mat = params.material
     albedo_shape = tuple(np.shape(mat.albedo))
     if not (albedo_shape == () or (len(albedo_shape) in (2, 3) and albedo_shape[:2] == hw)):
@@ -132,11 +138,15 @@ def validate_params(params: SceneParams, camera, mask=None, visibility=None) -> 
     for name in ("specular", "ambient", "emission"):
         _check_map(name, getattr(mat, name), hw)
     if np.ndim(mat.shininess) != 0:
-        raise ValueError(f"params.material.shininess must be a scalar exponent, got shape {tuple(np.shape(mat.shininess))}")
+        raise ValueError(
+            f"params.material.shininess must be a scalar exponent, got shape {tuple(np.shape(mat.shininess))}"
+        )
     k = _rig_size(params.lights)
     gain_shape = tuple(np.shape(params.gain))
     if gain_shape != (k,):
-        raise ValueError(f"params.gain has shape {gain_shape} but there are {k} lights: give one gain per image, shape ({k},)")
+        raise ValueError(
+            f"params.gain has shape {gain_shape} but there are {k} lights: give one gain per image, shape ({k},)"
+        )
     if visibility is not None and tuple(np.shape(visibility)) != (k,) + hw:
         raise ValueError(f"visibility has shape {tuple(np.shape(visibility))}, expected (K, H, W) = {(k,) + hw}")
 
@@ -146,10 +156,16 @@ def validate_params(params: SceneParams, camera, mask=None, visibility=None) -> 
             continue
         bad = int(np.size(leaf) - np.isfinite(np.asarray(leaf)).sum())
         if bad:
-            where = " (outside the mask too: NaN there poisons the gradients; fill it with any finite depth)" if path[0].name == "depth" else ""
+            where = (
+                " (outside the mask too: NaN there poisons the gradients; fill it with any finite depth)"
+                if path[0].name == "depth"
+                else ""
+            )
             raise ValueError(f"params{jax.tree_util.keystr(path)} contains {bad} non-finite value(s) (NaN/Inf){where}")
     if not _is_traced(mat.shininess) and float(np.asarray(mat.shininess)) < 0:
-        raise ValueError(f"params.material.shininess must be >= 0 (got {float(np.asarray(mat.shininess))}); it is the lobe's exponent α")
+        raise ValueError(
+            f"params.material.shininess must be >= 0 (got {float(np.asarray(mat.shininess))}); it is the lobe's exponent α"
+        )
     if not camera.orthographic and not _is_traced(depth):
         inside = np.ones(hw, bool) if mask is None or _is_traced(mask) else np.asarray(mask, bool)
         behind = int((np.asarray(depth)[inside] <= 0).sum())

@@ -50,9 +50,14 @@ class Truth:
         stack_fn = stack_fn or (lambda a: np.stack([pixel_fn(x) for x in a]))
         normals_fn = normals_fn or pixel_fn
         opt = lambda a, fn: None if a is None else fn(a)
-        return Truth(depth=opt(self.depth, pixel_fn), normals=opt(self.normals, normals_fn),
-                     albedo=opt(self.albedo, pixel_fn), specular=opt(self.specular, pixel_fn),
-                     visibility=opt(self.visibility, stack_fn), coverage=opt(self.coverage, pixel_fn))
+        return Truth(
+            depth=opt(self.depth, pixel_fn),
+            normals=opt(self.normals, normals_fn),
+            albedo=opt(self.albedo, pixel_fn),
+            specular=opt(self.specular, pixel_fn),
+            visibility=opt(self.visibility, stack_fn),
+            coverage=opt(self.coverage, pixel_fn),
+        )
 
 
 @dataclasses.dataclass
@@ -103,18 +108,24 @@ class Scene:
         if im.ndim not in (3, 4):
             raise DataError(f"images must be (K, H, W) or (K, H, W, C), got shape {im.shape}")
         if self.mask.shape != im.shape[1:3]:
-            raise DataError(f"mask shape {self.mask.shape} differs from the image size {im.shape[1:3]}; "
-                            "give a mask of the same height and width as the images")
+            raise DataError(
+                f"mask shape {self.mask.shape} differs from the image size {im.shape[1:3]}; "
+                "give a mask of the same height and width as the images"
+            )
         if not self.mask.any():
             raise DataError("the mask has no pixels: check the mask file or the threshold that made it")
         if not np.isfinite(im[:, self.mask]).all():
             bad = int((~np.isfinite(im[:, self.mask])).sum())
-            raise DataError(f"images contain {bad} non-finite values (NaN/Inf) inside the mask; "
-                            "fix the files or mark those pixels invalid")
+            raise DataError(
+                f"images contain {bad} non-finite values (NaN/Inf) inside the mask; "
+                "fix the files or mark those pixels invalid"
+            )
         if not isinstance(self.lights, Light):
-            raise DataError(f"Scene.lights must be one light object with a light per image (e.g. "
-                            f"sfs_jax.DirectionalLight(directions, intensities)), got {type(self.lights).__name__}; "
-                            "arrays of directions or positions go to sfs_jax.fit(images, mask, lights=...)")
+            raise DataError(
+                f"Scene.lights must be one light object with a light per image (e.g. "
+                f"sfs_jax.DirectionalLight(directions, intensities)), got {type(self.lights).__name__}; "
+                "arrays of directions or positions go to sfs_jax.fit(images, mask, lights=...)"
+            )
         k = num_lights(self.lights)
         if k != im.shape[0]:
             raise DataError(f"{im.shape[0]} images but {k} lights: give one light per image")

@@ -39,7 +39,22 @@ from .solvers import (
     solve_least_squares,
 )
 
-__all__ = ["FitError", "GNC_ETA_FACTORS", "MAX_SHARED", "StageReport", "check_finite_stages", "clear_compiled", "default_stages", "energy_and_outliers", "fit_level", "gnc_stages", "run_stage", "solve_least_squares", "termination", "with_stage_loss"]
+__all__ = [
+    "FitError",
+    "GNC_ETA_FACTORS",
+    "MAX_SHARED",
+    "StageReport",
+    "check_finite_stages",
+    "clear_compiled",
+    "default_stages",
+    "energy_and_outliers",
+    "fit_level",
+    "gnc_stages",
+    "run_stage",
+    "solve_least_squares",
+    "termination",
+    "with_stage_loss",
+]
 
 
 class FitError(RuntimeError):
@@ -55,7 +70,8 @@ def check_finite_stages(reports) -> None:
             raise FitError(
                 f"stage {r.name!r}: the energy is {r.cost} after {r.steps} steps, so its start already had non-finite "
                 "residuals and every step was rejected; check the images and lights for NaN or inf values, a given "
-                "start (depth <= 0, NaN albedo), or start from a plane (fit.init: plane, fit.init_depth: DISTANCE)")
+                "start (depth <= 0, NaN albedo), or start from a plane (fit.init: plane, fit.init_depth: DISTANCE)"
+            )
 
 
 def default_stages(cfg: Config) -> list[StageConfig]:
@@ -84,16 +100,21 @@ def default_stages(cfg: Config) -> list[StageConfig]:
 
     if cfg.loss.data == "l2" and lams:
         many = len(lams) > 1
-        return [StageConfig(name=f"l2_{i}" if many else "l2", free=free, loss="l2", **lam_kw(lam))
-                for i, lam in enumerate(lams)]
+        return [
+            StageConfig(name=f"l2_{i}" if many else "l2", free=free, loss="l2", **lam_kw(lam))
+            for i, lam in enumerate(lams)
+        ]
     stages = [StageConfig(name="l2", free=free, loss="l2", **lam_kw(lams[0] if lams else None))]
     if cfg.loss.data == "geman_mcclure":
         etas = cfg.loss.anneal_eta or [cfg.loss.eta] * (len(lams) if lams else 1)
         many = len(etas) > 1
         gnc = cfg.loss.gnc if not (cfg.loss.anneal_eta or many) else "off"
         for i, (eta, lam) in enumerate(zip(etas, lams or [None] * len(etas))):
-            stages.append(StageConfig(name=f"robust{i if many else ''}", free=free, loss="geman_mcclure", eta=eta,
-                                      gnc=gnc, **lam_kw(lam)))
+            stages.append(
+                StageConfig(
+                    name=f"robust{i if many else ''}", free=free, loss="geman_mcclure", eta=eta, gnc=gnc, **lam_kw(lam)
+                )
+            )
     return stages
 
 
@@ -123,8 +144,9 @@ def _outlier_threshold(eta: float, cfg: Config, scale: float) -> float:
     return GNC_OUTLIER_ETAS * eta * (scale if cfg.loss.relative_eta else 1.0)
 
 
-def gnc_stages(stage: StageConfig, raw: dict, problem: Problem, cfg: Config, scale: float,
-               previous: StageReport | None = None) -> tuple[list, float | None]:
+def gnc_stages(
+    stage: StageConfig, raw: dict, problem: Problem, cfg: Config, scale: float, previous: StageReport | None = None
+) -> tuple[list, float | None]:
     """The stages that run for ``stage``: itself, preceded by its graduated non-convexity
     stages at η·:data:`GNC_ETA_FACTORS` when ``stage.gnc`` is "on", or "auto" and more than
     :data:`GNC_OUTLIER_FRACTION` of the residuals at ``raw`` exceed :data:`GNC_OUTLIER_ETAS`·η
@@ -143,11 +165,15 @@ def gnc_stages(stage: StageConfig, raw: dict, problem: Problem, cfg: Config, sca
             frac = previous.outliers
         else:
             prob = eqx.tree_at(lambda p: p.init_raw, problem, raw)
-            frac = float(energy_and_outliers({n: raw[n] for n in stage.free}, prob, _outlier_threshold(eta, cfg, scale))[1])
+            frac = float(
+                energy_and_outliers({n: raw[n] for n in stage.free}, prob, _outlier_threshold(eta, cfg, scale))[1]
+            )
         if frac <= GNC_OUTLIER_FRACTION:
             return [stage], frac
-    pre = [stage.model_copy(update={"name": f"{stage.name}_gnc{i}", "eta": eta * f, "gnc": "off"})
-           for i, f in enumerate(GNC_ETA_FACTORS)]
+    pre = [
+        stage.model_copy(update={"name": f"{stage.name}_gnc{i}", "eta": eta * f, "gnc": "off"})
+        for i, f in enumerate(GNC_ETA_FACTORS)
+    ]
     return pre + [stage], frac
 
 
@@ -166,9 +192,16 @@ def _loss_weights(stage: StageConfig, cfg: Config, scale: float, dtype) -> LossW
     lam_a = lc.lambda_albedo if stage.lambda_albedo is None else stage.lambda_albedo
     lam_s = lc.lambda_specular if stage.lambda_specular is None else stage.lambda_specular
     prior_w = cfg.depth_prior.weight if cfg.depth_prior is not None else DepthPriorConfig.model_fields["weight"].default
-    return LossWeights(eta=eta, lambda_albedo=lam_a, eta_albedo=lc.eta_albedo, lambda_specular=lam_s,
-                       eta_specular=lc.eta_specular, lambda_depth=lc.lambda_depth, depth_prior_weight=prior_w,
-                       dtype=dtype)
+    return LossWeights(
+        eta=eta,
+        lambda_albedo=lam_a,
+        eta_albedo=lc.eta_albedo,
+        lambda_specular=lam_s,
+        eta_specular=lc.eta_specular,
+        lambda_depth=lc.lambda_depth,
+        depth_prior_weight=prior_w,
+        dtype=dtype,
+    )
 
 
 # --------------------------------------------------------------------------- solving
@@ -212,9 +245,16 @@ def _make_optx_solver(kind, names, problem, cfg: Config, verbose):
         if "albedo" in pix:
             a = problem.template.material.albedo
             ch = a.shape[-1] if a.ndim == 3 else 1
-        return StructuredLevenbergMarquardt(PixelLayout(pix, ch), rtol=f.rtol, atol=f.atol, lambda0=f.lambda0,
-                                            cg_steps=f.cg_steps, cg_rtol=f.cg_rtol, multigrid=f.multigrid,
-                                            verbose=verbose)
+        return StructuredLevenbergMarquardt(
+            PixelLayout(pix, ch),
+            rtol=f.rtol,
+            atol=f.atol,
+            lambda0=f.lambda0,
+            cg_steps=f.cg_steps,
+            cg_rtol=f.cg_rtol,
+            multigrid=f.multigrid,
+            verbose=verbose,
+        )
     cg = lx.Normal(lx.CG(rtol=0.0, atol=0.0, max_steps=max(f.cg_steps, 50)))
     kw = dict(rtol=f.rtol, atol=f.atol, norm=optx.rms_norm, linear_solver=cg)
     if verbose is not None:
@@ -261,8 +301,15 @@ def _run_solver(kind, free0, problem, cfg, max_steps, verbose, name):
 MAX_SHARED = 64
 
 
-def run_stage(stage: StageConfig, raw: dict, base_problem: Problem, cfg: Config, scale: float,
-              log: Callable | None = None, verbose: bool = False) -> tuple[dict, StageReport]:
+def run_stage(
+    stage: StageConfig,
+    raw: dict,
+    base_problem: Problem,
+    cfg: Config,
+    scale: float,
+    log: Callable | None = None,
+    verbose: bool = False,
+) -> tuple[dict, StageReport]:
     """One stage: the variables in ``stage.free`` are solved, the others held at ``raw``."""
     names = tuple(stage.free)
     problem = with_stage_loss(base_problem, stage, cfg, scale)
@@ -287,8 +334,9 @@ def run_stage(stage: StageConfig, raw: dict, base_problem: Problem, cfg: Config,
         for g in passes:
             if g is None:
                 problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
-                value, s, res, dt, ct = _run_solver("lm_generic", {n: raw[n] for n in names}, problem, cfg,
-                                                    max_steps, vb, stage.name)
+                value, s, res, dt, ct = _run_solver(
+                    "lm_generic", {n: raw[n] for n in names}, problem, cfg, max_steps, vb, stage.name
+                )
                 raw = {**raw, **value}
                 steps, total_t, comp_t = steps + s, total_t + dt, comp_t + ct
                 continue
@@ -301,11 +349,15 @@ def run_stage(stage: StageConfig, raw: dict, base_problem: Problem, cfg: Config,
             total_t += dt
             comp_t += ct
     problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
-    cost, outliers = energy_and_outliers({n: raw[n] for n in names}, problem, _outlier_threshold(cfg.loss.eta, cfg, scale))
+    cost, outliers = energy_and_outliers(
+        {n: raw[n] for n in names}, problem, _outlier_threshold(cfg.loss.eta, cfg, scale)
+    )
     rep = StageReport(stage.name, list(names), kind, steps, res, float(cost), total_t, comp_t, float(outliers))
     if log:
-        log(f"  stage {stage.name:<10} solver {kind:<11} steps {steps:4d}  cost {cost:.4e}  "
-            f"fit {total_t:7.2f} s  compile {comp_t:6.2f} s  ({res})")
+        log(
+            f"  stage {stage.name:<10} solver {kind:<11} steps {steps:4d}  cost {cost:.4e}  "
+            f"fit {total_t:7.2f} s  compile {comp_t:6.2f} s  ({res})"
+        )
     return raw, rep
 
 
@@ -316,8 +368,7 @@ def termination(stages) -> dict:
     if not stages:
         return {"converged": True, "result": "baseline (no solver stages)", "stages": []}
     bad = [s for s in stages if s.result != "successful"]
-    return {"converged": not bad, "result": bad[0].result if bad else "successful",
-            "stages": [s.name for s in bad]}
+    return {"converged": not bad, "result": bad[0].result if bad else "successful", "stages": [s.name for s in bad]}
 
 
 def fit_level(scene: Scene, cfg: Config, template: SceneParams, stage_cfgs, log, verbose, tag: str = ""):

@@ -23,7 +23,14 @@ from .render import SceneParams, render
 from .scene import DataError, Scene
 from .stages import default_stages, fit_level
 
-__all__ = ["DISTANCE_TRIALS", "DISTANCE_TRIAL_STEPS", "GIVEN_DISTANCE_TRIALS", "initial_params", "start_distance", "truth_start"]
+__all__ = [
+    "DISTANCE_TRIALS",
+    "DISTANCE_TRIAL_STEPS",
+    "GIVEN_DISTANCE_TRIALS",
+    "initial_params",
+    "start_distance",
+    "truth_start",
+]
 
 
 def initial_params(scene: Scene, cfg: Config, lights, log: Callable | None = None) -> tuple[SceneParams, dict]:
@@ -47,14 +54,23 @@ def initial_params(scene: Scene, cfg: Config, lights, log: Callable | None = Non
         depth = jnp.full(scene.shape, z0)
         albedo = None
     else:
+
         def least_squares(ims):
             if isinstance(lights, L.DirectionalLight):
                 dirs = lights.direction * lights.intensity[:, None]
                 n, a = woodham(ims, dirs, mask, _without_highlights(ims, valid, cfg))
                 z = integrate_normals(n, mask, scene.camera, method=cfg.fit.integrator, median_depth=z0)
                 return n, a, z
-            return near_light_ps(ims, lights, scene.camera, mask, z0, iterations=cfg.fit.baseline_iterations,
-                                 valid=_without_highlights(ims, valid, cfg), method=cfg.fit.integrator)
+            return near_light_ps(
+                ims,
+                lights,
+                scene.camera,
+                mask,
+                z0,
+                iterations=cfg.fit.baseline_iterations,
+                valid=_without_highlights(ims, valid, cfg),
+                method=cfg.fit.integrator,
+            )
 
         normals, albedo, depth = least_squares(images)
         if cfg.model.reflectance in ("blinn_phong", "phong"):
@@ -109,8 +125,9 @@ def initial_params(scene: Scene, cfg: Config, lights, log: Callable | None = Non
             spec, shin = est
             info["specular_init"], info["shininess_init"] = spec, shin
             spec = jnp.full(jnp.shape(material.specular), spec, material.albedo.dtype)
-            material = eqx.tree_at(lambda m: (m.specular, m.shininess), material,
-                                   (spec, jnp.asarray(shin, material.albedo.dtype)))
+            material = eqx.tree_at(
+                lambda m: (m.specular, m.shininess), material, (spec, jnp.asarray(shin, material.albedo.dtype))
+            )
     params = SceneParams(depth, material, lights, jnp.ones(k))
     return params, info
 
@@ -201,8 +218,12 @@ def _lobe_images(depth, shininess, lights, camera, mask, lobe: str):
     """The images of the lobe alone, s = 1, albedo 0 (grey: (K, H, W)); one compile for every α."""
     ones = jnp.ones(depth.shape, depth.dtype)
     k = jnp.shape(jax.tree.leaves(lights)[0])[0]
-    on = render(SceneParams(depth, Material(ones, 1.0, shininess, lobe=lobe), lights, jnp.ones(k, depth.dtype)), camera, mask)
-    off = render(SceneParams(depth, Material(ones, 0.0, shininess, lobe=lobe), lights, jnp.ones(k, depth.dtype)), camera, mask)
+    on = render(
+        SceneParams(depth, Material(ones, 1.0, shininess, lobe=lobe), lights, jnp.ones(k, depth.dtype)), camera, mask
+    )
+    off = render(
+        SceneParams(depth, Material(ones, 0.0, shininess, lobe=lobe), lights, jnp.ones(k, depth.dtype)), camera, mask
+    )
     d = on - off
     return d if d.ndim == 3 else d[..., 0]
 
@@ -296,15 +317,17 @@ def start_distance(scene: Scene, cfg: Config, lights, log: Callable | None = Non
     valid = jnp.asarray(valid_weights(scene, cfg) > 0)
     wd = working_distance(scene, cfg, lights, _without_highlights(jnp.asarray(scene.images), valid, cfg))
     factors = {"estimated": DISTANCE_TRIALS, "data.working_distance": GIVEN_DISTANCE_TRIALS}.get(
-        wd.get("key", wd["source"]))
+        wd.get("key", wd["source"])
+    )
     if factors and cfg.fit.refine and observes_scale(scene, lights):
         first = (cfg.fit.stages or default_stages(cfg))[0]
         steps = max(first.max_steps or cfg.fit.max_steps, DISTANCE_TRIAL_STEPS)
         # the data term alone: a smoothness prior trades the depth scale for a smoother albedo
         # (λ_albedo 0.1 put the 32² sphere 4 % too far); with the default λ = 0 the trials run
         # the fit's own first-stage program
-        first = first.model_copy(update={"name": "distance", "max_steps": steps, "lambda_albedo": 0.0,
-                                         "lambda_specular": 0.0})
+        first = first.model_copy(
+            update={"name": "distance", "max_steps": steps, "lambda_albedo": 0.0, "lambda_specular": 0.0}
+        )
         trials = []
         dtype = jnp.float64 if cfg.fit.dtype == "float64" else jnp.float32
         for f in factors:
@@ -313,13 +336,23 @@ def start_distance(scene: Scene, cfg: Config, lights, log: Callable | None = Non
             params, reps = fit_level(scene, c, as_dtype(template, dtype), [first], None, False)
             z = np.asarray(params.depth)[np.asarray(scene.mask, bool)]
             cost = reps[-1].cost if np.isfinite(reps[-1].cost) else np.inf
-            trials.append({"start": wd["value"] * f, "cost": float(cost), "median_depth": float(np.median(z)),
-                           "fit_s": reps[-1].seconds, "compile_s": reps[-1].compile_seconds})
+            trials.append(
+                {
+                    "start": wd["value"] * f,
+                    "cost": float(cost),
+                    "median_depth": float(np.median(z)),
+                    "fit_s": reps[-1].seconds,
+                    "compile_s": reps[-1].compile_seconds,
+                }
+            )
         best = min(trials, key=lambda t: t["cost"])
         first_guess = "least_squares" if wd["source"] == "estimated" else "given"
         wd = {**wd, "value": best["median_depth"], first_guess: wd["value"], "trials": trials}
         if log:
-            log(f"  working distance {wd['value']:.4g} ({wd['source']}: {first_guess.replace('_', ' ')} "
+            log(
+                f"  working distance {wd['value']:.4g} ({wd['source']}: {first_guess.replace('_', ' ')} "
                 f"{wd[first_guess]:.4g}, refined by trials "
-                + ", ".join(f"{t['start']:.3g} → {t['median_depth']:.3g} cost {t['cost']:.4g}" for t in trials) + ")")
+                + ", ".join(f"{t['start']:.3g} → {t['median_depth']:.3g} cost {t['cost']:.4g}" for t in trials)
+                + ")"
+            )
     return wd, cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"init_depth": wd["value"]})})

@@ -45,15 +45,37 @@ def test_failure_reasons():
 def _fake(tmp_path):
     results = tmp_path / "benchmarks" / "results"
     results.mkdir(parents=True)
-    common.write_json(results / "speed_accuracy.json", {
-        "benchmark": "speed_accuracy", "preset": "quick", "machine": {"cpu": "FakeCPU", "cores": 2, "jax": "0.0"},
-        "rows": [
-            {"label": "lm point Lambert", "size": 64, "method": "lm", "fit_s": 2.0, "compile_s": 40.0, "steps": 40,
-             "mean_angular_error_deg": 0.5, "model_mean_angular_error_deg": 0.01, "depth_rel_rmse": 1e-4},
-            {"label": "scipy_trf point Lambert", "size": 64, "method": "lm", "fit_s": 8.0, "compile_s": 1.0,
-             "mean_angular_error_deg": 0.5, "failed": None},
-            {"label": "lm point Lambert c2f", "size": 64, "skipped": "not built yet"},
-        ]})
+    common.write_json(
+        results / "speed_accuracy.json",
+        {
+            "benchmark": "speed_accuracy",
+            "preset": "quick",
+            "machine": {"cpu": "FakeCPU", "cores": 2, "jax": "0.0"},
+            "rows": [
+                {
+                    "label": "lm point Lambert",
+                    "size": 64,
+                    "method": "lm",
+                    "fit_s": 2.0,
+                    "compile_s": 40.0,
+                    "steps": 40,
+                    "mean_angular_error_deg": 0.5,
+                    "model_mean_angular_error_deg": 0.01,
+                    "depth_rel_rmse": 1e-4,
+                },
+                {
+                    "label": "scipy_trf point Lambert",
+                    "size": 64,
+                    "method": "lm",
+                    "fit_s": 8.0,
+                    "compile_s": 1.0,
+                    "mean_angular_error_deg": 0.5,
+                    "failed": None,
+                },
+                {"label": "lm point Lambert c2f", "size": 64, "skipped": "not built yet"},
+            ],
+        },
+    )
     # a file report.py knows nothing about (the other helper's), with a chart
     (results / "point_vs_area.json").write_text(json.dumps({"rows": [{"model": "sphere", "err": 1.25, "n": 3}]}))
     (results / "point_vs_area.png").write_bytes(b"\x89PNG\r\n\x1a\n")
@@ -70,7 +92,7 @@ def test_report_renders_tables_and_keeps_the_rest_of_the_file(tmp_path):
     assert text.startswith("# x\n\nintro\n\n")
     assert text.rstrip().endswith("- none")
     assert text.index(report.START) < text.index("## Known limitations")
-    sec = text[text.index(report.START):text.index(report.END)]
+    sec = text[text.index(report.START) : text.index(report.END)]
     assert "| lm point Lambert | 64 | 2 |" in sec
     assert "FakeCPU, 2 cores" in sec
     assert "scipy_trf / lm fit-time ratio 4.00" in sec
@@ -88,8 +110,16 @@ def test_report_writes_docs_benchmarks_md_by_default():
     assert text.index(report.START) < text.index(report.END)
 
 
-@pytest.mark.parametrize("value,spec,out", [(None, ".3g", "–"), (float("nan"), ".3g", "–"), (3, "d", "3"),
-                                            ("a|b", "s", "a\\|b"), (0.000123, ".2e", "1.23e-04")])
+@pytest.mark.parametrize(
+    "value,spec,out",
+    [
+        (None, ".3g", "–"),
+        (float("nan"), ".3g", "–"),
+        (3, "d", "3"),
+        ("a|b", "s", "a\\|b"),
+        (0.000123, ".2e", "1.23e-04"),
+    ],
+)
 def test_format(value, spec, out):
     assert report._fmt(value, spec) == out
 

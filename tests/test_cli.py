@@ -7,8 +7,20 @@ import pytest
 
 from sfs_jax.apps.cli import main
 
-TINY = ["--set", "data.size=16", "--set", "data.num_lights=4", "--set", "fit.max_steps=4",
-        "--set", "loss.data=l2", "--set", "fit.multigrid=0", "--set", "fit.baseline_iterations=1"]
+TINY = [
+    "--set",
+    "data.size=16",
+    "--set",
+    "data.num_lights=4",
+    "--set",
+    "fit.max_steps=4",
+    "--set",
+    "loss.data=l2",
+    "--set",
+    "fit.multigrid=0",
+    "--set",
+    "fit.baseline_iterations=1",
+]
 
 
 @pytest.fixture()
@@ -24,8 +36,19 @@ def test_fit_writes_outputs_and_refuses_existing(demo, tmp_path, capsys):
     rep = json.loads((out / "report.json").read_text())
     assert {"metrics", "timing", "steps", "model"} <= set(rep)
     assert rep["model"]["light"] == "point" and rep["model"]["reflectance"] == "lambert"
-    for f in ("depth.npy", "normals.npy", "albedo.npy", "specular.npy", "lights.json", "normals.png",
-              "depth.png", "albedo.png", "residuals.png", "mesh.ply", "config.yaml"):
+    for f in (
+        "depth.npy",
+        "normals.npy",
+        "albedo.npy",
+        "specular.npy",
+        "lights.json",
+        "normals.png",
+        "depth.png",
+        "albedo.png",
+        "residuals.png",
+        "mesh.ply",
+        "config.yaml",
+    ):
         assert (out / f).is_file(), f
     before = (out / "depth.npy").stat().st_mtime_ns
     assert main(["fit", demo, "--out", str(out), *TINY]) == 2
@@ -79,8 +102,25 @@ def test_integrate_round_trip(tmp_path):
     np.savetxt(tmp_path / "K.txt", np.asarray(cam.K))
     np.save(tmp_path / "gt.npy", s.depth)
     out = tmp_path / "int"
-    assert main(["integrate", str(tmp_path / "n.npy"), "--mask", str(tmp_path / "m.png"), "--K", str(tmp_path / "K.txt"),
-                 "--frame", "opencv", "--depth-gt", str(tmp_path / "gt.npy"), "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "integrate",
+                str(tmp_path / "n.npy"),
+                "--mask",
+                str(tmp_path / "m.png"),
+                "--K",
+                str(tmp_path / "K.txt"),
+                "--frame",
+                "opencv",
+                "--depth-gt",
+                str(tmp_path / "gt.npy"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     rep = json.loads((out / "report.json").read_text())
     depth_range = float(np.ptp(s.depth[s.mask]))
     assert rep["mean_abs_depth_error"] < 0.01 * depth_range

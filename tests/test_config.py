@@ -145,13 +145,21 @@ def test_data_format_picks_the_schema_and_synthetic_is_the_default():
 @pytest.mark.parametrize(
     "data, needle",
     [
-        ({"format": "diligent", "path": "x", "size": 256},
-         "data.size is not an option of format 'diligent': it applies to format synthetic only"),
-        ({"format": "folder", "path": "x", "skip": [0]}, "data.skip is not an option of format 'folder': it applies to format diligent only"),
+        (
+            {"format": "diligent", "path": "x", "size": 256},
+            "data.size is not an option of format 'diligent': it applies to format synthetic only",
+        ),
+        (
+            {"format": "folder", "path": "x", "skip": [0]},
+            "data.skip is not an option of format 'folder': it applies to format diligent only",
+        ),
         ({"format": "mitsuba", "path": "x", "object": "cat"}, "data.object is not an option of format 'mitsuba'"),
         ({"format": "diligent", "path": "x", "channels_mode": "rgb"}, "it applies to format mitsuba only"),
-        ({"response": "r.txt"}, "data.response is not an option of format 'synthetic': it applies to formats "
-                                "mitsuba, diligent, uw_psm, folder only"),
+        (
+            {"response": "r.txt"},
+            "data.response is not an option of format 'synthetic': it applies to formats "
+            "mitsuba, diligent, uw_psm, folder only",
+        ),
         ({"path": "x"}, "data.path is not an option of format 'synthetic'"),
         ({"format": "uw_psm", "path": "x"}, "data.object is required for format 'uw_psm'"),
         ({"format": "diligent", "path": "x", "sise": 3}, "unknown key 'data.sise'"),
@@ -189,7 +197,8 @@ def test_switching_format_with_set_drops_the_old_formats_keys():
     back = apply_overrides(raw, ["data.format=synthetic", "data.size=16"])
     assert config_from_dict(back).data.size == 16 and "path" not in back["data"]
     assert "data.size is not an option of format 'diligent'" in _error(
-        apply_overrides(file, ["data.format=diligent", "data.path=/x", "data.size=16"]))
+        apply_overrides(file, ["data.format=diligent", "data.path=/x", "data.size=16"])
+    )
     # no format in the file: it was synthetic
     assert apply_overrides({"data": {"size": 8}}, ["data.format=folder"])["data"] == {"format": "folder"}
 
@@ -201,7 +210,10 @@ def test_switching_format_with_set_drops_the_old_formats_keys():
     "raw, needle",
     [
         ({"data": {"light": "point"}}, "data.light was renamed data.light_type"),
-        ({"data": {"format": "synthetic", "light": "sphere", "light_radius": 0.5}}, "data.light was renamed data.light_type"),
+        (
+            {"data": {"format": "synthetic", "light": "sphere", "light_radius": 0.5}},
+            "data.light was renamed data.light_type",
+        ),
         ({"fit": {"method": "baseline"}}, "fit.method was renamed fit.refine"),
         ({"fit": {"method": "lm"}}, "method lm is refine: true"),
     ],
@@ -234,10 +246,17 @@ def test_config_imports_nothing_of_the_jax_model():
     pkg = Path(__file__).resolve().parents[1] / "sfs_jax"
     assert _package_imports(pkg / "config.py") == {"variables"}
     assert _package_imports(pkg / "variables.py") == set()
-    tops = {a.name.split(".")[0] for node in ast.walk(ast.parse((pkg / "config.py").read_text()))
-            if isinstance(node, ast.Import) for a in node.names}
-    tops |= {(node.module or "").split(".")[0] for node in ast.walk(ast.parse((pkg / "config.py").read_text()))
-             if isinstance(node, ast.ImportFrom) and not node.level}
+    tops = {
+        a.name.split(".")[0]
+        for node in ast.walk(ast.parse((pkg / "config.py").read_text()))
+        if isinstance(node, ast.Import)
+        for a in node.names
+    }
+    tops |= {
+        (node.module or "").split(".")[0]
+        for node in ast.walk(ast.parse((pkg / "config.py").read_text()))
+        if isinstance(node, ast.ImportFrom) and not node.level
+    }
     assert tops <= {"__future__", "copy", "math", "pathlib", "typing", "yaml", "pydantic"}, tops
 
 

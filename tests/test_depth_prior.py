@@ -216,7 +216,9 @@ def _scale_fit(scene, init_depth=None, prior=None, init_scale=None):
         # the energy alone: start at the truth × init_scale (no start alignment)
         raw["fit"]["init"] = "truth"
         start = attach_depth_prior(scene, config_from_dict(raw))
-        start = dataclasses.replace(start, truth=dataclasses.replace(start.truth, depth=(init_scale * scene.truth.depth).astype(np.float32)))
+        start = dataclasses.replace(
+            start, truth=dataclasses.replace(start.truth, depth=(init_scale * scene.truth.depth).astype(np.float32))
+        )
         res = fit_scene(start, config_from_dict(raw), log=None)
         return metrics(scene, res.depth, res.normals, res.albedo), res
     res = fit_scene(scene, config_from_dict(raw), log=None)
@@ -269,23 +271,34 @@ def test_anneal_lambda_generates_graduated_stages():
     l2 = default_stages(config_from_dict({"loss": {"data": "l2", "anneal_lambda": [1.0, 0.1, 0.01]}}))
     assert [s.name for s in l2] == ["l2_0", "l2_1", "l2_2"]
     assert [s.lambda_albedo for s in l2] == [1.0, 0.1, 0.01] and {s.loss for s in l2} == {"l2"}
-    gm = default_stages(config_from_dict({"loss": {"anneal_lambda": [1.0, 0.1], "anneal_eta": [0.2, 0.05],
-                                                     "lambda_specular": 0.5},
-                                            "model": {"reflectance": "blinn_phong"}}))
+    gm = default_stages(
+        config_from_dict(
+            {
+                "loss": {"anneal_lambda": [1.0, 0.1], "anneal_eta": [0.2, 0.05], "lambda_specular": 0.5},
+                "model": {"reflectance": "blinn_phong"},
+            }
+        )
+    )
     assert [(s.name, s.loss, s.eta, s.lambda_albedo) for s in gm] == [
-        ("l2", "l2", None, 1.0), ("robust0", "geman_mcclure", 0.2, 1.0), ("robust1", "geman_mcclure", 0.05, 0.1)]
+        ("l2", "l2", None, 1.0),
+        ("robust0", "geman_mcclure", 0.2, 1.0),
+        ("robust1", "geman_mcclure", 0.05, 0.1),
+    ]
     # the specular prior is annealed by the same factors from loss.lambda_specular
     assert [s.lambda_specular for s in gm] == pytest.approx([0.5, 0.5, 0.05])
     one = default_stages(config_from_dict({"loss": {"anneal_lambda": [0.3], "eta": 0.1}}))
-    assert [(s.name, s.eta, s.lambda_albedo, s.lambda_specular) for s in one] == [("l2", None, 0.3, None),
-                                                                                   ("robust", 0.1, 0.3, None)]
+    assert [(s.name, s.eta, s.lambda_albedo, s.lambda_specular) for s in one] == [
+        ("l2", None, 0.3, None),
+        ("robust", 0.1, 0.3, None),
+    ]
     # without the key, the stages are as before
     assert [s.lambda_albedo for s in default_stages(config_from_dict({}))] == [None, None]
 
 
 def test_a_fit_with_anneal_lambda_runs_through(sphere16):
-    cfg = config_from_dict({"loss": {"data": "l2", "anneal_lambda": [1.0, 0.1, 0.01]},
-                            "fit": {"max_steps": 10, "multigrid": 0}})
+    cfg = config_from_dict(
+        {"loss": {"data": "l2", "anneal_lambda": [1.0, 0.1, 0.01]}, "fit": {"max_steps": 10, "multigrid": 0}}
+    )
     res = fit_scene(sphere16, cfg, log=None)
     assert [r.name for r in res.stages] == ["l2_0", "l2_1", "l2_2"]
     assert all(r.steps > 0 for r in res.stages)

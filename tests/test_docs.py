@@ -27,7 +27,8 @@ def test_configuration_md_is_current():
     text = (DOCS / "configuration.md").read_text()
     assert gen.START in text and gen.END in text, "docs/configuration.md lost its generated-reference markers"
     assert gen.rewrite(text, gen.reference()) == text, (
-        "docs/configuration.md is stale against sfs_jax/config.py: run python docs/gen_configuration.py")
+        "docs/configuration.md is stale against sfs_jax/config.py: run python docs/gen_configuration.py"
+    )
 
 
 def test_configuration_md_names_every_key():
@@ -112,6 +113,7 @@ def _relative_links(path: Path):
 
 def test_relative_links_resolve():
     files = [ROOT / "README.md", *sorted(DOCS.glob("*.md"))]
-    broken = [f"{f.relative_to(ROOT)} -> {t}" for f in files for t in _relative_links(f)
-              if t and not (f.parent / t).exists()]
+    broken = [
+        f"{f.relative_to(ROOT)} -> {t}" for f in files for t in _relative_links(f) if t and not (f.parent / t).exists()
+    ]
     assert not broken, broken

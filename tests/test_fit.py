@@ -60,8 +60,11 @@ def test_the_fit_meets_the_depth_accuracy_target_at_128(scene, dtype):
     with jax.enable_x64(True):  # the images correctly rounded to float32, as the benchmark's
         sc = make_scene(scene=scene, size=128, num_lights=8, albedo="blobs")
     with jax.enable_x64(dtype == "float64"):  # (a float64 fit turns x64 on for the process)
-        res = fit_scene(sc, config_from_dict({"data": {"size": 128, "scene": scene}, "fit": {"dtype": dtype},
-                                              "loss": {"data": "l2"}}), log=None)
+        res = fit_scene(
+            sc,
+            config_from_dict({"data": {"size": 128, "scene": scene}, "fit": {"dtype": dtype}, "loss": {"data": "l2"}}),
+            log=None,
+        )
     assert res.metrics["model_mean_angular_error_deg"] < 0.05
     assert res.metrics["depth_rel_rmse"] < 1e-4
 
@@ -74,8 +77,15 @@ def _depth_problems(camera, dtype):
 
     cam = OrthographicCamera(2.6 / 16, 7.5, 7.5) if camera == "orthographic" else None
     with jax.enable_x64(True):
-        sc = make_scene(scene="sphere", size=16, num_lights=4, albedo="blobs", camera=cam,
-                        light_type="directional" if cam else "point", dtype=np.float64)
+        sc = make_scene(
+            scene="sphere",
+            size=16,
+            num_lights=4,
+            albedo="blobs",
+            camera=cam,
+            light_type="directional" if cam else "point",
+            dtype=np.float64,
+        )
     out = []
     for solver in ("lm", "lm_generic"):
         cfg = _cfg(data={"size": 16}, fit={"solver": solver, "init": "truth", "dtype": dtype})
@@ -132,8 +142,9 @@ def test_float32_robust_fit_with_x64_enabled_stays_float32(sphere32):
     the problem's dtype, where float64 weights had promoted the Geman–McClure residuals and
     optimistix refused the mixed types (a TypeError in every robust float32 fit after one)."""
     with jax.enable_x64(True):
-        res = fit_scene(sphere32, _cfg(fit={"max_steps": 5}, loss={"data": "geman_mcclure", "lambda_albedo": 0.1}),
-                        log=None)
+        res = fit_scene(
+            sphere32, _cfg(fit={"max_steps": 5}, loss={"data": "geman_mcclure", "lambda_albedo": 0.1}), log=None
+        )
     assert res.params.depth.dtype == jnp.float32
     assert res.metrics["model_mean_angular_error_deg"] < 1.0
 
@@ -150,12 +161,22 @@ def test_fit_improves_on_baseline_and_is_deterministic(sphere32):
 def test_robust_loss_resists_cast_shadows():
     """Grazing lights cast shadows (~8% of observations) the model lacks: L2 is dragged off by
     them (~7.7° measured), Geman–McClure after an L2 warm start is not (~1.1°)."""
-    sc = make_scene(scene="heightfield", size=32, num_lights=8, albedo="uniform", shadows=True, noise=0.01, seed=1,
-                    light_polar_deg=70.0)
+    sc = make_scene(
+        scene="heightfield",
+        size=32,
+        num_lights=8,
+        albedo="uniform",
+        shadows=True,
+        noise=0.01,
+        seed=1,
+        light_polar_deg=70.0,
+    )
     assert 1 - sc.truth.visibility[:, sc.mask].mean() > 0.05
     at = {"init_depth": OBJECT_DEPTH}  # the distance the generator placed the object at
     l2 = fit_scene(sc, _cfg(fit=at), log=None).metrics["model_mean_angular_error_deg"]
-    gm = fit_scene(sc, _cfg(fit=at, loss={"data": "geman_mcclure", "eta": 0.05}), log=None).metrics["model_mean_angular_error_deg"]
+    gm = fit_scene(sc, _cfg(fit=at, loss={"data": "geman_mcclure", "eta": 0.05}), log=None).metrics[
+        "model_mean_angular_error_deg"
+    ]
     assert gm < 0.5 * l2 and gm < 2.0
 
 
@@ -163,8 +184,17 @@ def test_graduated_non_convexity_where_the_l2_warm_start_leaves_outliers():
     """loss.gnc auto: cast shadows leave > 1 % of the L2 fit's residuals above 3η, so the robust
     stage is annealed from 8η and 3η, and ends nearer the surface than at η alone (7.2° against
     3.9° measured); a shadow-free scene gets no extra stages; gnc: on forces them."""
-    sc = make_scene(scene="heightfield", size=32, num_lights=8, albedo="blobs", light_distance=5.0, noise=0.01,
-                    seed=0, shadows=True, light_polar_deg=60.0)
+    sc = make_scene(
+        scene="heightfield",
+        size=32,
+        num_lights=8,
+        albedo="blobs",
+        light_distance=5.0,
+        noise=0.01,
+        seed=0,
+        shadows=True,
+        light_polar_deg=60.0,
+    )
     gm = lambda g: _cfg(loss={"data": "geman_mcclure", "gnc": g})  # noqa: E731
     off = fit_scene(sc, gm("off"), log=None)
     auto = fit_scene(sc, gm("auto"), log=None)
@@ -172,9 +202,16 @@ def test_graduated_non_convexity_where_the_l2_warm_start_leaves_outliers():
     assert [s.name for s in auto.stages] == ["l2", "robust_gnc0", "robust_gnc1", "robust"]
     err = lambda r: r.metrics["model_mean_angular_error_deg"]  # noqa: E731
     assert err(auto) < 0.7 * err(off)
-    clean = make_scene(scene="heightfield", size=32, num_lights=8, albedo="blobs", light_distance=5.0, noise=0.01, seed=0)
+    clean = make_scene(
+        scene="heightfield", size=32, num_lights=8, albedo="blobs", light_distance=5.0, noise=0.01, seed=0
+    )
     assert [s.name for s in fit_scene(clean, gm("auto"), log=None).stages] == ["l2", "robust"]
-    assert [s.name for s in fit_scene(clean, gm("on"), log=None).stages] == ["l2", "robust_gnc0", "robust_gnc1", "robust"]
+    assert [s.name for s in fit_scene(clean, gm("on"), log=None).stages] == [
+        "l2",
+        "robust_gnc0",
+        "robust_gnc1",
+        "robust",
+    ]
 
 
 def test_geman_mcclure_residual_saturates_without_overflow():
@@ -192,8 +229,13 @@ def test_geman_mcclure_residual_saturates_without_overflow():
     assert np.all(np.isfinite(g)) and g[0] == 0.0 and g[3] == pytest.approx(20.0)
     with jax.enable_x64(True):  # both branches and the seam between them at |x| = η
         for x0 in (-1.3, -0.05, -0.0499, 0.0, 0.0501, 0.05, 0.4, 7.0):
-            check_grads(lambda t: geman_mcclure_residual(t, 0.05), (jnp.asarray(x0, jnp.float64),), order=2,
-                        modes=["fwd", "rev"], eps=1e-7)
+            check_grads(
+                lambda t: geman_mcclure_residual(t, 0.05),
+                (jnp.asarray(x0, jnp.float64),),
+                order=2,
+                modes=["fwd", "rev"],
+                eps=1e-7,
+            )
 
 
 def test_light_intensity_refinement_with_gauge(sphere32):
@@ -206,8 +248,10 @@ def test_light_intensity_refinement_with_gauge(sphere32):
     scale = jnp.asarray(np.r_[1.0, 1 + 0.2 * rng.uniform(-1, 1, 7)], jnp.float32)
     wrong = eqx.tree_at(lambda l: l.intensity, sphere32.lights, sphere32.lights.intensity * scale)
     sc = dataclasses.replace(sphere32, lights=wrong)
-    stages = [{"name": "shape", "free": ["depth", "albedo"]},
-              {"name": "joint", "free": ["depth", "albedo", "light_intensity"], "rounds": 1}]
+    stages = [
+        {"name": "shape", "free": ["depth", "albedo"]},
+        {"name": "joint", "free": ["depth", "albedo", "light_intensity"], "rounds": 1},
+    ]
     res = fit_scene(sc, _cfg(fit={"stages": stages, "max_steps": 60, "cg_steps": 100}), log=None)
     fitted = np.asarray(res.params.lights.intensity)
     np.testing.assert_allclose(fitted, np.asarray(sphere32.lights.intensity), rtol=2e-2)
@@ -266,13 +310,23 @@ def test_grey_albedo_of_colour_images_gradients_and_fit():
         prob = eqx.tree_at(lambda p: p.loss, prob, LossWeights(eta=0.05, lambda_albedo=0.1, eta_albedo=0.1))
         assert residuals({}, prob)[0].shape == sc.images.shape
         free = {n: prob.init_raw[n] + 1e-3 for n in ("depth", "albedo")}
-        check_grads(lambda f: sum(jnp.sum(r * r) for r in residuals(f, prob)), (free,), order=2,
-                    modes=["fwd", "rev"], eps=1e-6, atol=1e-4, rtol=1e-4)
+        check_grads(
+            lambda f: sum(jnp.sum(r * r) for r in residuals(f, prob)),
+            (free,),
+            order=2,
+            modes=["fwd", "rev"],
+            eps=1e-6,
+            atol=1e-4,
+            rtol=1e-4,
+        )
     grey_obj = make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", noise=0.002)
     grey_obj = dataclasses.replace(grey_obj, images=np.repeat(grey_obj.images[..., None], 3, -1))
     colour_obj = make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", noise=0.002, channels=3)
-    fits = {(name, col): fit_scene(sc, _cfg(model={"albedo_colour": col}), log=None)
-            for name, sc in (("grey", grey_obj), ("colour", colour_obj)) for col in ("grey", "rgb")}
+    fits = {
+        (name, col): fit_scene(sc, _cfg(model={"albedo_colour": col}), log=None)
+        for name, sc in (("grey", grey_obj), ("colour", colour_obj))
+        for col in ("grey", "rgb")
+    }
     g = fits["grey", "grey"]
     assert g.albedo.shape == (32, 32) and g.model["albedo_colour"] == "grey"
     assert g.images.shape == grey_obj.images.shape  # the prediction in every channel
@@ -393,16 +447,18 @@ def test_coarse_to_fine_fit_reaches_the_plain_fits_accuracy(sphere32):
 
 @pytest.fixture(scope="module")
 def highlights32():
-    return make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", reflectance="blinn_phong",
-                      specular=0.5, shininess=30.0)
+    return make_scene(
+        scene="sphere", size=32, num_lights=8, albedo="blobs", reflectance="blinn_phong", specular=0.5, shininess=30.0
+    )
 
 
 def test_blinn_phong_coarse_to_fine_fit_reaches_the_plain_fits_accuracy(highlights32):
     bp = {"reflectance": "blinn_phong"}
     plain = fit_scene(highlights32, _cfg(model=bp), log=None)
     c2f = fit_scene(highlights32, _cfg(model=bp, fit={"coarse_to_fine": 1}), log=None)
-    assert c2f.metrics["model_mean_angular_error_deg"] < max(2.0 * plain.metrics["model_mean_angular_error_deg"], 0.1), \
-        (c2f.metrics, plain.metrics)
+    assert c2f.metrics["model_mean_angular_error_deg"] < max(
+        2.0 * plain.metrics["model_mean_angular_error_deg"], 0.1
+    ), (c2f.metrics, plain.metrics)
 
 
 def test_specular_start_estimates_the_lobe(highlights32):
@@ -442,8 +498,9 @@ def test_specular_start_keeps_a_round_only_while_it_explains_the_images_better()
     diverged (depths 1e-13 to 3e19; the fit's residuals NaN from its first step).  A round that
     explains the images worse than the last is undone: the start stays near the object, and the
     fit from it reaches the discretisation error (0.54° here, 80.7° and NaN before)."""
-    sc = make_scene(scene="sphere", size=64, num_lights=8, albedo="blobs", reflectance="blinn_phong",
-                    specular=0.3, shininess=5.0)
+    sc = make_scene(
+        scene="sphere", size=64, num_lights=8, albedo="blobs", reflectance="blinn_phong", specular=0.3, shininess=5.0
+    )
     from sfs_jax.light_model import model_lights
     from sfs_jax.pyramid import crop_to_mask
 

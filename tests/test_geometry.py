@@ -160,10 +160,16 @@ def test_neighbour_distances(x64):
     X = backproject(cam, z)
     mask = jnp.ones((h, w), bool).at[2, 3].set(False)
     du, dv = neighbour_distances(X, mask)
-    np.testing.assert_allclose(du[:, :-1][np.asarray(mask[:, :-1] & mask[:, 1:])],
-                               np.linalg.norm(X[:, 1:] - X[:, :-1], axis=-1)[np.asarray(mask[:, :-1] & mask[:, 1:])], rtol=1e-14)
-    np.testing.assert_allclose(dv[:-1][np.asarray(mask[:-1] & mask[1:])],
-                               np.linalg.norm(X[1:] - X[:-1], axis=-1)[np.asarray(mask[:-1] & mask[1:])], rtol=1e-14)
+    np.testing.assert_allclose(
+        du[:, :-1][np.asarray(mask[:, :-1] & mask[:, 1:])],
+        np.linalg.norm(X[:, 1:] - X[:, :-1], axis=-1)[np.asarray(mask[:, :-1] & mask[:, 1:])],
+        rtol=1e-14,
+    )
+    np.testing.assert_allclose(
+        dv[:-1][np.asarray(mask[:-1] & mask[1:])],
+        np.linalg.norm(X[1:] - X[:-1], axis=-1)[np.asarray(mask[:-1] & mask[1:])],
+        rtol=1e-14,
+    )
     assert np.all(np.isinf(du[:, -1])) and np.all(np.isinf(dv[-1]))
     assert np.isinf(du[2, 2]) and np.isinf(du[2, 3]) and np.isinf(dv[1, 3]) and np.isinf(dv[2, 3])
     inv_du = lambda z: jnp.where(jnp.isfinite(du), 1.0 / neighbour_distances(backproject(cam, z), mask)[0], 0.0)
@@ -204,7 +210,7 @@ def test_normals_check_grads(x64, camera, kind, masked):
     h, w = 9, 11
     camera = CAMERAS[0] if camera == "pinhole" else CAMERAS[1]
     z = jnp.asarray(_depths(h, w)[kind])
-    mask = jnp.asarray(holey_mask(20, 24)[3:3 + h, :w]) if masked else None
+    mask = jnp.asarray(holey_mask(20, 24)[3 : 3 + h, :w]) if masked else None
     f = jax.jit(lambda z: normals_from_depth(camera, z, mask))
     check_grads(f, (z,), order=2, modes=("fwd", "rev"), eps=EPS)
 
@@ -232,7 +238,7 @@ def test_log_depth_parametrisation(x64):
     h, w = 9, 11
     cam = CAMERAS[0]
     logz = jnp.log(jnp.asarray(_depths(h, w)["patch"]))
-    mask = jnp.asarray(holey_mask(20, 24)[3:3 + h, :w])
+    mask = jnp.asarray(holey_mask(20, 24)[3 : 3 + h, :w])
     f = jax.jit(lambda lz: normals_from_depth(cam, jnp.exp(lz), mask))
     jac = jax.jit(jax.jacfwd(f))(logz)
     assert bool(jnp.all(jnp.isfinite(jac)))

@@ -219,7 +219,9 @@ def test_check_grads_linear_solvers(solver):
     _, mask, _ = _small_scene()
     rng = np.random.default_rng(5)
     p, q = rng.normal(size=(2,) + mask.shape)
-    fn = {"dct": poisson_dct, "fft": frankot_chellappa, "cg": lambda a, b: masked_poisson(a, b, mask, solver="cg")}[solver]
+    fn = {"dct": poisson_dct, "fft": frankot_chellappa, "cg": lambda a, b: masked_poisson(a, b, mask, solver="cg")}[
+        solver
+    ]
     check_grads(jax.jit(fn), (p, q), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
 
 

@@ -63,8 +63,12 @@ def write_png(path, img, filters=(0, 1, 2, 3, 4)):
         rows.append(bytes([f]) + ((raw[r] - pred[f][r]) % 256).astype(np.uint8).tobytes())
     color = {1: 0, 2: 4, 3: 2, 4: 6}[planes]
     ihdr = struct.pack(">IIBBBBB", w, h, depth, color, 0, 0, 0)
-    Path(path).write_bytes(b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr)
-                           + _chunk(b"IDAT", zlib.compress(b"".join(rows))) + _chunk(b"IEND", b""))
+    Path(path).write_bytes(
+        b"\x89PNG\r\n\x1a\n"
+        + _chunk(b"IHDR", ihdr)
+        + _chunk(b"IDAT", zlib.compress(b"".join(rows)))
+        + _chunk(b"IEND", b"")
+    )
 
 
 # --------------------------------------------------------------------------- images
@@ -204,10 +208,12 @@ def test_diligent_ball_layout_and_frame(ball):
     assert centre[2] < -0.99
     assert np.corrcoef(u - cu, n[:, 0])[0, 1] > 0.95  # x right
     assert np.corrcoef(v - cv, n[:, 1])[0, 1] > 0.95  # y down
+
     # shading follows n·l with the GT normals, and not with lights mirrored top to bottom
     def median_corr(lights):
-        return np.median([np.corrcoef(np.maximum(n @ l, 0.0), im.mean(-1)[ball.mask])[0, 1]
-                          for l, im in zip(lights, ball.images)])
+        return np.median(
+            [np.corrcoef(np.maximum(n @ l, 0.0), im.mean(-1)[ball.mask])[0, 1] for l, im in zip(lights, ball.images)]
+        )
 
     right, mirrored = median_corr(L), median_corr(L * [1, -1, 1])
     assert right > 0.8 and right > mirrored + 0.15, (right, mirrored)
@@ -284,8 +290,16 @@ def test_diligent_layout_synthetic_loads(tmp_path):
         (lambda f: write_png(f / "mask.png", np.zeros((8, 10, 3), np.uint8)), "no pixels"),
         (lambda f: write_png(f / "mask.png", np.full((7, 10, 3), 255, np.uint8)), "size"),
     ],
-    ids=["missing-image", "missing-mask", "light-count", "nan-light", "zero-light", "size-mismatch",
-         "empty-mask", "mask-size"],
+    ids=[
+        "missing-image",
+        "missing-mask",
+        "light-count",
+        "nan-light",
+        "zero-light",
+        "size-mismatch",
+        "empty-mask",
+        "mask-size",
+    ],
 )
 def test_diligent_bad_input(tmp_path, break_it, error):
     f = _mini_diligent(tmp_path / "obj")
@@ -376,7 +390,10 @@ def test_folder_directional_yaml(tmp_path):
     write_png(tmp_path / "dark.png", np.full((32, 32, 3), round(dark ** (1 / 2.2) * 65535), np.uint16))
     write_png(tmp_path / "mask.png", (inside * 255).astype(np.uint8))
     cfg = {
-        "gamma": 2.2, "dark": "dark.png", "saturation": 0.999, "frame": "y_up",
+        "gamma": 2.2,
+        "dark": "dark.png",
+        "saturation": 0.999,
+        "frame": "y_up",
         "camera": {"K": [[50.0, 0, 15.5], [0, 52.0, 15.0], [0, 0, 1]], "distortion": [0.01, -0.002, 0.0, 0.0]},
         "lights": [{"direction": (d * [1, -1, -1]).tolist(), "intensity": rgb.tolist()} for d in dirs_cv],
     }
@@ -386,7 +403,7 @@ def test_folder_directional_yaml(tmp_path):
     np.testing.assert_allclose(np.asarray(s.lights.direction), dirs_cv, atol=1e-6)
     assert not s.valid[0, 16, 16] and s.valid[1, 16, 16] and s.valid[0, 10, 10]
     ok = s.valid & inside[None]
-    expect = (truth / rgb)
+    expect = truth / rgb
     np.testing.assert_allclose(s.images[ok], expect[ok], atol=2e-4)
     assert s.mask.sum() == inside.sum()
     assert float(s.camera.fy) == 52.0 and float(s.camera.distortion.k2) == -0.002
@@ -396,10 +413,12 @@ def test_folder_directional_yaml(tmp_path):
 def test_folder_point_lights_json(tmp_path):
     for k in range(2):
         write_png(tmp_path / f"{k}.png", np.full((6, 7), 1000 * (k + 1), np.uint16))
-    cfg = {"lights": [
-        {"position": [0.1, 0.0, 0.0], "intensity": 2.0, "axis": [0, 0, 2], "falloff": 3.0, "radius": 0.01},
-        {"position": [-0.1, 0.0, 0.0], "attenuation": [1.0, 0.0, 1.0]},
-    ]}
+    cfg = {
+        "lights": [
+            {"position": [0.1, 0.0, 0.0], "intensity": 2.0, "axis": [0, 0, 2], "falloff": 3.0, "radius": 0.01},
+            {"position": [-0.1, 0.0, 0.0], "attenuation": [1.0, 0.0, 1.0]},
+        ]
+    }
     (tmp_path / "lights.json").write_text(json.dumps(cfg))
     s = load_folder(tmp_path)
     lights = s.lights
@@ -496,7 +515,9 @@ def _grey_folder(folder: Path, light_file: dict | None = None):
     folder.mkdir(parents=True, exist_ok=True)
     for k in range(2):
         write_png(folder / f"{k}.png", np.full((6, 7), 20000 * (k + 1), np.uint16))
-    (folder / "lights.yaml").write_text(yaml.safe_dump({"lights": [{"direction": [0, 0, -1]}] * 2, **(light_file or {})}))
+    (folder / "lights.yaml").write_text(
+        yaml.safe_dump({"lights": [{"direction": [0, 0, -1]}] * 2, **(light_file or {})})
+    )
     return folder
 
 
@@ -516,8 +537,9 @@ def test_folder_config_response_and_light_file_response(tmp_path):
     # the light file's gamma alone, and the same value in both
     g = _grey_folder(tmp_path / "b", {"gamma": 2.2})
     np.testing.assert_allclose(load_scene(_data_cfg(format="folder", path=str(g))).images[:, 0, 0], c**2.2, rtol=1e-5)
-    np.testing.assert_allclose(load_scene(_data_cfg(format="folder", path=str(g), gamma=2.2)).images[:, 0, 0],
-                               c**2.2, rtol=1e-5)
+    np.testing.assert_allclose(
+        load_scene(_data_cfg(format="folder", path=str(g), gamma=2.2)).images[:, 0, 0], c**2.2, rtol=1e-5
+    )
     with pytest.raises(DataError, match=r"data.gamma 1.8 in the config disagrees with gamma 2.2 in .*lights.yaml"):
         load_scene(_data_cfg(format="folder", path=str(g), gamma=1.8))
     with pytest.raises(DataError, match="data.response .*disagrees with gamma 2.2"):

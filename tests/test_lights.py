@@ -121,8 +121,18 @@ def test_sphere_band_form_equals_design_formula(x64):
 
 
 # band points, seams and the wholly-visible side
-SPHERE_CASES = [(0.1, 0.2), (PI / 2 - 0.15, 0.3), (PI / 2, 0.3), (PI / 2 + 0.2, 0.3), (PI / 2 + 0.28, 0.3),
-                (1.2, 0.7), (2.0, 1.2), (0.4, 1.3), (PI / 2 - 0.005, 0.01), (PI / 2 + 0.004, 0.01)]
+SPHERE_CASES = [
+    (0.1, 0.2),
+    (PI / 2 - 0.15, 0.3),
+    (PI / 2, 0.3),
+    (PI / 2 + 0.2, 0.3),
+    (PI / 2 + 0.28, 0.3),
+    (1.2, 0.7),
+    (2.0, 1.2),
+    (0.4, 1.3),
+    (PI / 2 - 0.005, 0.01),
+    (PI / 2 + 0.004, 0.01),
+]
 
 
 @pytest.mark.parametrize("omega,sigma", SPHERE_CASES)
@@ -303,7 +313,17 @@ def test_sphere_light_check_grads(x64, rel_radius, omegas):
     def f(p, rad, x, nn, i0, a, ax, e):
         return SphereLight(p, rad, i0, a, falloff=PowerFalloff(ax, e)).irradiance(x, nn)
 
-    grads2(f, P, jnp.float64(2.0 * rel_radius), X, n, jnp.float64(1.5), att, -P + jnp.asarray([0.1, 0.0, 0.0]), jnp.float64(1.5))
+    grads2(
+        f,
+        P,
+        jnp.float64(2.0 * rel_radius),
+        X,
+        n,
+        jnp.float64(1.5),
+        att,
+        -P + jnp.asarray([0.1, 0.0, 0.0]),
+        jnp.float64(1.5),
+    )
 
 
 def test_sphere_light_check_grads_tiny_radius(x64):
@@ -333,13 +353,17 @@ def test_zero_length_vectors_are_finite(x64):
         SHLight(jnp.arange(9.0)),
     ]
     for light in lights:
-        f = lambda lt, x, nn: jnp.sum(lt.irradiance(x, nn)) + jnp.sum(lt.specular_source(x)[1]) + jnp.sum(lt.specular_source(x)[0])
+        f = lambda lt, x, nn: (
+            jnp.sum(lt.irradiance(x, nn)) + jnp.sum(lt.specular_source(x)[1]) + jnp.sum(lt.specular_source(x)[0])
+        )
         g = eqx_grad(f, light, X, n)
         assert all_finite(light.irradiance(X, n), light.specular_source(X), g), type(light).__name__
 
 
 def eqx_grad(f, light, *args):
-    return eqx.filter_jit(eqx.filter_grad(lambda lt, a: f(lt, *a)))(light, args), jax.jit(jax.grad(lambda a: f(light, *a)))(args)
+    return eqx.filter_jit(eqx.filter_grad(lambda lt, a: f(lt, *a)))(light, args), jax.jit(
+        jax.grad(lambda a: f(light, *a))
+    )(args)
 
 
 # --------------------------------------------------------------------------- validation (falloffs: test_falloff.py)
@@ -491,7 +515,9 @@ def test_polygon_vertex_on_horizon_is_continuous_and_finite(x64):
     # tilt the normal so that the horizon plane passes exactly through vertex 0 (and 3)
     v0 = verts[0]
     for target in [verts[0], verts[1]]:
-        perp = jnp.cross(target, jnp.asarray([0.0, 1.0, 0.0]) if abs(float(target[1])) < 0.9 else jnp.asarray([1.0, 0, 0]))
+        perp = jnp.cross(
+            target, jnp.asarray([0.0, 1.0, 0.0]) if abs(float(target[1])) < 0.9 else jnp.asarray([1.0, 0, 0])
+        )
         n0 = perp / jnp.linalg.norm(perp)
         n0 = jnp.where(jnp.dot(n0, jnp.asarray([0.0, 0, -1])) < 0, -n0, n0)
         assert abs(float(jnp.dot(n0, target))) < 1e-15
@@ -573,8 +599,12 @@ def sky_monte_carlo(omega, m, n_side=600, seed=0):
 @pytest.mark.parametrize("omega", [0.0, 0.5, 1.2, PI / 2, 2.2, 3.0])
 def test_hemisphere_vs_monte_carlo(x64, omega):
     c = np.cos(omega)
-    assert abs(float(hemisphere_constant(c)) - sky_monte_carlo(omega, 0.0)) <= 1e-3 * max(float(hemisphere_constant(c)), 1e-2)
-    assert abs(float(hemisphere_cosine(c)) - sky_monte_carlo(omega, 1.0)) <= 1e-3 * max(float(hemisphere_cosine(c)), 1e-2)
+    assert abs(float(hemisphere_constant(c)) - sky_monte_carlo(omega, 0.0)) <= 1e-3 * max(
+        float(hemisphere_constant(c)), 1e-2
+    )
+    assert abs(float(hemisphere_cosine(c)) - sky_monte_carlo(omega, 1.0)) <= 1e-3 * max(
+        float(hemisphere_cosine(c)), 1e-2
+    )
     up = np.array([0.0, -1.0, 0.0])
     nv = np.array([np.sin(omega), -np.cos(omega), 0.0])  # at angle ω from up
     E = HemisphereLight(up, 3.0).irradiance(jnp.zeros((1, 3)), jnp.asarray(nv)[None])
@@ -585,8 +615,13 @@ def test_hemisphere_vs_monte_carlo(x64, omega):
 def test_hemisphere_grads(x64):
     for c in [np.cos(0.05), 0.3, -0.4, np.cos(PI - 0.05)]:
         grads2(hemisphere_cosine, jnp.float64(c))
-        grads2(lambda nn, up, i, m: HemisphereLight(up, i, m).irradiance(jnp.zeros((1, 3)), nn),
-               jnp.asarray([[np.sqrt(1 - c * c), c, 0.0]]), jnp.asarray([0.0, 1.0, 0.0]), jnp.float64(2.0), jnp.float64(0.4))
+        grads2(
+            lambda nn, up, i, m: HemisphereLight(up, i, m).irradiance(jnp.zeros((1, 3)), nn),
+            jnp.asarray([[np.sqrt(1 - c * c), c, 0.0]]),
+            jnp.asarray([0.0, 1.0, 0.0]),
+            jnp.float64(2.0),
+            jnp.float64(0.4),
+        )
     # exactly facing the zenith / nadir: the closed-form slope (2/3π)(π - ω)
     for c, slope in [(1.0, 2 / 3), (-1.0, 0.0)]:
         g = jax.grad(hemisphere_cosine)(jnp.float64(c))
@@ -696,5 +731,7 @@ def test_stack_and_vmap(name, dtype):
         assert E.shape == (3, 4, 5) and l.shape == (3, 4, 5, 3) and e.shape == (3, 4, 5)
         assert E.dtype == dt and e.dtype == dt
         for k, light in enumerate(lights):
-            np.testing.assert_allclose(E[k], light.irradiance(X, n), rtol=1e-5 if dt == jnp.float32 else 1e-12, atol=1e-7)
+            np.testing.assert_allclose(
+                E[k], light.irradiance(X, n), rtol=1e-5 if dt == jnp.float32 else 1e-12, atol=1e-7
+            )
         assert all_finite(E, l, e)

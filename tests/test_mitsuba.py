@@ -36,8 +36,15 @@ def predictions(scene):
     vis = jnp.asarray(scene.truth.visibility)
     from_depth = render(params, scene.camera, jnp.asarray(scene.mask), vis)
     X = backproject(scene.camera, jnp.asarray(scene.truth.depth))
-    from_normals, _ = shade_images(X, jnp.asarray(scene.truth.normals), view_directions(scene.camera, X),
-                                   scene.truth.material, scene.lights, jnp.ones(k), vis)
+    from_normals, _ = shade_images(
+        X,
+        jnp.asarray(scene.truth.normals),
+        view_directions(scene.camera, X),
+        scene.truth.material,
+        scene.lights,
+        jnp.ones(k),
+        vis,
+    )
     return np.asarray(from_depth), np.asarray(from_normals)
 
 
@@ -69,17 +76,37 @@ def write_mitsuba(folder, scene, kind="point", c2w_rot=None, centre=(0.3, -0.2, 
     pos_cv = np.asarray(scene.lights.position, np.float64)
     entries = []
     for i in range(k):
-        e = {"index": i, "type": kind, "position_world": (R @ (GL_TO_CV @ pos_cv[i]) + C).tolist(),
-             "intensity": float(np.pi * np.asarray(scene.lights.intensity)[i]), "color": [1.0, 1.0, 1.0], "radius": 0.0}
+        e = {
+            "index": i,
+            "type": kind,
+            "position_world": (R @ (GL_TO_CV @ pos_cv[i]) + C).tolist(),
+            "intensity": float(np.pi * np.asarray(scene.lights.intensity)[i]),
+            "color": [1.0, 1.0, 1.0],
+            "radius": 0.0,
+        }
         if kind == "spot":
             e.update(direction_world=(R @ (GL_TO_CV @ axes[i])).tolist(), cutoff_deg=20.0, beam_width_deg=10.0)
         if kind == "sphere":
             e["radius"] = 0.5
         entries.append(e)
     cam = scene.camera
-    J = {"name": "written_here", "camera": {"model": "pinhole", "width": w, "height": h, "fx": float(cam.fx), "fy": float(cam.fy),
-                                              "cx": float(cam.cx), "cy": float(cam.cy), "cam_to_world": c2w.tolist(), "world_to_cam": w2c.tolist()},
-         "lights": entries, "bsdf": {"type": "diffuse"}, "integrator": {"type": "direct"}}
+    J = {
+        "name": "written_here",
+        "camera": {
+            "model": "pinhole",
+            "width": w,
+            "height": h,
+            "fx": float(cam.fx),
+            "fy": float(cam.fy),
+            "cx": float(cam.cx),
+            "cy": float(cam.cy),
+            "cam_to_world": c2w.tolist(),
+            "world_to_cam": w2c.tolist(),
+        },
+        "lights": entries,
+        "bsdf": {"type": "diffuse"},
+        "integrator": {"type": "direct"},
+    }
     (folder / "scene.json").write_text(json.dumps(J))
     np.save(folder / "images.npy", scene.images.astype(np.float32))
     np.save(folder / "mask.npy", scene.mask)
@@ -193,7 +220,9 @@ def test_point_and_spot_model_reproduces_mitsuba(name):
     s = load_mitsuba(mitsuba_dir(name), use_shadow_mask=True, full_coverage_only=True)
     from_depth, from_normals = predictions(s)
     e_depth, e_normals = rel_l2(from_depth, s.images, s.valid), rel_l2(from_normals, s.images, s.valid)
-    print(f"\n{name}: relative L2 {e_depth:.4f} (normals from depth), {e_normals:.4f} (true normals), {int(s.valid.sum())} values")
+    print(
+        f"\n{name}: relative L2 {e_depth:.4f} (normals from depth), {e_normals:.4f} (true normals), {int(s.valid.sum())} values"
+    )
     assert e_normals <= 0.01
     assert e_depth <= 0.01
 
@@ -221,9 +250,15 @@ def test_sphere_light_beats_the_point_model_in_the_terminator_band():
     for label, sc in (("sphere", sphere), ("point", point)):
         for how, pred in zip(("the depth map", "true normals"), predictions(sc)):
             rel = np.abs(pred - img) / np.where(img > 0, img, np.inf)
-            out[label, how] = (float(np.median(rel[band])), float(img[band].sum() / pred[band].sum()), rel_l2(pred, img, above))
-            print(f"\nsphere_area_r0.3 {label} model, {how}: band median rel {out[label, how][0]:.4f}, "
-                  f"band sum(image)/sum(model) {out[label, how][1]:.4f}, fully-above rel L2 {out[label, how][2]:.4f}")
+            out[label, how] = (
+                float(np.median(rel[band])),
+                float(img[band].sum() / pred[band].sum()),
+                rel_l2(pred, img, above),
+            )
+            print(
+                f"\nsphere_area_r0.3 {label} model, {how}: band median rel {out[label, how][0]:.4f}, "
+                f"band sum(image)/sum(model) {out[label, how][1]:.4f}, fully-above rel L2 {out[label, how][2]:.4f}"
+            )
     for how in ("the depth map", "true normals"):
         med_s, ratio_s, above_s = out["sphere", how]
         med_p, ratio_p, above_p = out["point", how]
@@ -234,5 +269,7 @@ def test_sphere_light_beats_the_point_model_in_the_terminator_band():
     # point lights at the same centres: the point model matches Mitsuba's point render
     pts = np.load(folder / "images_point.npy")
     e_depth, e_normals = (rel_l2(p, pts, point.valid) for p in predictions(point))
-    print(f"\nsphere_area_r0.3 images_point.npy vs point model: relative L2 {e_depth:.4f} (depth), {e_normals:.4f} (normals)")
+    print(
+        f"\nsphere_area_r0.3 images_point.npy vs point model: relative L2 {e_depth:.4f} (depth), {e_normals:.4f} (normals)"
+    )
     assert e_depth <= 0.01 and e_normals <= 0.01

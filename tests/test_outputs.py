@@ -53,7 +53,7 @@ def read_ply(path):
     for line in lines[2:-1]:
         kw, *rest = line.split()
         if kw == "comment":
-            comments.append(line[len("comment "):])
+            comments.append(line[len("comment ") :])
         elif kw == "element":
             elements.append((rest[0], int(rest[1]), []))
         elif kw == "property":
@@ -162,8 +162,12 @@ def test_lights_json_matches_fitted_lights(out, fitted):
 
 
 def test_lights_json_walks_nested_falloff_and_static_fields():
-    rig = L.stack([L.PointLight((0.0, 0.0, 0.0), 2.0, falloff=L.PowerFalloff((0, 0, 1), 1.5)),
-                   L.PointLight((1.0, 0.0, 0.0), 3.0, falloff=L.PowerFalloff((0, 1, 1), 2.5))])
+    rig = L.stack(
+        [
+            L.PointLight((0.0, 0.0, 0.0), 2.0, falloff=L.PowerFalloff((0, 0, 1), 1.5)),
+            L.PointLight((1.0, 0.0, 0.0), 3.0, falloff=L.PowerFalloff((0, 1, 1), 2.5)),
+        ]
+    )
     data = json.loads(json.dumps(outputs.lights_to_json(rig)))["lights"]
     assert [e["intensity"] for e in data] == [2.0, 3.0]
     assert data[1]["falloff"]["type"] == "PowerFalloff" and data[1]["falloff"]["exponent"] == 2.5
@@ -181,15 +185,30 @@ def test_report_contents(out, fitted):
         assert isinstance(rep["metrics"][key], float) and rep["metrics"][key] == pytest.approx(result.metrics[key])
     t = rep["timing"]
     assert t["load_s"] == 0.25 and t["total_s"] == pytest.approx(0.25 + result.timing["total_s"])
-    assert t["compile_s"] == pytest.approx(result.timing["compile_s"]) and t["fit_s"] == pytest.approx(result.timing["fit_s"])
+    assert t["compile_s"] == pytest.approx(result.timing["compile_s"]) and t["fit_s"] == pytest.approx(
+        result.timing["fit_s"]
+    )
     assert [s["name"] for s in rep["steps"]] == [s.name for s in result.stages]
-    assert set(rep["steps"][0]) == {"name", "free", "solver", "steps", "result", "cost", "seconds", "compile_seconds",
-                                    "outliers"}
+    assert set(rep["steps"][0]) == {
+        "name",
+        "free",
+        "solver",
+        "steps",
+        "result",
+        "cost",
+        "seconds",
+        "compile_seconds",
+        "outliers",
+    }
     assert rep["final_cost"] == pytest.approx(result.stages[-1].cost)
     assert rep["termination"] == termination(result.stages)  # the worst stage's (test_termination_is_the_worst_stage)
     assert rep["model"]["light"] == "point" and rep["model"]["reflectance"] == "lambert"
     assert rep["init"]["init"] == "baseline"
-    assert rep["machine"]["cpu_count"] >= 1 and rep["machine"]["versions"]["jax"] and rep["machine"]["versions"]["optimistix"]
+    assert (
+        rep["machine"]["cpu_count"] >= 1
+        and rep["machine"]["versions"]["jax"]
+        and rep["machine"]["versions"]["optimistix"]
+    )
     assert set(FILES) <= set(rep["files"])
     assert config_from_dict(yaml.safe_load((out / "config.yaml").read_text())) == cfg
 
@@ -282,8 +301,19 @@ def test_colour_specular_orthographic_without_ground_truth(tmp_path):
     lights = L.stack([L.DirectionalLight((np.sin(a), 0.0, -np.cos(a)), 1.0) for a in np.linspace(0.1, 0.6, k)])
     scene = Scene(images, mask, OrthographicCamera(0.1, (w - 1) / 2, (h - 1) / 2), lights, name="flat")
     params = SceneParams(jnp.asarray(depth), Material(albedo, 0.3, 10.0, lobe="blinn_phong"), lights, jnp.ones(k))
-    result = FitResult(params, depth, normals, albedo, spec, images + 0.1, [], {"init_s": 0.1, "fit_s": 0.0,
-                       "compile_s": 0.0, "total_s": 0.2}, {"light": "directional", "reflectance": "blinn_phong"}, {}, {})
+    result = FitResult(
+        params,
+        depth,
+        normals,
+        albedo,
+        spec,
+        images + 0.1,
+        [],
+        {"init_s": 0.1, "fit_s": 0.0, "compile_s": 0.0, "total_s": 0.2},
+        {"light": "directional", "reflectance": "blinn_phong"},
+        {},
+        {},
+    )
     cfg = config_from_dict({})
     d = outputs.write_outputs(result, scene, cfg, tmp_path / "run")
     assert not (d / "angular_error.png").exists()
@@ -305,6 +335,7 @@ def test_colour_specular_orthographic_without_ground_truth(tmp_path):
 
 def test_termination_is_the_worst_stage():
     """A first stage that hit max steps is not reported as converged because the last one was."""
+
     def stage(name, result):
         return StageReport(name, ["depth"], "lm", 3, result, 1.0, 0.1, 0.0, 0.0)
 

@@ -40,9 +40,11 @@ def _scene(camera, h=32, w=40, k=2, depth=None):
         camera=camera,
         lights=stack([DirectionalLight([0, 0, -1.0]) for _ in range(k)]),
         valid=rng.random((k, h, w)) > 0.1,
-        truth=Truth(depth=depth if depth is not None else np.full((h, w), 2.0, np.float32),
-                    normals=n.astype(np.float32),
-                    albedo=rng.random((h, w)).astype(np.float32)),
+        truth=Truth(
+            depth=depth if depth is not None else np.full((h, w), 2.0, np.float32),
+            normals=n.astype(np.float32),
+            albedo=rng.random((h, w)).astype(np.float32),
+        ),
     ).validate()
 
 
@@ -99,8 +101,11 @@ def test_downsample_pinhole_projects_consistently():
     np.testing.assert_allclose(v2, (v - 0.5) / 2, atol=1e-5)
     assert float(d.camera.distortion.k1) == 0.01
     # constant depth: back-projected points are the block means of the old ones
-    np.testing.assert_allclose(np.asarray(backproject(d.camera, d.truth.depth)),
-                               block_mean(np.asarray(backproject(cam, s.truth.depth)), 2), atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(backproject(d.camera, d.truth.depth)),
+        block_mean(np.asarray(backproject(cam, s.truth.depth)), 2),
+        atol=1e-5,
+    )
     assert downsample(s, 1) is s
     with pytest.raises(ValueError, match="factor"):
         downsample(s, 1.5)
@@ -120,8 +125,9 @@ def test_undistort_scene_recovers_ideal_image():
     ui, vi = (np.asarray(a) for a in undistort_points(cam, ud, vd))
     distorted = ideal(ui, vi).astype(np.float32)
     s = _scene(cam, h, w, k=1)
-    s = Scene(images=np.stack([distorted])[..., None].repeat(3, -1), mask=np.ones((h, w), bool),
-              camera=cam, lights=s.lights).validate()
+    s = Scene(
+        images=np.stack([distorted])[..., None].repeat(3, -1), mask=np.ones((h, w), bool), camera=cam, lights=s.lights
+    ).validate()
     out = undistort_scene(s)
     assert out.camera.distortion.is_identity and out.mask.dtype == bool
     v, u = np.mgrid[:h, :w]

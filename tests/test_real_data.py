@@ -23,8 +23,7 @@ def _cfg(data: dict, **sections):
 def test_diligent_ball_least_squares_baseline():
     """fit.refine: false is Woodham least squares on the 16-bit images: 4.29° mean error on
     the ball (the loader's integrity figure; the published one is 4.10°)."""
-    cfg = _cfg({"format": "diligent", "path": str(shared_data_dir("diligent", "ballPNG"))},
-               fit={"refine": False})
+    cfg = _cfg({"format": "diligent", "path": str(shared_data_dir("diligent", "ballPNG"))}, fit={"refine": False})
     scene = load_scene(cfg)
     res = fit_scene(scene, cfg, log=None)
     err = res.metrics["mean_angular_error_deg"]
@@ -98,7 +97,9 @@ def test_diligent_ball_calibrated_response_lowers_least_squares_error():
     shared_data_dir("diligent", "ballPNG")
     errs = {}
     for name, extra in (("gamma", []), ("linear", ["data.gamma=null"])):
-        cfg = load_config(REPO / "configs" / "fit" / "diligent_ball.yaml", ["data.downsample=4", "fit.refine=false", *extra])
+        cfg = load_config(
+            REPO / "configs" / "fit" / "diligent_ball.yaml", ["data.downsample=4", "fit.refine=false", *extra]
+        )
         errs[name] = fit_scene(load_scene(cfg), cfg, log=None).metrics["mean_angular_error_deg"]
     assert errs["gamma"] < 2.4 and errs["linear"] - errs["gamma"] > 0.4, errs
 
@@ -118,8 +119,11 @@ def test_uw_gray_shipped_config_beats_least_squares():
     shared_data_dir("uw_psm")
     cfg = load_config(REPO / "configs" / "fit" / "uw_gray.yaml", ["data.downsample=4"])
     scene = load_scene(cfg)
-    base = fit_scene(scene, load_config(REPO / "configs" / "fit" / "uw_gray.yaml", ["data.downsample=4", "fit.refine=false"]),
-                     log=None)
+    base = fit_scene(
+        scene,
+        load_config(REPO / "configs" / "fit" / "uw_gray.yaml", ["data.downsample=4", "fit.refine=false"]),
+        log=None,
+    )
     res = fit_scene(scene, cfg, log=None)
     ls, fit = base.metrics["mean_angular_error_deg"], res.metrics["mean_angular_error_deg"]
     assert res.model["reflectance"] == "blinn_phong"

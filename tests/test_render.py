@@ -227,13 +227,19 @@ def _bad(**changes):
         (dict(specular=jnp.ones((6, 6))), r"params\.material\.specular has shape \(6, 6\)"),
         (dict(gain=jnp.ones(2)), r"params\.gain has shape \(2,\) but there are 3 lights"),
         (dict(gain=jnp.asarray(1.0)), r"params\.gain has shape \(\) but there are 3 lights"),
-        (dict(depth=jnp.full((12, 12), 2.0).at[0, 0].set(jnp.nan)), r"params\.depth contains 1 non-finite.*outside the mask"),
+        (
+            dict(depth=jnp.full((12, 12), 2.0).at[0, 0].set(jnp.nan)),
+            r"params\.depth contains 1 non-finite.*outside the mask",
+        ),
         (dict(albedo=jnp.full((12, 12), 0.5).at[3, 3].set(jnp.inf)), r"params\.material\.albedo contains 1 non-finite"),
         (dict(intensity=jnp.array([1.0, jnp.nan, 1.0])), r"params\.lights\.intensity contains 1 non-finite"),
         (dict(gain=jnp.array([1.0, 1.0, jnp.inf])), r"params\.gain contains 1 non-finite"),
         (dict(shininess=jnp.asarray(-2.0)), r"params\.material\.shininess must be >= 0"),
         (dict(shininess=jnp.ones(3)), r"params\.material\.shininess must be a scalar"),
-        (dict(depth=jnp.full((12, 12), 2.0).at[2, 2].set(-1.0)), r"params\.depth has 1 pixel\(s\) with z <= 0 inside the mask"),
+        (
+            dict(depth=jnp.full((12, 12), 2.0).at[2, 2].set(-1.0)),
+            r"params\.depth has 1 pixel\(s\) with z <= 0 inside the mask",
+        ),
     ],
 )
 def test_bad_input_names_the_problem(changes, match):

@@ -19,9 +19,12 @@ SIZE, K = 24, 4
 
 
 def _ring(kind="sphere", radius=0.1, distance=5.0, **analysis):
-    return {"ring": {"type": kind, "num_lights": K, "distance": distance, "polar_deg": 40.0, "radius": radius},
-            "object": {"distance": 5.0, "radius": 1.0}, "camera": {"size": SIZE},
-            "analysis": {"max_steps": 30, **analysis}}
+    return {
+        "ring": {"type": kind, "num_lights": K, "distance": distance, "polar_deg": 40.0, "radius": radius},
+        "object": {"distance": 5.0, "radius": 1.0},
+        "camera": {"size": SIZE},
+        "analysis": {"max_steps": 30, **analysis},
+    }
 
 
 def _on_axis(light_kind, r_over_d, d=1.0, intensity=2.0):
@@ -46,7 +49,9 @@ def test_sphere_light_is_exactly_its_point_light_above_the_horizon(r_over_d):
     light, point, X = _on_axis("sphere", r_over_d, d, inten)
     sigma = np.arcsin(r_over_d)
     om = np.linspace(0.0, np.pi, 721)
-    e_a, e_p, e_f = (np.asarray(v, np.float64) for v in R.deviation_samples(light, point, X, jnp.asarray(om), jnp.zeros(1)))
+    e_a, e_p, e_f = (
+        np.asarray(v, np.float64) for v in R.deviation_samples(light, point, X, jnp.asarray(om), jnp.zeros(1))
+    )
     e_a, e_p = e_a[0, 0], e_p[0, 0]
     closed = inten * np.maximum(np.cos(om), 0.0) / d**2
     np.testing.assert_allclose(e_p, closed, rtol=1e-5, atol=1e-7)
@@ -99,7 +104,9 @@ def test_deviation_vanishes_as_the_light_shrinks_and_a_disc_matches_its_axis_for
                 # as large as the deviation's tolerance at q = 0.0125 (-1.6e-4)
                 with jax.enable_x64(True):
                     light, point, X = _on_axis(kind, q)
-                    e_a, e_p, e_f = R.deviation_samples(light, point, X, jnp.zeros(1, jnp.float64), jnp.zeros(1, jnp.float64))
+                    e_a, e_p, e_f = R.deviation_samples(
+                        light, point, X, jnp.zeros(1, jnp.float64), jnp.zeros(1, jnp.float64)
+                    )
                     dev = float(R.relative_deviation(e_a, e_p, e_f[:, None, None])[0, 0, 0])
                 np.testing.assert_allclose(dev, R.disc_axis_deviation(q), rtol=1e-4, atol=1e-7)
     for kind, w in worst.items():
@@ -124,12 +131,19 @@ def test_effective_point_light_beats_the_naive_one_on_fresh_samples():
         eff, info = R.effective_point_light(area, vol)
         l = np.asarray(area.position) - fresh
         l /= np.linalg.norm(l, axis=-1, keepdims=True)
-        n = np.asarray(R.normals_at_angle(jnp.asarray(l), jnp.asarray(rng.uniform(0, np.radians(80), 40)),
-                                          jnp.asarray(rng.uniform(0, 2 * np.pi, 40))))
+        n = np.asarray(
+            R.normals_at_angle(
+                jnp.asarray(l),
+                jnp.asarray(rng.uniform(0, np.radians(80), 40)),
+                jnp.asarray(rng.uniform(0, 2 * np.pi, 40)),
+            )
+        )
         e_a = np.asarray(area.irradiance(jnp.asarray(fresh), jnp.asarray(n)))
         e_f = np.asarray(area.irradiance(jnp.asarray(fresh), jnp.asarray(l)))
-        err = {name: np.sqrt(np.mean(((np.asarray(p.irradiance(jnp.asarray(fresh), jnp.asarray(n))) - e_a) / e_f) ** 2))
-               for name, p in (("naive", naive), ("effective", eff))}
+        err = {
+            name: np.sqrt(np.mean(((np.asarray(p.irradiance(jnp.asarray(fresh), jnp.asarray(n))) - e_a) / e_f) ** 2))
+            for name, p in (("naive", naive), ("effective", eff))
+        }
         if kind == "disc":
             assert info["effective_rms"] < 0.7 * info["naive_rms"], info
             assert err["effective"] < 0.7 * err["naive"], err
@@ -217,8 +231,15 @@ def test_rig_light_list_checks():
         R.rig_from_dict({**base, "lights": [{"type": "sphere", "position": [3, 0], "radius": 0.1}]})
     with pytest.raises(ConfigError, match="overlaps"):
         R.rig_from_dict({**base, "lights": [{"type": "sphere", "position": [0, 0, 3.5], "radius": 0.6}]})
-    rig = R.rig_from_dict({**base, "lights": [{"type": "point", "position": [3, 0, 2]},
-                                              {"type": "sphere", "position": [-3, 0, 2], "radius": 0.2, "intensity": 7.0}]})
+    rig = R.rig_from_dict(
+        {
+            **base,
+            "lights": [
+                {"type": "point", "position": [3, 0, 2]},
+                {"type": "sphere", "position": [-3, 0, 2], "radius": 0.2, "intensity": 7.0},
+            ],
+        }
+    )
     ls = R.rig_lights(rig)
     assert isinstance(ls[0], L.PointLight) and isinstance(ls[1], L.SphereLight)
     np.testing.assert_allclose(float(ls[0].intensity), 3**2 + 3**2)  # default: squared distance to the centre

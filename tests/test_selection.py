@@ -73,8 +73,11 @@ def eqx_replace_positions(lights, distance):
     target = jnp.asarray([0.0, 0.0, 4.0])
     d = lights.position - target
     d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
-    return eqx.tree_at(lambda li: (li.position, li.intensity), lights,
-                       (target + distance * d, lights.intensity * (distance / 5.0) ** 2))
+    return eqx.tree_at(
+        lambda li: (li.position, li.intensity),
+        lights,
+        (target + distance * d, lights.intensity * (distance / 5.0) ** 2),
+    )
 
 
 def test_count_parameters_counts_pixels_and_rung_globals():
@@ -169,7 +172,9 @@ def _select(**scene_kw):
     kw = dict(scene="sphere", size=SIZE, num_lights=8, albedo="blobs", seed=0, noise=0.002)
     kw.update(scene_kw)
     sc = make_scene(**kw)
-    cfg = config_from_dict({"model": {"light": "auto", "reflectance": "auto", "albedo": "auto"}, "fit": {"max_steps": 30}})
+    cfg = config_from_dict(
+        {"model": {"light": "auto", "reflectance": "auto", "albedo": "auto"}, "fit": {"max_steps": 30}}
+    )
     return fit_scene(sc, cfg, log=None)
 
 
@@ -186,8 +191,13 @@ def test_auto_keeps_point_lambert_for_a_point_lit_lambertian_scene():
     ladder = res.model["ladder"]
     names = [r["name"] for r in ladder]
     # the ladder tried the richer models and recorded why each was dropped
-    assert {"point/lambert, uniform albedo", "point/lambert+ambient", "spot/lambert", "sphere/lambert",
-            "point/blinn_phong"} <= set(names)
+    assert {
+        "point/lambert, uniform albedo",
+        "point/lambert+ambient",
+        "spot/lambert",
+        "sphere/lambert",
+        "point/blinn_phong",
+    } <= set(names)
     assert _kept(ladder)[-1] == "point/lambert"
     assert all(r["held_out_error"] is not None for r in ladder if r["train_cost"] is not None)
     assert res.metrics["model_mean_angular_error_deg"] < 0.5
@@ -213,8 +223,9 @@ def test_auto_picks_a_uniform_albedo_and_an_ambient_offset_where_the_scene_has_t
 def test_auto_picks_a_grey_albedo_for_a_grey_object_in_colour_images_and_rgb_for_a_coloured_one():
     import dataclasses
 
-    cfg = config_from_dict({"model": {"light": "point", "reflectance": "lambert", "albedo_colour": "auto"},
-                            "fit": {"max_steps": 30}})
+    cfg = config_from_dict(
+        {"model": {"light": "point", "reflectance": "lambert", "albedo_colour": "auto"}, "fit": {"max_steps": 30}}
+    )
     grey = make_scene(scene="sphere", size=SIZE, num_lights=8, albedo="blobs", seed=0, noise=0.002)
     grey = dataclasses.replace(grey, images=np.repeat(grey.images[..., None], 3, -1))
     res = fit_scene(grey, cfg, log=None)
@@ -283,8 +294,10 @@ def test_a_rung_whose_full_fit_has_no_finite_energy_is_dropped_not_raised(monkey
     res = _select(reflectance="blinn_phong", specular=0.5, shininess=30.0)
     table = ladder_table(res.model["ladder"])
     assert res.model["reflectance"] == "lambert", table
-    assert any(r["note"] == "refit diverged: dropped" and r["model"]["reflectance"] == "blinn_phong"
-               for r in res.model["ladder"]), table
+    assert any(
+        r["note"] == "refit diverged: dropped" and r["model"]["reflectance"] == "blinn_phong"
+        for r in res.model["ladder"]
+    ), table
 
 
 @pytest.mark.slow
@@ -294,8 +307,10 @@ def test_cli_auto_prints_the_ladder_and_reports_what_it_fitted(tmp_path, capsys)
     from sfs_jax.apps.cli import main
 
     cfg = tmp_path / "auto.yaml"
-    cfg.write_text("data: {format: synthetic, scene: sphere, size: 32, num_lights: 8, albedo: blobs, noise: 0.002}\n"
-                   "model: {light: auto, reflectance: auto}\nfit: {max_steps: 30}\n")
+    cfg.write_text(
+        "data: {format: synthetic, scene: sphere, size: 32, num_lights: 8, albedo: blobs, noise: 0.002}\n"
+        "model: {light: auto, reflectance: auto}\nfit: {max_steps: 30}\n"
+    )
     out = tmp_path / "run"
     assert main(["fit", str(cfg), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
@@ -306,6 +321,8 @@ def test_cli_auto_prints_the_ladder_and_reports_what_it_fitted(tmp_path, capsys)
     # the report's model is the last kept rung, and that is what the final stages fitted
     assert kept[-1]["model"]["light"] == rep["model"]["light"] == "point"
     assert kept[-1]["model"]["reflectance"] == rep["model"]["reflectance"] == "lambert"
-    assert all({"name", "parameters", "train_cost", "held_out_error", "bic", "seconds", "kept"} <= set(r) for r in ladder)
+    assert all(
+        {"name", "parameters", "train_cost", "held_out_error", "bic", "seconds", "kept"} <= set(r) for r in ladder
+    )
     assert [s["name"] for s in rep["steps"]] == ["l2", "robust"]  # the simplest model's own fit
     assert rep["timing"]["selection_s"] > 0

@@ -45,15 +45,27 @@ def _scene(camera: str, channels=None, reflectance="lambert"):
     if camera == "orthographic":
         # directional lights: the depth gauge is a global residual (one row over all depths)
         cam = OrthographicCamera(2.6 / SIZE, (SIZE - 1) / 2, (SIZE - 1) / 2)
-        return make_scene("sphere", size=SIZE, num_lights=4, light_type="directional", camera=cam, albedo="blobs",
-                          channels=channels, reflectance=reflectance)
+        return make_scene(
+            "sphere",
+            size=SIZE,
+            num_lights=4,
+            light_type="directional",
+            camera=cam,
+            albedo="blobs",
+            channels=channels,
+            reflectance=reflectance,
+        )
     return make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", channels=channels, reflectance=reflectance)
 
 
 def _problem(scene, names, lambda_albedo=0.0, reflectance="lambert", dtype=jnp.float64):
     """The problem ``fit_scene`` builds (truth as the template), with an albedo prior."""
-    cfg = config_from_dict({"fit": {"init": "truth", "dtype": "float64" if dtype == jnp.float64 else "float32"},
-                            "model": {"reflectance": reflectance}})
+    cfg = config_from_dict(
+        {
+            "fit": {"init": "truth", "dtype": "float64" if dtype == jnp.float64 else "float32"},
+            "model": {"reflectance": reflectance},
+        }
+    )
     template = truth_start(scene, cfg)
     template = as_dtype(template, dtype)
     problem = build_problem(scene, cfg, template, names)
@@ -87,8 +99,13 @@ def _flat(free, problem):
 CASES = {
     "pinhole-grey-prior": dict(camera="pinhole", names=("depth", "albedo"), lam=0.1),
     "orthographic-gauge": dict(camera="orthographic", names=("depth", "albedo"), lam=0.1),
-    "pinhole-rgb-specular-globals": dict(camera="pinhole", names=("depth", "albedo", "specular", "shininess"),
-                                         lam=0.1, channels=3, reflectance="blinn_phong"),
+    "pinhole-rgb-specular-globals": dict(
+        camera="pinhole",
+        names=("depth", "albedo", "specular", "shininess"),
+        lam=0.1,
+        channels=3,
+        reflectance="blinn_phong",
+    ),
 }
 
 
@@ -152,8 +169,12 @@ def _check_structured_step(problem, y, layout, rng):
     scale = float(jnp.max(jnp.abs(ref)))
     np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=1e-10 * scale)
     grad_ref = layout.stack(unravel(lin_t(r)[0]))
-    np.testing.assert_allclose(np.asarray(layout.stack(state.grad)), np.asarray(grad_ref), rtol=0,
-                               atol=1e-10 * float(jnp.max(jnp.abs(grad_ref))))
+    np.testing.assert_allclose(
+        np.asarray(layout.stack(state.grad)),
+        np.asarray(grad_ref),
+        rtol=0,
+        atol=1e-10 * float(jnp.max(jnp.abs(grad_ref))),
+    )
     return state
 
 
@@ -186,8 +207,7 @@ def test_structured_normal_operator_with_known_depth_prior(camera):
         true = np.asarray(problem.template.depth)
         kd = jnp.asarray(np.where(known, true + 0.01 * rng.standard_normal(m.shape), 0.0))
         kw = jnp.asarray(np.where(known, rng.uniform(0.5, 2.0, m.shape), 0.0))
-        problem = eqx.tree_at(lambda p: (p.known_depth, p.known_weight), problem, (kd, kw),
-                              is_leaf=lambda x: x is None)
+        problem = eqx.tree_at(lambda p: (p.known_depth, p.known_weight), problem, (kd, kw), is_leaf=lambda x: x is None)
         problem = eqx.tree_at(lambda p: p.loss, problem, LossWeights(lambda_albedo=0.1, depth_prior_weight=30.0))
         y = _perturbed(problem, names)
         layout = PixelLayout(names, 1)
@@ -219,16 +239,25 @@ def tiny_fit_scene():
     h, w = scene.shape
     v, u = np.mgrid[0:h, 0:w] / (h - 1)
     bump = 0.03 * np.sin(np.pi * u) * np.cos(np.pi * v)
-    start = dataclasses.replace(scene, truth=dataclasses.replace(
-        scene.truth, depth=np.where(scene.mask, scene.truth.depth + bump, scene.truth.depth).astype(np.float32),
-        albedo=(1.2 * scene.truth.albedo).astype(np.float32)))
+    start = dataclasses.replace(
+        scene,
+        truth=dataclasses.replace(
+            scene.truth,
+            depth=np.where(scene.mask, scene.truth.depth + bump, scene.truth.depth).astype(np.float32),
+            albedo=(1.2 * scene.truth.albedo).astype(np.float32),
+        ),
+    )
     return scene, start
 
 
 def _fit(start, solver, log_depth):
     # cg_steps 300: the matrix-free solvers' CG is unpreconditioned and needs them here
-    cfg = config_from_dict({"fit": {"solver": solver, "init": "truth", "max_steps": 100, "cg_steps": 300,
-                                    "log_depth": log_depth}, "loss": {"data": "l2"}})
+    cfg = config_from_dict(
+        {
+            "fit": {"solver": solver, "init": "truth", "max_steps": 100, "cg_steps": 300, "log_depth": log_depth},
+            "loss": {"data": "l2"},
+        }
+    )
     return fit_scene(start, cfg, log=None)
 
 
@@ -282,8 +311,10 @@ def two_problems():
     """Two noise-free float64 problems of one structure with different images (other albedo
     blobs and lights), no prior (so the truth is the minimum), each with its own perturbed start."""
     with jax.enable_x64(True):
-        scenes = [make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", seed=0),
-                  make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", seed=1, light_polar_deg=25.0)]
+        scenes = [
+            make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", seed=0),
+            make_scene("sphere", size=SIZE, num_lights=4, albedo="blobs", seed=1, light_polar_deg=25.0),
+        ]
         problems = [_problem(s, BATCH_NAMES) for s in scenes]
         starts = [_perturbed(p, BATCH_NAMES, seed=i) for i, p in enumerate(problems)]
     return problems, starts
@@ -299,8 +330,9 @@ def test_one_structured_solver_serves_different_problems(two_problems):
         solver = _batch_solver()
         assert not any(isinstance(x, jax.Array) for x in jax.tree.leaves(solver))  # no problem data inside
         clear_compiled()
-        assert program_key((solver, starts[0], problems[0], BATCH_STEPS)) == \
-            program_key((solver, starts[1], problems[1], BATCH_STEPS))
+        assert program_key((solver, starts[0], problems[0], BATCH_STEPS)) == program_key(
+            (solver, starts[1], problems[1], BATCH_STEPS)
+        )
         shared = []
         for y0, p in zip(starts, problems):
             value, steps, result = compiled_solve(solver, y0, p, BATCH_STEPS)(solver, y0, p, BATCH_STEPS)
@@ -334,6 +366,7 @@ def test_vmap_of_one_structured_solver_solves_a_batch_of_problems(two_problems):
             def one(y0, p):
                 sol = optx.least_squares(residuals, solver, y0, args=p, max_steps=BATCH_STEPS, throw=False)
                 return sol.value, sol.result
+
             return jax.vmap(one, in_axes=(0, p_axes))(ys, ps)
 
         values, results = solve_batch(batch_y, batch_p)
@@ -341,8 +374,9 @@ def test_vmap_of_one_structured_solver_solves_a_batch_of_problems(two_problems):
         for i, ref in enumerate(single):
             for n in BATCH_NAMES:
                 scale = float(np.max(np.abs(np.asarray(ref[n]))))
-                np.testing.assert_allclose(np.asarray(values[n][i]), np.asarray(ref[n]), rtol=0, atol=1e-8 * scale,
-                                           err_msg=f"{n}[{i}]")
+                np.testing.assert_allclose(
+                    np.asarray(values[n][i]), np.asarray(ref[n]), rtol=0, atol=1e-8 * scale, err_msg=f"{n}[{i}]"
+                )
 
 
 def test_program_key_is_structural():
@@ -353,14 +387,21 @@ def test_program_key_is_structural():
     a = jnp.zeros((3, 4))
     key = program_key((StructuredLevenbergMarquardt(layout, verbose=StepPrinter("s")), {"depth": a}, 5))
     assert key is not None
-    assert key == program_key((StructuredLevenbergMarquardt(PixelLayout(BATCH_NAMES, 1), verbose=StepPrinter("s")),
-                               {"depth": jnp.ones((3, 4))}, 5))
-    for other in [(StructuredLevenbergMarquardt(layout, verbose=StepPrinter("t")), {"depth": a}, 5),
-                  (StructuredLevenbergMarquardt(layout, cg_steps=7, verbose=StepPrinter("s")), {"depth": a}, 5),
-                  (StructuredLevenbergMarquardt(layout, rtol=1e-3, verbose=StepPrinter("s")), {"depth": a}, 5),
-                  (StructuredLevenbergMarquardt(layout, verbose=StepPrinter("s")), {"depth": jnp.zeros((4, 3))}, 5),
-                  (StructuredLevenbergMarquardt(layout, verbose=StepPrinter("s")), {"depth": a.astype(jnp.int32)}, 5),
-                  (StructuredLevenbergMarquardt(layout, verbose=StepPrinter("s")), {"depth": a}, 6)]:
+    assert key == program_key(
+        (
+            StructuredLevenbergMarquardt(PixelLayout(BATCH_NAMES, 1), verbose=StepPrinter("s")),
+            {"depth": jnp.ones((3, 4))},
+            5,
+        )
+    )
+    for other in [
+        (StructuredLevenbergMarquardt(layout, verbose=StepPrinter("t")), {"depth": a}, 5),
+        (StructuredLevenbergMarquardt(layout, cg_steps=7, verbose=StepPrinter("s")), {"depth": a}, 5),
+        (StructuredLevenbergMarquardt(layout, rtol=1e-3, verbose=StepPrinter("s")), {"depth": a}, 5),
+        (StructuredLevenbergMarquardt(layout, verbose=StepPrinter("s")), {"depth": jnp.zeros((4, 3))}, 5),
+        (StructuredLevenbergMarquardt(layout, verbose=StepPrinter("s")), {"depth": a.astype(jnp.int32)}, 5),
+        (StructuredLevenbergMarquardt(layout, verbose=StepPrinter("s")), {"depth": a}, 6),
+    ]:
         assert program_key(other) != key
     assert program_key((StructuredLevenbergMarquardt(layout, verbose=lambda **kw: None), {"depth": a}, 5)) is None
 
@@ -550,8 +591,10 @@ def _dense_damped_step(problem, y, layout, lam):
     return unravel(jnp.asarray(step))
 
 
-@pytest.mark.parametrize("case", ["blinn_phong", "sphere_light", "sphere_light_no_prior", "rgb_specular_map_no_prior",
-                                  "orthographic_no_prior"])
+@pytest.mark.parametrize(
+    "case",
+    ["blinn_phong", "sphere_light", "sphere_light_no_prior", "rgb_specular_map_no_prior", "orthographic_no_prior"],
+)
 def test_structured_step_with_shared_variables_equals_dense_solve(case):
     """With shared variables (global specular and shininess; light radii) the structured step
     (pixel fields by CG, the shared block by its Schur complement) is the damped Gauss–Newton
@@ -570,11 +613,15 @@ def test_structured_step_with_shared_variables_equals_dense_solve(case):
             scene = _scene("pinhole", channels=3, reflectance="blinn_phong")
             names = ("depth", "albedo", "specular")
             problem = _problem(scene, names, lam_albedo, reflectance="blinn_phong")
-            problem = eqx.tree_at(lambda p: p.template.material.specular, problem,
-                                  jnp.full(scene.shape, 0.3, jnp.float64))
+            problem = eqx.tree_at(
+                lambda p: p.template.material.specular, problem, jnp.full(scene.shape, 0.3, jnp.float64)
+            )
             problem = dataclasses.replace(problem, specular_per_pixel=True)
-            problem = eqx.tree_at(lambda p: p.init_raw, problem,
-                                  {**problem.init_raw, "specular": jnp.full(scene.shape, -1.0, jnp.float64)})
+            problem = eqx.tree_at(
+                lambda p: p.init_raw,
+                problem,
+                {**problem.init_raw, "specular": jnp.full(scene.shape, -1.0, jnp.float64)},
+            )
             layout = PixelLayout(("depth", "albedo", "specular"), 3)
         elif case == "orthographic_no_prior":  # directional lights: the depth gauge's global row
             scene = _scene("orthographic")
@@ -614,13 +661,19 @@ def test_structured_lm_stops_once_its_step_is_small_though_residuals_still_move(
     from sfs_jax.start import initial_params
 
     sc, _ = crop_to_mask(make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", seed=0))
-    cfg = config_from_dict({"data": {"size": 32}, "fit": {"solver": "lm", "max_steps": 30, "rtol": 1e-4, "atol": 1e-9},
-                            "loss": {"data": "l2"}})
+    cfg = config_from_dict(
+        {
+            "data": {"size": 32},
+            "fit": {"solver": "lm", "max_steps": 30, "rtol": 1e-4, "atol": 1e-9},
+            "loss": {"data": "l2"},
+        }
+    )
     template, _ = initial_params(sc.inputs(), cfg, sc.lights)
     template = eqx.tree_at(lambda p: p.material.albedo, template, jnp.asarray(sc.truth.albedo))
     problem = build_problem(sc, cfg, template, ("depth",))
-    raw, rep = run_stage(StageConfig(name="depth", free=["depth"], loss="l2"), dict(problem.init_raw), problem, cfg,
-                         image_scale(sc))
+    raw, rep = run_stage(
+        StageConfig(name="depth", free=["depth"], loss="l2"), dict(problem.init_raw), problem, cfg, image_scale(sc)
+    )
     assert rep.result == "successful" and rep.steps <= 10
     depth = np.asarray(to_physical(raw, problem).depth)
     n = np.asarray(normals_from_depth(sc.camera, jnp.asarray(depth), jnp.asarray(sc.mask)))

@@ -102,8 +102,10 @@ def test_render_of_the_true_depth_reproduces_mitsuba():
     lit = s.valid & (s.images > 0)
     e_depth, e_normals = rel_l2(from_depth, s.images, lit), rel_l2(from_normals, s.images, lit)
     per_light = [rel_l2(from_normals[k], s.images[k], lit[k]) for k in range(s.num_images)]
-    print(f"\n{SCENE}: relative L2 {e_depth:.4f} (normals from depth), {e_normals:.4f} (true normals), "
-          f"worst light {max(per_light):.4f}, {int(lit.sum())} values")
+    print(
+        f"\n{SCENE}: relative L2 {e_depth:.4f} (normals from depth), {e_normals:.4f} (true normals), "
+        f"worst light {max(per_light):.4f}, {int(lit.sum())} values"
+    )
     assert e_normals <= 0.003  # measured 0.0025 (0.0020 with Mitsuba's sharp corners)
     assert max(per_light) <= 0.004
     assert e_depth <= 0.008  # measured 0.0066: finite-difference normals of the depth map
@@ -122,8 +124,10 @@ def test_least_squares_start_survives_pixels_without_observations():
     n, _, depth = near_light_ps(s.images, s.lights, s.camera, s.mask, z0, valid=s.valid)
     z = np.asarray(depth)[s.mask]
     err = angular_error_deg(np.asarray(n), s.truth.normals, s.mask)
-    print(f"\nstart: mean {err.mean():.2f}°, median {np.median(err):.2f}°, depth {z.min():.3g}..{z.max():.3g} "
-          f"(true {s.truth.depth[s.mask].min():.3g}..{s.truth.depth[s.mask].max():.3g})")
+    print(
+        f"\nstart: mean {err.mean():.2f}°, median {np.median(err):.2f}°, depth {z.min():.3g}..{z.max():.3g} "
+        f"(true {s.truth.depth[s.mask].min():.3g}..{s.truth.depth[s.mask].max():.3g})"
+    )
     assert np.isfinite(z).all() and z.max() < 1.1 * s.truth.depth[s.mask].max()
     # measured 1.89° / 0.08°: the mean is the 183 unobserved silhouette pixels' fallback normals
     assert err.mean() < 2.5 and np.median(err) < 0.3
@@ -140,15 +144,20 @@ def test_fit_with_the_spot_model_from_a_measured_distance():
     start is 7.05° off there, mostly its scale; measured: 0.273°, depth RMSE 0.0044)."""
     folder = mitsuba_dir(SCENE)
     s = load_mitsuba(folder, use_shadow_mask=False, full_coverage_only=False)
-    cfg = config_from_dict({"data": {"format": "mitsuba", "path": str(folder)},
-                            "model": {"light": "spot", "reflectance": "lambert"},
-                            "fit": {"refine": True, "init": "baseline", "init_depth": WORKING_DISTANCE,
-                                    "max_steps": 40},
-                            "loss": {"data": "geman_mcclure", "eta": 0.05}})
+    cfg = config_from_dict(
+        {
+            "data": {"format": "mitsuba", "path": str(folder)},
+            "model": {"light": "spot", "reflectance": "lambert"},
+            "fit": {"refine": True, "init": "baseline", "init_depth": WORKING_DISTANCE, "max_steps": 40},
+            "loss": {"data": "geman_mcclure", "eta": 0.05},
+        }
+    )
     res = fit_scene(s, cfg, log=None)
     m = res.metrics
-    print(f"\n{SCENE}: fit mean {m['mean_angular_error_deg']:.3f}°, median {m['median_angular_error_deg']:.3f}°, "
-          f"depth RMSE {m['depth_rmse']:.4g}")
+    print(
+        f"\n{SCENE}: fit mean {m['mean_angular_error_deg']:.3f}°, median {m['median_angular_error_deg']:.3f}°, "
+        f"depth RMSE {m['depth_rmse']:.4g}"
+    )
     assert res.model["light"] == "spot"
     assert m["mean_angular_error_deg"] <= 1.0
     assert m["depth_rel_rmse"] <= 0.01  # the scale found from the 1/r² and the cones, not the ruler

@@ -187,8 +187,14 @@ def _has(name):
         ("point", 0.0),
         ("spot", 0.0),
         ("directional", 0.0),
-        pytest.param("sphere", 1.0, marks=pytest.mark.skipif(not _has("SphereLight"), reason="lights.SphereLight not in this version")),
-        pytest.param("disc", 1.0, marks=pytest.mark.skipif(not _has("DiscLight"), reason="lights.DiscLight not in this version")),
+        pytest.param(
+            "sphere",
+            1.0,
+            marks=pytest.mark.skipif(not _has("SphereLight"), reason="lights.SphereLight not in this version"),
+        ),
+        pytest.param(
+            "disc", 1.0, marks=pytest.mark.skipif(not _has("DiscLight"), reason="lights.DiscLight not in this version")
+        ),
     ],
 )
 def test_every_rig_makes_finite_images(kind, radius):
@@ -403,9 +409,21 @@ def test_synthetic_config_choices_are_the_generators():
 def test_load_scene_passes_every_synthetic_key_to_make_scene():
     from sfs_jax.io.load import load_scene
 
-    keys = {"scene": "plane", "size": 16, "num_lights": 3, "light_type": "directional", "albedo": "checker",
-            "ambient": 0.05, "reflectance": "blinn_phong", "specular": 0.3, "shininess": 12.0, "noise": 0.01,
-            "noise_kind": "shot", "seed": 3, "channels": 2}
+    keys = {
+        "scene": "plane",
+        "size": 16,
+        "num_lights": 3,
+        "light_type": "directional",
+        "albedo": "checker",
+        "ambient": 0.05,
+        "reflectance": "blinn_phong",
+        "specular": 0.3,
+        "shininess": 12.0,
+        "noise": 0.01,
+        "noise_kind": "shot",
+        "seed": 3,
+        "channels": 2,
+    }
     s = load_scene(config_from_dict({"data": keys}))
     want = make_scene(**keys)
     np.testing.assert_array_equal(s.images, want.images)

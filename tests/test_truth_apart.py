@@ -28,8 +28,15 @@ from sfs_jax.pyramid import crop_to_mask
 from sfs_jax.start import start_distance
 from sfs_jax.synthetic import make_scene
 
-DEV_SCENES = ("sphere_point_diffuse", "heightfield_point_diffuse", "sphere_area_r0.3", "sphere_spot_narrow",
-              "heightfield_spot_diffuse", "torus_point_diffuse", "heightfield_interreflection")
+DEV_SCENES = (
+    "sphere_point_diffuse",
+    "heightfield_point_diffuse",
+    "sphere_area_r0.3",
+    "sphere_spot_narrow",
+    "heightfield_spot_diffuse",
+    "torus_point_diffuse",
+    "heightfield_interreflection",
+)
 CAPTURE_FILES = ("images.npy", "mask.npy", "scene.json")
 
 
@@ -43,8 +50,13 @@ def capture_only(src, tmp_path):
 
 
 def _cfg(path, **fit):
-    return config_from_dict({"data": {"format": "mitsuba", "path": str(path), "downsample": 4},
-                             "fit": {"max_steps": 6, **fit}, "loss": {"data": "l2"}})
+    return config_from_dict(
+        {
+            "data": {"format": "mitsuba", "path": str(path), "downsample": 4},
+            "fit": {"max_steps": 6, **fit},
+            "loss": {"data": "l2"},
+        }
+    )
 
 
 def _assert_same_fit(a, b):
@@ -52,8 +64,13 @@ def _assert_same_fit(a, b):
     np.testing.assert_array_equal(a.albedo, b.albedo)
     for x, y in zip(jax.tree.leaves(a.params.lights), jax.tree.leaves(b.params.lights)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    untimed = lambda wd: {**wd, "trials": [{k: v for k, v in t.items() if not k.endswith("_s")}  # noqa: E731
-                                           for t in wd.get("trials", [])]}
+    untimed = lambda wd: {
+        **wd,
+        "trials": [
+            {k: v for k, v in t.items() if not k.endswith("_s")}  # noqa: E731
+            for t in wd.get("trials", [])
+        ],
+    }
     assert untimed(a.init["working_distance"]) == untimed(b.init["working_distance"])
 
 
@@ -94,8 +111,9 @@ def test_initial_params_refuses_a_scene_with_truth():
 
 def test_truth_opt_ins_are_named_in_the_report():
     scene = make_scene(size=16)
-    cfg = config_from_dict({"data": {"size": 16}, "fit": {"init": "truth", "max_steps": 3},
-                            "depth_prior": {"fraction": 0.1}})
+    cfg = config_from_dict(
+        {"data": {"size": 16}, "fit": {"init": "truth", "max_steps": 3}, "depth_prior": {"fraction": 0.1}}
+    )
     res = fit_scene(scene, cfg, log=None)
     report = build_report(res, scene)
     assert report["start"]["truth_inputs"] == ["depth_prior.fraction", "fit.init: truth"]
@@ -126,8 +144,11 @@ def test_truth_options_are_mitsuba_only():
 def test_working_distance_sources():
     scene = make_scene(size=16)
     cfg = config_from_dict({"data": {"size": 16, "working_distance": 4.0}})
-    assert working_distance(scene.inputs(), cfg, scene.lights) == {"value": 4.0, "source": "config",
-                                                                   "key": "data.working_distance"}
+    assert working_distance(scene.inputs(), cfg, scene.lights) == {
+        "value": 4.0,
+        "source": "config",
+        "key": "data.working_distance",
+    }
     d = make_scene(size=16, light_type="directional")
     cfg = config_from_dict({"data": {"size": 16}})
     assert working_distance(d.inputs(), cfg, d.lights)["source"].startswith("default")
@@ -172,16 +193,22 @@ def test_a_rough_working_distance_off_by_half_or_double_still_converges(factor):
 
 @pytest.mark.slow
 @pytest.mark.shared_data
-@pytest.mark.parametrize("name, light, max_error", [("sphere_point_diffuse", "data", 0.5),
-                                                     ("heightfield_point_diffuse", "data", 0.5),
-                                                     ("sphere_area_r0.3", "sphere", 1.0),
-                                                     ("sphere_spot_narrow", "spot", 1.0)])
+@pytest.mark.parametrize(
+    "name, light, max_error",
+    [
+        ("sphere_point_diffuse", "data", 0.5),
+        ("heightfield_point_diffuse", "data", 0.5),
+        ("sphere_area_r0.3", "sphere", 1.0),
+        ("sphere_spot_narrow", "spot", 1.0),
+    ],
+)
 def test_dev_scene_as_a_capture_comes(name, light, max_error, tmp_path):
     """Fitted from images, mask and scene.json alone with the default settings: the estimated
     working distance within ±15 % of the true median depth, and the normals within the target."""
     src = shared_data_dir("mitsuba_dev", name)
-    cfg = config_from_dict({"data": {"format": "mitsuba", "path": str(capture_only(src, tmp_path))},
-                            "model": {"light": light}})
+    cfg = config_from_dict(
+        {"data": {"format": "mitsuba", "path": str(capture_only(src, tmp_path))}, "model": {"light": light}}
+    )
     res = fit_scene(load_scene(cfg), cfg, log=None)
     truth = load_mitsuba(src)
     z_true = float(np.median(truth.truth.depth[truth.mask]))

@@ -119,14 +119,20 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--K", help="3x3 intrinsics (text); without it the normals are integrated orthographically")
     g.add_argument("--out", required=True)
     g.add_argument("--method", default="masked_poisson", choices=["masked_poisson", "poisson", "fft"])
-    g.add_argument("--frame", default="opengl", choices=["opengl", "opencv"],
-                   help="axes of the normal map: opengl (x right, y up, z to the camera; the usual PNG) or opencv")
+    g.add_argument(
+        "--frame",
+        default="opengl",
+        choices=["opengl", "opencv"],
+        help="axes of the normal map: opengl (x right, y up, z to the camera; the usual PNG) or opencv",
+    )
     g.add_argument("--depth", type=float, help="median depth to scale the result to (perspective)")
     g.add_argument("--depth-gt", help="true depth (.npy/.npz) to report the error against")
     g.add_argument("--overwrite", action="store_true")
     g.set_defaults(fn=cmd_integrate)
 
-    q = sub.add_parser("rig", help="is a point light good enough for a rig? deviation maps, fit error, effective lights")
+    q = sub.add_parser(
+        "rig", help="is a point light good enough for a rig? deviation maps, fit error, effective lights"
+    )
     q.add_argument("config", help="rig YAML (see configs/rig/ring.yaml)")
     q.add_argument("--out", default="runs/rig", help="output folder (default: runs/rig)")
     q.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
@@ -134,15 +140,25 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("calibrate", help="calibrate from a reference object (response: the camera-response exponent)")
     csub = c.add_subparsers(dest="what", required=True)
-    cr = csub.add_parser("response", help="fit data.gamma to a config's images of a matte sphere (normals from its mask)")
+    cr = csub.add_parser(
+        "response", help="fit data.gamma to a config's images of a matte sphere (normals from its mask)"
+    )
     cr.add_argument("config", help="config whose data are the sphere (e.g. configs/fit/uw_gray.yaml)")
-    cr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (YAML value)")
-    cr.add_argument("--out", default="runs/calibrate_response", help="folder for response.json (default: runs/calibrate_response)")
+    cr.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (YAML value)"
+    )
+    cr.add_argument(
+        "--out", default="runs/calibrate_response", help="folder for response.json (default: runs/calibrate_response)"
+    )
     cr.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     cr.add_argument("--min-cos", type=float, default=0.2, help="use pixels with n.l above this (default 0.2)")
     cr.add_argument("--erode", type=int, default=2, help="pixels taken off the mask's edge (default 2)")
-    cr.add_argument("--saturation", type=float, default=0.99,
-                    help="raw values at or above this are left out, unless data.saturation is set (default 0.99)")
+    cr.add_argument(
+        "--saturation",
+        type=float,
+        default=0.99,
+        help="raw values at or above this are left out, unless data.saturation is set (default 0.99)",
+    )
     cr.set_defaults(fn=cmd_calibrate_response)
     return p
 

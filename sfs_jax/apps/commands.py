@@ -68,26 +68,36 @@ def fit(args, cfg, out: Path) -> int:
     scene = load_scene(cfg)
     load_s = time.perf_counter() - t0
     h, w = scene.shape
-    print(f"sfs-jax fit: {scene.name}: {scene.num_images} images {h}x{w}, {int(np.sum(scene.mask))} mask pixels, "
-          f"model light={cfg.model.light} reflectance={cfg.model.reflectance}, refine={cfg.fit.refine} "
-          f"solver={cfg.fit.solver} (loaded in {load_s:.2f} s)")
+    print(
+        f"sfs-jax fit: {scene.name}: {scene.num_images} images {h}x{w}, {int(np.sum(scene.mask))} mask pixels, "
+        f"model light={cfg.model.light} reflectance={cfg.model.reflectance}, refine={cfg.fit.refine} "
+        f"solver={cfg.fit.solver} (loaded in {load_s:.2f} s)"
+    )
     result = fit_scene(scene, cfg, log=print, verbose=args.verbose)
     path = write_outputs(result, scene, cfg, out, overwrite=cfg.output.overwrite, extra_report={"load_s": load_s})
     m = result.metrics
     line = f"done in {result.timing['total_s']:.2f} s (compile {result.timing['compile_s']:.2f} s, fit {result.timing['fit_s']:.2f} s)"
     if "mean_angular_error_deg" in m:
-        line += f"; mean angular error {m['mean_angular_error_deg']:.3f} deg (median {m['median_angular_error_deg']:.3f})"
+        line += (
+            f"; mean angular error {m['mean_angular_error_deg']:.3f} deg (median {m['median_angular_error_deg']:.3f})"
+        )
     print(line)
     if result.model.get("ladder"):
         print("model ladder (held-out error: mean data cost per residual on the held-out images):")
         print(ladder_table(result.model["ladder"]))
     amb = result.model.get("ambient")
-    print(f"model fitted: light={result.model['light']} reflectance={result.model['reflectance']}"
-          f" albedo={result.model.get('albedo')}" + (f" ambient={amb:.4g}" if amb else "")
-          + (" (chosen by model: auto)" if result.model.get("selected") else ""))
+    print(
+        f"model fitted: light={result.model['light']} reflectance={result.model['reflectance']}"
+        f" albedo={result.model.get('albedo')}"
+        + (f" ambient={amb:.4g}" if amb else "")
+        + (" (chosen by model: auto)" if result.model.get("selected") else "")
+    )
     term = termination(result.stages)
-    state = ("converged: every stage met its tolerance" if term["converged"] else
-             f"not converged: stage(s) {', '.join(term['stages'])} ended with {term['result']}")
+    state = (
+        "converged: every stage met its tolerance"
+        if term["converged"]
+        else f"not converged: stage(s) {', '.join(term['stages'])} ended with {term['result']}"
+    )
     print(f"{state}; outputs in {path}")
     return 0
 
@@ -97,8 +107,10 @@ def render_images(args, cfg, out: Path) -> int:
     scene = load_scene(cfg)
     if cfg.render.geometry == "synthetic":
         if cfg.data.format != "synthetic":
-            raise ValueError("render.geometry: synthetic needs data.format: synthetic; "
-                             "use render.geometry: ground_truth to render loaded data")
+            raise ValueError(
+                "render.geometry: synthetic needs data.format: synthetic; "
+                "use render.geometry: ground_truth to render loaded data"
+            )
         images = scene.images
     else:
         truth = scene.truth
@@ -154,11 +166,17 @@ def integrate(args, out: Path) -> int:
         camera = OrthographicCamera(1.0, (w - 1) / 2, (h - 1) / 2)
         scale = args.depth if args.depth else 0.0
     t0 = time.perf_counter()
-    depth = np.asarray(integrate_normals(jnp.asarray(normals), jnp.asarray(mask), camera, method=args.method,
-                                         median_depth=scale))
+    depth = np.asarray(
+        integrate_normals(jnp.asarray(normals), jnp.asarray(mask), camera, method=args.method, median_depth=scale)
+    )
     dt = time.perf_counter() - t0
-    report = {"normals": str(args.normals), "method": args.method, "seconds": dt,
-              "camera": "pinhole" if args.K else "orthographic", "median_depth": scale}
+    report = {
+        "normals": str(args.normals),
+        "method": args.method,
+        "seconds": dt,
+        "camera": "pinhole" if args.K else "orthographic",
+        "median_depth": scale,
+    }
     if args.depth_gt:
         gt = np.load(args.depth_gt)
         gt = gt[list(gt.keys())[0]] if hasattr(gt, "keys") else gt
@@ -178,7 +196,9 @@ def rig(args, rig_cfg, out: Path) -> int:
     path = write_rig_outputs(report, out, overwrite=args.overwrite)
     print(format_table(report))
     print(report["verdict"])
-    print(f"outputs in {path} (rig_report.json, deviation.png, effective_lights.json; {report['timing']['total_s']:.1f} s)")
+    print(
+        f"outputs in {path} (rig_report.json, deviation.png, effective_lights.json; {report['timing']['total_s']:.1f} s)"
+    )
     return 0
 
 
@@ -186,7 +206,9 @@ def calibrate_response(args, cfg, out: Path) -> int:
     """``sfs-jax calibrate response``: the response exponent g (``data.gamma``) from the config's
     images of a matte sphere."""
     if cfg.data.format == "synthetic":
-        raise DataError("calibrate response needs loaded images of a matte sphere (data.format diligent, uw_psm, folder, mitsuba)")
+        raise DataError(
+            "calibrate response needs loaded images of a matte sphere (data.format diligent, uw_psm, folder, mitsuba)"
+        )
     given = cfg.data.gamma if cfg.data.gamma is not None else cfg.data.response
     cfg.data.gamma, cfg.data.response = None, None  # calibrate on the values as stored
     # at the files' resolution: a downsampled mask (blocks wholly inside) is a smaller circle, and
@@ -197,26 +219,50 @@ def calibrate_response(args, cfg, out: Path) -> int:
     scene = load_scene(cfg)
     if not isinstance(scene.lights, DirectionalLight):
         raise DataError(f"calibrate response needs directional lights; {scene.name} has {type(scene.lights).__name__}")
-    cal = response_exponent_from_reference(scene.images, scene.mask, np.asarray(scene.lights.direction),
-                                           valid=scene.valid, saturation=None, min_cos=args.min_cos, erode=args.erode)
-    report = {"config": str(args.config), "overrides": args.set, "object": scene.name, "gamma": cal.gamma,
-              "per_channel": cal.per_channel, "rms": cal.rms, "rms_without_response": cal.rms_linear,
-              "pixels_used": cal.n_pixels, "circle_cx_cy_radius": cal.circle, "min_cos": args.min_cos,
-              "gamma_check": cal.gamma_check, "check_cos": cal.check_cos, "stable": cal.stable(),
-              "erode": args.erode, "saturation": cfg.data.saturation, "ignored_config_response": given,
-              "ignored_downsample": downsample,
-              "intensities": np.asarray(cal.intensities).tolist(),
-              "normals": "sphere fitted to the mask's outline (orthographic), not any ground truth"}
+    cal = response_exponent_from_reference(
+        scene.images,
+        scene.mask,
+        np.asarray(scene.lights.direction),
+        valid=scene.valid,
+        saturation=None,
+        min_cos=args.min_cos,
+        erode=args.erode,
+    )
+    report = {
+        "config": str(args.config),
+        "overrides": args.set,
+        "object": scene.name,
+        "gamma": cal.gamma,
+        "per_channel": cal.per_channel,
+        "rms": cal.rms,
+        "rms_without_response": cal.rms_linear,
+        "pixels_used": cal.n_pixels,
+        "circle_cx_cy_radius": cal.circle,
+        "min_cos": args.min_cos,
+        "gamma_check": cal.gamma_check,
+        "check_cos": cal.check_cos,
+        "stable": cal.stable(),
+        "erode": args.erode,
+        "saturation": cfg.data.saturation,
+        "ignored_config_response": given,
+        "ignored_downsample": downsample,
+        "intensities": np.asarray(cal.intensities).tolist(),
+        "normals": "sphere fitted to the mask's outline (orthographic), not any ground truth",
+    }
     out.mkdir(parents=True, exist_ok=True)
     (out / "response.json").write_text(json.dumps(report, indent=1))
     chans = "" if cal.per_channel is None else " (per channel " + ", ".join(f"{g:.4f}" for g in cal.per_channel) + ")"
-    print(f"response exponent of {scene.name}: gamma = {cal.gamma:.4f}{chans}; raw rms {cal.rms:.5f} "
-          f"(exponent 1: {cal.rms_linear:.5f}) over {cal.n_pixels} values")
+    print(
+        f"response exponent of {scene.name}: gamma = {cal.gamma:.4f}{chans}; raw rms {cal.rms:.5f} "
+        f"(exponent 1: {cal.rms_linear:.5f}) over {cal.n_pixels} values"
+    )
     if cal.gamma_check is not None:
         print(f"check: the pixels with n.l > {cal.check_cos} alone give gamma = {cal.gamma_check:.4f}")
     if not cal.stable():
-        print(f"warning: the exponent is not stable ({cal.gamma:.4f} vs {cal.gamma_check:.4f}): this shading is not "
-              "a power of n.l (light model or response not a power law); it is no camera property, do not use it")
+        print(
+            f"warning: the exponent is not stable ({cal.gamma:.4f} vs {cal.gamma_check:.4f}): this shading is not "
+            "a power of n.l (light model or response not a power law); it is no camera property, do not use it"
+        )
     else:
         print(f"use it with: data: {{gamma: {cal.gamma:.4f}}}   (or --set data.gamma={cal.gamma:.4f})")
     print(f"outputs in {out}/response.json")

@@ -51,11 +51,16 @@ def unit_directions(d, source, tol: float = 1e-3) -> np.ndarray:
     norm = np.linalg.norm(d, axis=1)
     if np.any(norm < 1e-8):
         bad = np.flatnonzero(norm < 1e-8).tolist()
-        raise DataError(f"light directions from {source}: rows {bad} are zero vectors; give a direction for every light")
+        raise DataError(
+            f"light directions from {source}: rows {bad} are zero vectors; give a direction for every light"
+        )
     off = np.abs(norm - 1.0) > tol
     if off.any():
-        warnings.warn(f"light directions from {source}: {int(off.sum())} are not unit length "
-                      f"(|d| from {norm.min():.4g} to {norm.max():.4g}); normalised them", stacklevel=3)
+        warnings.warn(
+            f"light directions from {source}: {int(off.sum())} are not unit length "
+            f"(|d| from {norm.min():.4g} to {norm.max():.4g}); normalised them",
+            stacklevel=3,
+        )
     return d / norm[:, None]
 
 
@@ -66,8 +71,10 @@ def stack_images(images: list, paths: list) -> np.ndarray:
     ref_shape, ref_path = images[0].shape, paths[0]
     for im, p in zip(images, paths):
         if im.shape != ref_shape:
-            raise DataError(f"image {p} has shape {im.shape} but {ref_path} has {ref_shape}: "
-                            "all images must have the same size and channels")
+            raise DataError(
+                f"image {p} has shape {im.shape} but {ref_path} has {ref_shape}: "
+                "all images must have the same size and channels"
+            )
         if not np.isfinite(im).all():
             raise DataError(f"image {p} contains {int((~np.isfinite(im)).sum())} NaN/Inf values: fix or re-export it")
     return np.stack(images).astype(np.float32)

@@ -53,8 +53,10 @@ def read_diligent_normals(folder, mask) -> np.ndarray | None:
     else:
         return None
     if n.shape != tuple(mask.shape) + (3,):
-        raise DataError(f"ground-truth normals {mat if mat.is_file() else png} have shape {n.shape}, "
-                        f"expected {tuple(mask.shape) + (3,)}")
+        raise DataError(
+            f"ground-truth normals {mat if mat.is_file() else png} have shape {n.shape}, "
+            f"expected {tuple(mask.shape) + (3,)}"
+        )
     length = np.linalg.norm(n, axis=-1, keepdims=True)
     n = np.where(length > 1e-8, n / np.maximum(length, 1e-8), 0.0)
     return np.where(mask[..., None], n, 0.0)
@@ -76,8 +78,15 @@ def _skip_set(skip, names) -> set[int]:
     return out
 
 
-def load_diligent(path, skip=(), flip_normals: bool = False, normalize_intensity: bool = True,
-                  gamma=None, response=None, saturation: float | None = None) -> Scene:
+def load_diligent(
+    path,
+    skip=(),
+    flip_normals: bool = False,
+    normalize_intensity: bool = True,
+    gamma=None,
+    response=None,
+    saturation: float | None = None,
+) -> Scene:
     """Load a DiLiGenT-layout object folder as a :class:`Scene`.
 
     path:       the object folder (e.g. ``.../pmsData/ballPNG``)
@@ -98,8 +107,10 @@ def load_diligent(path, skip=(), flip_normals: bool = False, normalize_intensity
     ints = read_matrix(folder / "light_intensities.txt", 3, "DiLiGenT light intensities")
     for what, table in (("light_directions.txt", dirs), ("light_intensities.txt", ints)):
         if len(table) != len(names):
-            raise DataError(f"{folder / what} has {len(table)} lines but filenames.txt lists {len(names)} images: "
-                            "give one light per image")
+            raise DataError(
+                f"{folder / what} has {len(table)} lines but filenames.txt lists {len(names)} images: "
+                "give one light per image"
+            )
     if np.any(ints <= 0):
         raise DataError(f"{folder / 'light_intensities.txt'} has non-positive intensities: they must be > 0")
     dirs = unit_directions(dirs, folder / "light_directions.txt")

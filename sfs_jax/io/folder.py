@@ -134,7 +134,9 @@ def _build_lights(entries, frame, source):
         raise DataError(f"{source}: light radii must be >= 0")
 
     if directional:
-        dirs = unit_directions(np.stack([_vec(e, "direction", f"{source} light {i}") for i, e in enumerate(entries)]), source)
+        dirs = unit_directions(
+            np.stack([_vec(e, "direction", f"{source} light {i}") for i, e in enumerate(entries)]), source
+        )
         lights = [DirectionalLight(d, s) for d, s in zip(conv(dirs), scalar)]
         return stack(lights), channel_intensity, radii
 
@@ -174,7 +176,12 @@ def _camera(cfg, h, w, source):
                 raise DataError(f"{source}: camera K must be 3×3, got shape {K.shape}")
             fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         else:
-            fx, fy, cx, cy = cam["fx"], cam.get("fy", cam["fx"]), cam.get("cx", (w - 1) / 2.0), cam.get("cy", (h - 1) / 2.0)
+            fx, fy, cx, cy = (
+                cam["fx"],
+                cam.get("fy", cam["fx"]),
+                cam.get("cx", (w - 1) / 2.0),
+                cam.get("cy", (h - 1) / 2.0),
+            )
         dist = cam.get("distortion")
         if isinstance(dist, dict):
             dist = Distortion(**{k: float(v) for k, v in dist.items()})
@@ -194,8 +201,7 @@ def _image_list(folder: Path, cfg, entries, exclude) -> list[Path]:
     elif all("image" in e for e in entries):
         names = [e["image"] for e in entries]
     else:
-        names = sorted(p.name for p in folder.iterdir()
-                       if p.suffix.lower() in IMAGE_SUFFIXES and p.name not in exclude)
+        names = sorted(p.name for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES and p.name not in exclude)
     return [folder / n for n in names]
 
 
@@ -221,15 +227,25 @@ def _camera_response(cfg, light_file, folder, gamma, response, response_source):
     given = f"data.gamma {gamma!r}" if gamma is not None else f"data.response {response_source or 'table'}"
     in_file = f"gamma {file_gamma!r}" if file_gamma is not None else f"response {cfg.get('response')!r}"
     same = (gamma is not None and file_gamma is not None and _same_response(gamma, file_gamma)) or (
-        response is not None and file_response is not None and _same_response(response, file_response))
+        response is not None and file_response is not None and _same_response(response, file_response)
+    )
     if not same:
-        raise DataError(f"{given} in the config disagrees with {in_file} in {light_file}: the response would be "
-                        "undone with the wrong curve; remove one of them (or make them equal)")
+        raise DataError(
+            f"{given} in the config disagrees with {in_file} in {light_file}: the response would be "
+            "undone with the wrong curve; remove one of them (or make them equal)"
+        )
     return gamma, response
 
 
-def load_folder(path, light_file=None, name: str | None = None, gamma=None, response=None,
-                response_source=None, saturation: float | None = None) -> Scene:
+def load_folder(
+    path,
+    light_file=None,
+    name: str | None = None,
+    gamma=None,
+    response=None,
+    response_source=None,
+    saturation: float | None = None,
+) -> Scene:
     """Load a folder of images described by a light file (schema in the module docstring).
 
     gamma, response: the camera response (the config's ``data.gamma``/``data.response``), used
@@ -251,8 +267,10 @@ def load_folder(path, light_file=None, name: str | None = None, gamma=None, resp
     dark_name = cfg.get("dark")
     paths = _image_list(folder, cfg, entries, {mask_name, dark_name, light_file.name})
     if len(paths) != len(entries):
-        raise DataError(f"{light_file} lists {len(entries)} lights but there are {len(paths)} images "
-                        f"({[p.name for p in paths][:5]}...): give one light per image")
+        raise DataError(
+            f"{light_file} lists {len(entries)} lights but there are {len(paths)} images "
+            f"({[p.name for p in paths][:5]}...): give one light per image"
+        )
     lights, channel_intensity, radii = _build_lights(entries, cfg.get("frame"), light_file)
 
     gamma, response = _camera_response(cfg, light_file, folder, gamma, response, response_source)
@@ -264,7 +282,9 @@ def load_folder(path, light_file=None, name: str | None = None, gamma=None, resp
             below = raw_valid(raw, float(sat))
             valid = below if valid is None else valid & below
 
-    images = apply_response(raw, gamma, response, f"images of {folder} (response from {light_file} or data.gamma/response)")
+    images = apply_response(
+        raw, gamma, response, f"images of {folder} (response from {light_file} or data.gamma/response)"
+    )
     if dark_name is not None:
         dark_path = require_file(folder / dark_name, "dark image")
         dark = apply_response(read_image(dark_path), gamma, response, f"dark image {dark_path}")
@@ -273,8 +293,10 @@ def load_folder(path, light_file=None, name: str | None = None, gamma=None, resp
         images = np.clip(images - dark[None], 0.0, None)
     if channel_intensity is not None:
         if images.ndim != 4 or images.shape[-1] != channel_intensity.shape[1]:
-            raise DataError(f"{light_file}: intensities have {channel_intensity.shape[1]} channels, "
-                            f"the images shape {images.shape[1:]}")
+            raise DataError(
+                f"{light_file}: intensities have {channel_intensity.shape[1]} channels, "
+                f"the images shape {images.shape[1:]}"
+            )
         images = images / channel_intensity[:, None, None, :]
 
     if mask_name is not None:
@@ -288,8 +310,14 @@ def load_folder(path, light_file=None, name: str | None = None, gamma=None, resp
         lights=lights,
         valid=valid,
         name=name or folder.name,
-        meta={"source": "folder", "path": str(folder), "filenames": [p.name for p in paths],
-              "light_radii": radii, "channel_intensity": channel_intensity, "gamma": gamma,
-              "response": None if response is None else "table"},
+        meta={
+            "source": "folder",
+            "path": str(folder),
+            "filenames": [p.name for p in paths],
+            "light_radii": radii,
+            "channel_intensity": channel_intensity,
+            "gamma": gamma,
+            "response": None if response is None else "table",
+        },
     )
     return scene.validate()

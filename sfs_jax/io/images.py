@@ -23,8 +23,16 @@ from PIL import Image
 
 from ..scene import DataError
 
-__all__ = ["read_image", "read_png16", "png_bit_depth", "linearize", "srgb_to_linear", "read_response_table",
-           "apply_response", "raw_valid"]
+__all__ = [
+    "read_image",
+    "read_png16",
+    "png_bit_depth",
+    "linearize",
+    "srgb_to_linear",
+    "read_response_table",
+    "apply_response",
+    "raw_valid",
+]
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # Pillow's 16-bit PNG raw modes whose little-endian twin extracts the low byte of each sample.
@@ -86,7 +94,11 @@ def _read_other(path: Path) -> np.ndarray:
     except DataError:
         raise
     except Exception as e:  # imageio raises many types; name the file and the fix
-        hint = " (EXR needs an OpenEXR-capable imageio plugin, e.g. imageio's freeimage backend)" if suffix == ".exr" else ""
+        hint = (
+            " (EXR needs an OpenEXR-capable imageio plugin, e.g. imageio's freeimage backend)"
+            if suffix == ".exr"
+            else ""
+        )
         raise DataError(f"cannot read image {path}: {e}{hint}; check the file is a valid image") from e
 
 
@@ -117,8 +129,11 @@ def read_image(path, expect_16bit: bool | None = None, as_float: bool = True) ->
             a = read_png16(path)
         else:
             if expect_16bit:
-                warnings.warn(f"{path} is an {depth}-bit PNG where 16 bits were expected: precision is lost; "
-                              "use the original 16-bit files", stacklevel=2)
+                warnings.warn(
+                    f"{path} is an {depth}-bit PNG where 16 bits were expected: precision is lost; "
+                    "use the original 16-bit files",
+                    stacklevel=2,
+                )
             a = _read_other(path)
     else:
         a = _read_other(path)
@@ -175,17 +190,26 @@ def read_response_table(path) -> np.ndarray:
     value at N equally spaced pixel values 0..1, increasing."""
     path = Path(path)
     if not path.is_file():
-        raise DataError(f"response table {path} not found: give a text file of N increasing linear values "
-                        "(one line per pixel value 0..1, one column per channel)")
+        raise DataError(
+            f"response table {path} not found: give a text file of N increasing linear values "
+            "(one line per pixel value 0..1, one column per channel)"
+        )
     try:
         table = np.loadtxt(path, dtype=np.float64)
     except ValueError as e:
         raise DataError(f"response table {path} is not a numeric table: {e}") from e
     if table.ndim == 2 and table.shape[1] == 1:
         table = table[:, 0]
-    if not np.isfinite(table).all() or table.ndim not in (1, 2) or table.shape[0] < 2 or np.any(np.diff(table, axis=0) < 0):
-        raise DataError(f"response table {path} must hold N >= 2 finite, increasing values per column "
-                        f"(got shape {table.shape}); fix the file")
+    if (
+        not np.isfinite(table).all()
+        or table.ndim not in (1, 2)
+        or table.shape[0] < 2
+        or np.any(np.diff(table, axis=0) < 0)
+    ):
+        raise DataError(
+            f"response table {path} must hold N >= 2 finite, increasing values per column "
+            f"(got shape {table.shape}); fix the file"
+        )
     return table
 
 

@@ -40,8 +40,10 @@ def _response_path(name: str, data_path: Path) -> Path:
     q = (data_path if data_path.is_dir() else data_path.parent) / p
     if q.is_file():
         return q
-    raise DataError(f"data.response {name!r} not found (looked in the working folder and in {data_path}): "
-                    "give the path of the response table")
+    raise DataError(
+        f"data.response {name!r} not found (looked in the working folder and in {data_path}): "
+        "give the path of the response table"
+    )
 
 
 def load_scene(cfg) -> Scene:
@@ -71,8 +73,13 @@ def _load(d) -> Scene:
     # saturation is marked on the raw values, then the response is undone (every format)
     cam_response = {"gamma": d.gamma, "response": response, "saturation": d.saturation}
     if d.format == "mitsuba":
-        return load_mitsuba(path, channels=d.channels_mode, use_shadow_mask=d.truth_shadow_mask,
-                            full_coverage_only=d.truth_coverage_mask, **cam_response)
+        return load_mitsuba(
+            path,
+            channels=d.channels_mode,
+            use_shadow_mask=d.truth_shadow_mask,
+            full_coverage_only=d.truth_coverage_mask,
+            **cam_response,
+        )
     if d.format == "diligent":
         return load_diligent(path, skip=tuple(d.skip), **cam_response)
     if d.format == "uw_psm":

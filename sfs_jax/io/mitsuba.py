@@ -75,8 +75,10 @@ def _camera(J: dict, shape, path: Path) -> tuple[PinholeCamera, np.ndarray]:
         raise DataError(f"{path}: camera model {model!r} is not supported; only 'pinhole' scenes load")
     h, w = shape
     if (c.get("height", h), c.get("width", w)) != (h, w):
-        raise DataError(f"{path}: camera is {c.get('width')}x{c.get('height')} but images.npy is {w}x{h}; "
-                        "the files come from different renders")
+        raise DataError(
+            f"{path}: camera is {c.get('width')}x{c.get('height')} but images.npy is {w}x{h}; "
+            "the files come from different renders"
+        )
     cam = PinholeCamera(*(float(_field(c, k, f"{path} camera")) for k in ("fx", "fy", "cx", "cy")))
     w2c = np.asarray(_field(c, "world_to_cam", f"{path} camera"), np.float64)
     if w2c.shape != (4, 4):
@@ -87,8 +89,10 @@ def _camera(J: dict, shape, path: Path) -> tuple[PinholeCamera, np.ndarray]:
 def _white(light: dict, path: Path, k: int) -> float:
     col = np.asarray(light.get("color", [1.0, 1.0, 1.0]), np.float64).ravel()
     if not np.allclose(col, col[0]):
-        raise DataError(f"{path}: light {k} has colour {col.tolist()}; coloured lights are not supported "
-                        "(give white lights or scale the images per channel)")
+        raise DataError(
+            f"{path}: light {k} has colour {col.tolist()}; coloured lights are not supported "
+            "(give white lights or scale the images per channel)"
+        )
     return float(col[0])
 
 
@@ -114,12 +118,16 @@ def _lights(J: dict, w2c: np.ndarray, path: Path, point_lights: bool):
             beam = np.radians(float(_field(e, "beam_width_deg", where)))
             cutoff = np.radians(float(_field(e, "cutoff_deg", where)))
             if not 0 <= beam < cutoff:
-                raise DataError(f"{where}: beam width {np.degrees(beam)}° must be below the cutoff {np.degrees(cutoff)}°")
+                raise DataError(
+                    f"{where}: beam width {np.degrees(beam)}° must be below the cutoff {np.degrees(cutoff)}°"
+                )
             out.append(PointLight(pos, inten, falloff=BeamFalloff(axis, beam, cutoff, profile="mitsuba")))
         elif kind == "sphere":
             if not hasattr(L, "SphereLight"):
-                raise DataError(f"{path}: sphere emitters need sfs_jax.lights.SphereLight, which this version lacks; "
-                                "load with point_lights=True to model them as point lights")
+                raise DataError(
+                    f"{path}: sphere emitters need sfs_jax.lights.SphereLight, which this version lacks; "
+                    "load with point_lights=True to model them as point lights"
+                )
             out.append(L.SphereLight(position=pos, radius=float(_field(e, "radius", where)), intensity=inten))
         else:
             raise DataError(f"{where}: emitter type {kind!r} is not supported (point, spot, sphere)")
@@ -133,12 +141,22 @@ def _to_channels(a: np.ndarray, channels: str, name: str, path: Path, grey_ndim:
             raise DataError(f"{path / name} is single-channel (shape {a.shape}); load this scene with channels='mean'")
         return a
     if a.ndim != grey_ndim + 1 or a.shape[-1] != 3:
-        raise DataError(f"{path / name} has shape {a.shape}; expected {grey_ndim} axes, or {grey_ndim + 1} with 3 channels last")
+        raise DataError(
+            f"{path / name} has shape {a.shape}; expected {grey_ndim} axes, or {grey_ndim + 1} with 3 channels last"
+        )
     return a.mean(-1) if channels == "mean" else a
 
 
-def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = False, full_coverage_only: bool = False,
-                 point_lights: bool = False, gamma=None, response=None, saturation: float | None = None) -> Scene:
+def load_mitsuba(
+    path,
+    channels: str = "mean",
+    use_shadow_mask: bool = False,
+    full_coverage_only: bool = False,
+    point_lights: bool = False,
+    gamma=None,
+    response=None,
+    saturation: float | None = None,
+) -> Scene:
     """Load one Mitsuba scene folder as a validated :class:`~sfs_jax.scene.Scene` (OpenCV frame).
 
     Parameters
@@ -168,8 +186,10 @@ def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = False, fu
         raise ValueError(f"channels must be one of {CHANNELS}, got {channels!r}")
     folder = Path(path)
     if not folder.is_dir():
-        raise DataError(f"Mitsuba scene folder {folder} not found; pass a folder holding scene.json and images.npy "
-                        "(e.g. ../shared/data/mitsuba_dev/sphere_point_diffuse)")
+        raise DataError(
+            f"Mitsuba scene folder {folder} not found; pass a folder holding scene.json and images.npy "
+            "(e.g. ../shared/data/mitsuba_dev/sphere_point_diffuse)"
+        )
     J = _read_json(folder / "scene.json")
     images = _load_npy(folder, "images.npy").astype(np.float32)
     unsaturated = None
@@ -180,7 +200,9 @@ def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = False, fu
     mask = _load_npy(folder, "mask.npy").astype(bool)
     k, h, w = images.shape[:3]
     if mask.shape != (h, w):
-        raise DataError(f"{folder / 'mask.npy'} has shape {mask.shape}, images.npy is {h}x{w}: the files come from different renders")
+        raise DataError(
+            f"{folder / 'mask.npy'} has shape {mask.shape}, images.npy is {h}x{w}: the files come from different renders"
+        )
     camera, w2c = _camera(J, (h, w), folder / "scene.json")
     lights, kind = _lights(J, w2c, folder / "scene.json", point_lights)
     if len(J["lights"]) != k:
@@ -206,14 +228,18 @@ def load_mitsuba(path, channels: str = "mean", use_shadow_mask: bool = False, fu
     truth_inputs = []
     if use_shadow_mask:
         if shadow is None:
-            raise DataError(f"{folder / 'shadow.npy'} not found; load with use_shadow_mask=False to use every masked pixel")
+            raise DataError(
+                f"{folder / 'shadow.npy'} not found; load with use_shadow_mask=False to use every masked pixel"
+            )
         valid &= ~shadow.astype(bool)
         truth_inputs.append("shadow.npy (valid)")
     if unsaturated is not None:
         valid &= unsaturated
     if full_coverage_only:
         if coverage is None:
-            raise DataError(f"{folder / 'coverage.npy'} not found; load with full_coverage_only=False to keep silhouette pixels")
+            raise DataError(
+                f"{folder / 'coverage.npy'} not found; load with full_coverage_only=False to keep silhouette pixels"
+            )
         valid &= (coverage >= 1.0)[None]
         truth_inputs.append("coverage.npy (valid)")
 

@@ -64,8 +64,14 @@ def read_uw_lights(path) -> np.ndarray:
     return y_up_to_opencv(unit_directions(dirs, path))
 
 
-def load_uw_psm(path, object: str = "cat", lights_file: str = "lights.txt", gamma=None, response=None,
-                saturation: float | None = None) -> Scene:
+def load_uw_psm(
+    path,
+    object: str = "cat",
+    lights_file: str = "lights.txt",
+    gamma=None,
+    response=None,
+    saturation: float | None = None,
+) -> Scene:
     """Load one object (``gray``, ``chrome``, ``cat``, ``owl``, ...) of the UW set as a :class:`Scene`.
 
     gamma, response: the camera response to undo (:func:`sfs_jax.io.images.linearize`), after
@@ -82,8 +88,9 @@ def load_uw_psm(path, object: str = "cat", lights_file: str = "lights.txt", gamm
 
     dirs = read_uw_lights(root / lights_file)
     if len(dirs) != n:
-        raise DataError(f"{root / lights_file} has {len(dirs)} lights but {listing} lists {n} images: "
-                        "give one light per image")
+        raise DataError(
+            f"{root / lights_file} has {len(dirs)} lights but {listing} lists {n} images: give one light per image"
+        )
     images = stack_images([read_image(p) for p in image_paths], image_paths)
     valid = raw_valid(images, saturation)
     images = apply_response(images, gamma, response, f"UW images of {object} in {root}")
@@ -101,8 +108,14 @@ def load_uw_psm(path, object: str = "cat", lights_file: str = "lights.txt", gamm
         valid=valid,
         truth=None if normals is None else Truth(normals=normals),
         name=object,
-        meta={"source": "UW PSM (Seitz)", "path": str(root), "filenames": [str(p) for p in image_paths],
-              "frame": "OpenCV (converted from x right, y up, z towards the camera)",
-              "gamma": gamma, "response": None if response is None else "table", **meta},
+        meta={
+            "source": "UW PSM (Seitz)",
+            "path": str(root),
+            "filenames": [str(p) for p in image_paths],
+            "frame": "OpenCV (converted from x right, y up, z towards the camera)",
+            "gamma": gamma,
+            "response": None if response is None else "table",
+            **meta,
+        },
     )
     return scene.validate()

@@ -75,4 +75,3 @@ __all__ = [
     "rotate_z_to",
     "to_light",
 ]
-

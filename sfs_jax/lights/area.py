@@ -185,7 +185,10 @@ class PolygonLight(Light):
         self.radiance = as_float(radiance)
         if self.vertices.ndim != 2 or self.vertices.shape[-1] != 3 or self.vertices.shape[0] < 3:
             raise ValueError(f"PolygonLight vertices must have shape (M, 3) with M >= 3, got {self.vertices.shape}")
-        require(safe_norm(polygon_area_normal(self.vertices)) > 0, "PolygonLight vertices span no area (collinear or repeated)")
+        require(
+            safe_norm(polygon_area_normal(self.vertices)) > 0,
+            "PolygonLight vertices span no area (collinear or repeated)",
+        )
 
     def irradiance(self, points, normals):
         return jnp.pi * self.radiance * jnp.maximum(lambert_polygon(self.vertices, points, normals), 0.0)
@@ -213,5 +216,6 @@ def area_point_limit(lights):
         raise TypeError(f"area_point_limit takes disc or polygon lights, not {type(lights).__name__}")
     ones = jnp.ones(jnp.shape(intensity), jnp.result_type(intensity))
     falloff = PowerFalloff(axis, ones, -ones, 0.02 * ones)
-    return PointLight(position, intensity, jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], ones.dtype), jnp.shape(position)),
-                      falloff)
+    return PointLight(
+        position, intensity, jnp.broadcast_to(jnp.asarray([0.0, 0.0, 1.0], ones.dtype), jnp.shape(position)), falloff
+    )

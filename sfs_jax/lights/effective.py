@@ -70,8 +70,9 @@ def normal_angles(sigma_max: float, num: int = 46, band: int = 24):
     across the horizon band [π/2 - σ, π/2 + σ] (+5 %), where a sphere light's deviation lives
     (it is only ~2σ wide, so an even grid would step over it)."""
     s = min(1.05 * sigma_max + 1e-4, 0.5 * np.pi)
-    om = np.unique(np.concatenate([np.linspace(0.0, 0.5 * np.pi, num),
-                                   np.linspace(0.5 * np.pi - s, 0.5 * np.pi + s, band)]))
+    om = np.unique(
+        np.concatenate([np.linspace(0.0, 0.5 * np.pi, num), np.linspace(0.5 * np.pi - s, 0.5 * np.pi + s, band)])
+    )
     return om, np.linspace(0.0, 2 * np.pi, 8, endpoint=False)
 
 
@@ -80,8 +81,12 @@ def _effective_from(y, base: PointLight, scale, a_scale):
     att = (a_scale·a², 0, 1) (the constant term of the graphics attenuation), exponent e²."""
     z = jnp.zeros_like(y["a"])
     fall = PowerFalloff(base.falloff.axis, y["e"] ** 2, base.falloff.cos_cutoff, base.falloff.softness)
-    return PointLight(base.position + scale * y["offset"], base.intensity * jnp.exp(y["log_i"]),
-                      jnp.stack([a_scale * y["a"] ** 2, z, z + 1.0]), fall)
+    return PointLight(
+        base.position + scale * y["offset"],
+        base.intensity * jnp.exp(y["log_i"]),
+        jnp.stack([a_scale * y["a"] ** 2, z, z + 1.0]),
+        fall,
+    )
 
 
 def _mismatch(y, args):
@@ -124,8 +129,12 @@ def effective_point_light(area, points) -> tuple[PointLight, dict]:
     e_a = area.irradiance(Xb, n)
     e_f = area.irradiance(X, l)[:, None, None]
     e0 = float(naive.falloff.exponent)
-    y0 = {"offset": jnp.zeros(3, jnp.float32), "log_i": jnp.zeros((), jnp.float32),
-          "a": jnp.asarray(R / dist, jnp.float32), "e": jnp.asarray(max(math.sqrt(e0), 0.1), jnp.float32)}
+    y0 = {
+        "offset": jnp.zeros(3, jnp.float32),
+        "log_i": jnp.zeros((), jnp.float32),
+        "a": jnp.asarray(R / dist, jnp.float32),
+        "e": jnp.asarray(max(math.sqrt(e0), 0.1), jnp.float32),
+    }
     args = (e_a, Xb, n, e_f, naive, jnp.asarray(dist, jnp.float32), jnp.asarray(dist * dist, jnp.float32))
     r_naive = np.asarray((naive.irradiance(Xb, n) - e_a) / e_f)
     if R == 0:
@@ -133,14 +142,22 @@ def effective_point_light(area, points) -> tuple[PointLight, dict]:
     y, steps = _fit_effective(y0, args)
     r_eff = np.asarray(_mismatch(y, args))
     eff = _effective_from(y, naive, dist, dist * dist)
-    info = {"naive_rms": float(np.sqrt(np.mean(r_naive**2))), "naive_max": float(np.abs(r_naive).max()),
-            "effective_rms": float(np.sqrt(np.mean(r_eff**2))), "effective_max": float(np.abs(r_eff).max()),
-            "steps": int(steps)}
+    info = {
+        "naive_rms": float(np.sqrt(np.mean(r_naive**2))),
+        "naive_max": float(np.abs(r_naive).max()),
+        "effective_rms": float(np.sqrt(np.mean(r_eff**2))),
+        "effective_max": float(np.abs(r_eff).max()),
+        "steps": int(steps),
+    }
     if not np.all(np.isfinite(r_eff)) or info["effective_rms"] > info["naive_rms"]:
         info["note"] = "the fit did not improve on the naive point light; the naive light is kept"
         info["effective_rms"], info["effective_max"] = info["naive_rms"], info["naive_max"]
         return naive, info
     # a real PointLight (constructor checks) with the fitted values
-    eff = PointLight(np.asarray(eff.position), float(eff.intensity), np.asarray(eff.attenuation),
-                     PowerFalloff(np.asarray(naive.falloff.axis), float(eff.falloff.exponent)))
+    eff = PointLight(
+        np.asarray(eff.position),
+        float(eff.intensity),
+        np.asarray(eff.attenuation),
+        PowerFalloff(np.asarray(naive.falloff.axis), float(eff.falloff.exponent)),
+    )
     return eff, info

@@ -65,7 +65,9 @@ class HemisphereLight(Light):
 
     def __init__(self, up=(0.0, -1.0, 0.0), intensity=1.0, mix=None, weighting="mix"):
         if weighting not in HEMISPHERE_WEIGHTINGS:
-            raise ValueError(f"HemisphereLight weighting must be one of {tuple(HEMISPHERE_WEIGHTINGS)}, got {weighting!r}")
+            raise ValueError(
+                f"HemisphereLight weighting must be one of {tuple(HEMISPHERE_WEIGHTINGS)}, got {weighting!r}"
+            )
         if mix is not None and weighting != "mix":
             raise ValueError(f"HemisphereLight mix is only used with weighting='mix' (got weighting={weighting!r})")
         self.up = safe_normalize(as_float(up))
@@ -102,7 +104,17 @@ def sh_basis(d):
     c0, c1 = 0.5 / math.sqrt(math.pi), math.sqrt(3 / (4 * math.pi))
     c2, c20, c22 = 0.5 * math.sqrt(15 / math.pi), 0.25 * math.sqrt(5 / math.pi), 0.25 * math.sqrt(15 / math.pi)
     return jnp.stack(
-        [jnp.full_like(x, c0), c1 * y, c1 * z, c1 * x, c2 * x * y, c2 * y * z, c20 * (3 * z * z - 1), c2 * x * z, c22 * (x * x - y * y)],
+        [
+            jnp.full_like(x, c0),
+            c1 * y,
+            c1 * z,
+            c1 * x,
+            c2 * x * y,
+            c2 * y * z,
+            c20 * (3 * z * z - 1),
+            c2 * x * z,
+            c22 * (x * x - y * y),
+        ],
         -1,
     )
 

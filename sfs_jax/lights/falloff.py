@@ -48,9 +48,13 @@ class PowerFalloff(Falloff):
         self.cos_cutoff = as_float(cos_cutoff)
         self.softness = as_float(softness)
         require(safe_norm(as_float(axis)) > 0, "PowerFalloff axis must be a non-zero vector")
-        require(self.exponent >= 0, f"PowerFalloff exponent must be >= 0 (0 = isotropic), got {concrete(self.exponent)}")
-        require((self.cos_cutoff >= -1) & (self.cos_cutoff < 1),
-                 f"PowerFalloff cos_cutoff must be in [-1, 1) (-1 disables it), got {concrete(self.cos_cutoff)}")
+        require(
+            self.exponent >= 0, f"PowerFalloff exponent must be >= 0 (0 = isotropic), got {concrete(self.exponent)}"
+        )
+        require(
+            (self.cos_cutoff >= -1) & (self.cos_cutoff < 1),
+            f"PowerFalloff cos_cutoff must be in [-1, 1) (-1 disables it), got {concrete(self.cos_cutoff)}",
+        )
         require(self.softness > 0, f"PowerFalloff softness must be > 0, got {concrete(self.softness)}")
 
     def __call__(self, l):
@@ -93,10 +97,14 @@ class BeamFalloff(Falloff):
         require(safe_norm(as_float(axis)) > 0, "BeamFalloff axis must be a non-zero vector")
         require(self.beam >= 0, f"BeamFalloff beam must be >= 0 radians, got {concrete(self.beam)}")
         require(self.cutoff <= np.pi, f"BeamFalloff cutoff must be <= π radians, got {concrete(self.cutoff)}")
-        require(self.beam < self.cutoff,
-                 f"BeamFalloff beam ({concrete(self.beam)}) must be below cutoff ({concrete(self.cutoff)}); angles in radians")
-        require((self.corner > 0) & (self.corner <= 0.5 * (self.cutoff - self.beam)),
-                 f"BeamFalloff corner must be in (0, (cutoff - beam)/2], got {concrete(self.corner)}")
+        require(
+            self.beam < self.cutoff,
+            f"BeamFalloff beam ({concrete(self.beam)}) must be below cutoff ({concrete(self.cutoff)}); angles in radians",
+        )
+        require(
+            (self.corner > 0) & (self.corner <= 0.5 * (self.cutoff - self.beam)),
+            f"BeamFalloff corner must be in (0, (cutoff - beam)/2], got {concrete(self.corner)}",
+        )
 
     def __call__(self, l):
         c = -dot(l, safe_normalize(self.axis))

@@ -67,6 +67,18 @@ from .probes import (
     with_relief,
 )
 
-__all__ = ["Climb", "Ladder", "Rung", "count_parameters", "directional_deviation", "held_out_error",
-           "held_out_images", "ladder_table", "project_albedo", "projected_residuals", "richer_lights",
-           "select_model", "with_relief"]
+__all__ = [
+    "Climb",
+    "Ladder",
+    "Rung",
+    "count_parameters",
+    "directional_deviation",
+    "held_out_error",
+    "held_out_images",
+    "ladder_table",
+    "project_albedo",
+    "projected_residuals",
+    "richer_lights",
+    "select_model",
+    "with_relief",
+]

@@ -80,8 +80,15 @@ def consider(c: Climb, cand: dict, probed, rung, ref, lights) -> bool:
         lad.keep(cand, params, full)
         c.say(rung_line(rung) + "\n" + rung_line(full))
         return True
-    rung.note += (f"; does not pay (kept model measured so: held-out {fmt(ref[0])}, BIC {fmt(ref[1])})"
-                  if ref is not None else "; does not pay") if ok else "; diverged"
+    rung.note += (
+        (
+            f"; does not pay (kept model measured so: held-out {fmt(ref[0])}, BIC {fmt(ref[1])})"
+            if ref is not None
+            else "; does not pay"
+        )
+        if ok
+        else "; diverged"
+    )
     lad.rungs.append(rung)
     c.say(rung_line(rung))
     return False
@@ -111,8 +118,9 @@ def probe_ambient(c: Climb) -> tuple:
     if key not in c.probes:
         cand = dict(lad.model, ambient=True)
         ref = lad.reference()
-        probed, rung = lad.probe(cand, lad.params, ("ambient", RELIEF),
-                                 note="probe: offset and relief scale free, albedo projected")
+        probed, rung = lad.probe(
+            cand, lad.params, ("ambient", RELIEF), note="probe: offset and relief scale free, albedo projected"
+        )
         c.probes[key] = (cand, probed, rung, ref, lad.params.lights)
     return c.probes[key]
 
@@ -130,8 +138,12 @@ def climb_area(c: Climb, note: str = "") -> None:
     lad = c.lad
     cand = dict(lad.model, light=light_model_name(c.data_lights))
     ref = lad.reference()
-    _, rung = lad.probe(cand, eqx.tree_at(lambda p: p.lights, lad.params, c.data_lights), (DEPTH_SCALE,),
-                        note="probe: the declared area lights, the shape's distance free, albedo projected" + note)
+    _, rung = lad.probe(
+        cand,
+        eqx.tree_at(lambda p: p.lights, lad.params, c.data_lights),
+        (DEPTH_SCALE,),
+        note="probe: the declared area lights, the shape's distance free, albedo projected" + note,
+    )
     consider(c, cand, None, rung, ref, c.data_lights)
 
 
@@ -161,15 +173,17 @@ def climb_lobe(c: Climb) -> bool:
     shape.  Returns whether the lobe was kept."""
     lad = c.lad
     cand = dict(lad.model, reflectance="blinn_phong", specular="global")
-    tmpl = eqx.tree_at(lambda p: p.material, lad.params,
-                       specular_material(lad.params.material, c.cfg, False, c.scene.shape))
+    tmpl = eqx.tree_at(
+        lambda p: p.material, lad.params, specular_material(lad.params.material, c.cfg, False, c.scene.shape)
+    )
     ref = lad.reference()
     probed, rung = lad.probe(cand, tmpl, PROBE_VARIABLES["blinn_phong"], note="probe: shape held, albedo projected")
     if not consider(c, cand, probed, rung, ref, lad.params.lights):
         return False
     cand = dict(lad.model, specular="per_pixel")
-    tmpl = eqx.tree_at(lambda p: p.material, lad.params,
-                       specular_material(lad.params.material, c.cfg, True, c.scene.shape))
+    tmpl = eqx.tree_at(
+        lambda p: p.material, lad.params, specular_material(lad.params.material, c.cfg, True, c.scene.shape)
+    )
     params, rung = lad.fit(cand, tmpl, c.stages_for(cand), note="specular map fitted with the shape")
     if lad.pays(rung) and np.isfinite(rung.held_out_error or 0.0):
         lad.keep(cand, params, rung)
@@ -187,7 +201,9 @@ def recheck_uniform_albedo(c: Climb) -> None:
     per-pixel fit then pays against that."""
     lad = c.lad
     cand = dict(lad.model, albedo="uniform")
-    uni = lad.projected(cand, lad.params, l2=True, note="probe at the chosen fit: albedo projected, uniform (L2 scores)")
+    uni = lad.projected(
+        cand, lad.params, l2=True, note="probe at the chosen fit: albedo projected, uniform (L2 scores)"
+    )
     per = lad.projected(lad.model, lad.params, l2=True)
     if lad.pays(per, (uni.held_out_error, uni.bic)):
         uni.note += "; the per-pixel albedo pays against it"
@@ -224,8 +240,13 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
 
     # the start: lights from the data (or the configured model), Lambert when reflectance is auto
     if light_auto:
-        lights = (richer_lights(data_lights, "point", None) if point_like else
-                  L.area_point_limit(data_lights) if area_declared else data_lights)
+        lights = (
+            richer_lights(data_lights, "point", None)
+            if point_like
+            else L.area_point_limit(data_lights)
+            if area_declared
+            else data_lights
+        )
     else:
         lights = as_dtype(model_lights(sc.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
     refl0 = "lambert" if refl_auto else cfg.model.reflectance
@@ -233,9 +254,13 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     # the ladder's spot rung frees a PowerFalloff's axis and exponent (RUNG_VARIABLES): lights
     # with a given beam profile (BeamFalloff, which has neither) climb it as point lights do
     beam = isinstance(getattr(lights, "falloff", None), L.BeamFalloff)
-    model = {"light": "point" if area_declared or beam else light_model_name(lights), "reflectance": refl0,
-             "specular": cfg.model.specular if refl0 != "lambert" else None,
-             "albedo": "per_pixel" if albedo_auto else cfg.model.albedo, "ambient": False}
+    model = {
+        "light": "point" if area_declared or beam else light_model_name(lights),
+        "reflectance": refl0,
+        "specular": cfg.model.specular if refl0 != "lambert" else None,
+        "albedo": "per_pixel" if albedo_auto else cfg.model.albedo,
+        "ambient": False,
+    }
     colour = sc.images.ndim == 4
     colour_auto = colour and cfg.model.albedo_colour == "auto"
     if colour:
@@ -250,14 +275,16 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
 
     if light_auto and (point_like or area_declared):
         dev = directional_deviation(lights, sc.camera, template.depth, sc.mask)
-        directional = (dev["max_angle_deg"] < cfg.model.directional_tolerance_deg
-                       and dev["max_irradiance_spread"] < 0.02)
-        note = (f"over the object each light's direction varies by up to {dev['max_angle_deg']:.2f} deg and its "
-                f"irradiance factor by {100 * dev['max_irradiance_spread']:.1f} %: "
-                + ("a directional model suffices" if directional else "a point model is needed"))
+        directional = dev["max_angle_deg"] < cfg.model.directional_tolerance_deg and dev["max_irradiance_spread"] < 0.02
+        note = (
+            f"over the object each light's direction varies by up to {dev['max_angle_deg']:.2f} deg and its "
+            f"irradiance factor by {100 * dev['max_irradiance_spread']:.1f} %: "
+            + ("a directional model suffices" if directional else "a point model is needed")
+        )
         say(f"model auto: {note}")
-        lad.rungs.append(Rung("directional (analysis)", {"light": "directional"}, 0, None, None, None, 0.0,
-                              directional, note))
+        lad.rungs.append(
+            Rung("directional (analysis)", {"light": "directional"}, 0, None, None, None, 0.0, directional, note)
+        )
         if directional:
             centre = surface_centre(sc.camera, template.depth, sc.mask)
             lights = richer_lights(lights, "directional", centre)
@@ -268,15 +295,27 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
         # grey ⊂ RGB, judged like the albedo's extent below, and first: one albedo for every
         # channel (a grey object under white lights) against one per channel
         grey_t = with_albedo(template, jnp.mean(template.material.albedo, -1))
-        if not lad.start_choice(dict(model, albedo_colour="grey"), grey_t, dict(model, albedo_colour="rgb"), template,
-                                "one albedo for every channel, projected", "an albedo per channel, projected"):
+        if not lad.start_choice(
+            dict(model, albedo_colour="grey"),
+            grey_t,
+            dict(model, albedo_colour="rgb"),
+            template,
+            "one albedo for every channel, projected",
+            "an albedo per channel, projected",
+        ):
             model["albedo_colour"], template = "grey", grey_t
 
     if albedo_auto:
         # uniform ⊂ per pixel, judged before any fit at the least-squares start (both albedos
         # projected there): a textured object skips the uniform fit it would not keep
-        per_pays = lad.start_choice(dict(model, albedo="uniform"), template, dict(model, albedo="per_pixel"), template,
-                                    "albedo projected, uniform", "albedo projected per pixel")
+        per_pays = lad.start_choice(
+            dict(model, albedo="uniform"),
+            template,
+            dict(model, albedo="per_pixel"),
+            template,
+            "albedo projected, uniform",
+            "albedo projected per pixel",
+        )
         model["albedo"] = "per_pixel" if per_pays else "uniform"
 
     c = Climb(lad, sc, cfg, dtype, data_lights, say)
@@ -286,14 +325,20 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
 
     if albedo_auto and lad.model["albedo"] == "uniform":
         # the uniform albedo fitted: the per-pixel one probed at its shape
-        consider_albedo(c, dict(lad.model, albedo="per_pixel"), lad.params,
-                        "probe: shape held, albedo projected per pixel (L2 scores)")
+        consider_albedo(
+            c,
+            dict(lad.model, albedo="per_pixel"),
+            lad.params,
+            "probe: shape held, albedo projected per pixel (L2 scores)",
+        )
 
     # an ambient offset and an area light's wrap past the terminator both brighten the dim
     # side: whichever probe explains more of the held-out images is climbed first, and the other
     # is probed again from it
     climb_point = light_auto and model["light"] == "point" and not area_declared
-    ambient_first = refl_auto and climb_point and probe_gain(c, probe_ambient(c)) < probe_gain(c, probe_light(c, "sphere"))
+    ambient_first = (
+        refl_auto and climb_point and probe_gain(c, probe_ambient(c)) < probe_gain(c, probe_light(c, "sphere"))
+    )
     if ambient_first:
         climb_ambient(c)
     if climb_point:
@@ -319,8 +364,12 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     if colour_auto and lad.model.get("albedo_colour") == "grey":
         # the grey albedo kept: one per channel probed at the chosen shape
         rgb_t = with_albedo(lad.params, jnp.repeat(lad.params.material.albedo[..., None], sc.images.shape[-1], -1))
-        consider_albedo(c, dict(lad.model, albedo_colour="rgb"), rgb_t,
-                        "probe at the chosen fit: an albedo per channel, projected (L2 scores)")
+        consider_albedo(
+            c,
+            dict(lad.model, albedo_colour="rgb"),
+            rgb_t,
+            "probe at the chosen fit: an albedo per channel, projected (L2 scores)",
+        )
 
     # every full fit was on all images: the last kept one is the result
     chosen = lad.model
@@ -330,9 +379,14 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     result.model.setdefault("ambient", False)  # the fitted offset when the chosen model has one
     # the ladder's name: a declared disc's point limit is a point light (with the emitter's cosine)
     result.model["light"] = chosen["light"]
-    result.model.update({"selected": True, "ladder": [dataclasses.asdict(r) for r in lad.rungs],
-                         "held_out_images": [int(i) for i in np.nonzero(lad.held)[0]],
-                         "selection_s": t_sel})
+    result.model.update(
+        {
+            "selected": True,
+            "ladder": [dataclasses.asdict(r) for r in lad.rungs],
+            "held_out_images": [int(i) for i in np.nonzero(lad.held)[0]],
+            "selection_s": t_sel,
+        }
+    )
     result.init["working_distance"] = wd
     result.timing["selection_s"] = t_sel
     result.timing["total_s"] = time.perf_counter() - t_start

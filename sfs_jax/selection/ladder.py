@@ -95,12 +95,22 @@ class Ladder:
         cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"stages": list(stages)})})
         t0 = time.perf_counter()
         try:
-            self.last_result = fit_inputs(self.whole, cfg, log=self.log,
-                                         init_params=uncrop_params(template, self.box, self.whole.shape))
+            self.last_result = fit_inputs(
+                self.whole, cfg, log=self.log, init_params=uncrop_params(template, self.box, self.whole.shape)
+            )
         except FitError:  # no finite energy: scored as a diverged fit, which the ladder drops
             nan = float("nan")
-            return template, Rung(model_name(model), dict(model), count_parameters(model, template, self.train.mask),
-                                  nan, nan, nan, time.perf_counter() - t0, False, note)
+            return template, Rung(
+                model_name(model),
+                dict(model),
+                count_parameters(model, template, self.train.mask),
+                nan,
+                nan,
+                nan,
+                time.perf_counter() - t0,
+                False,
+                note,
+            )
         params = crop_params(self.last_result.params, self.box)
         names = tuple(dict.fromkeys(n for s in stages for n in s.free))
         problem = self._problem(model, params, names)
@@ -126,7 +136,9 @@ class Ladder:
         cost, held, bic, p = self._score(model, params, problem, {}, l2=l2)
         return Rung(model_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
 
-    def start_choice(self, simple: dict, simple_params, rich: dict, rich_params, what_simple: str, what_rich: str) -> bool:
+    def start_choice(
+        self, simple: dict, simple_params, rich: dict, rich_params, what_simple: str, what_rich: str
+    ) -> bool:
         """Two albedo models at the start, each projected there and scored by squared residuals
         (:meth:`projected`): whether the richer one pays.  Both become rungs; the chosen one's
         note says so."""
@@ -153,8 +165,7 @@ class Ladder:
         t0 = time.perf_counter()
         names = tuple(n for n in free_names if n not in SHAPE_PROBES)
         problem = self._problem(model, template, names)
-        free0 = {n: jnp.mean(problem.init_raw[n]) if n.startswith("light_") else problem.init_raw[n]
-                 for n in names}
+        free0 = {n: jnp.mean(problem.init_raw[n]) if n.startswith("light_") else problem.init_raw[n] for n in names}
         free0.update({n: jnp.zeros((), template.depth.dtype) for n in free_names if n in SHAPE_PROBES})
         # one or two shared values: 20 steps settle them, or show they drift to the simpler
         # model's boundary (a falloff exponent or radius shrinking to 0), which is the answer
@@ -163,12 +174,15 @@ class Ladder:
         a, _, _ = project_albedo_jit(params, problem)
         params = with_albedo(params, a)
         if self.log:
-            self.log(f"  probe {model_name(model):<22} {', '.join(free_names)} free, shape held, albedo projected: "
-                     f"{int(steps)} steps")
+            self.log(
+                f"  probe {model_name(model):<22} {', '.join(free_names)} free, shape held, albedo projected: "
+                f"{int(steps)} steps"
+            )
         # scored with the projected albedo in place (the template's albedo is the last fit's)
         problem = self._problem(model, params, names)
-        cost, held, bic, p = self._score(model, params, problem, {n: problem.init_raw[n] for n in names},
-                                         extra_parameters=len(free_names))
+        cost, held, bic, p = self._score(
+            model, params, problem, {n: problem.init_raw[n] for n in names}, extra_parameters=len(free_names)
+        )
         return params, Rung(model_name(model), dict(model), p, cost, held, bic, time.perf_counter() - t0, False, note)
 
     def last_kept(self) -> Rung:
@@ -209,10 +223,15 @@ def model_name(model: dict) -> str:
 
 
 def config_for(cfg: Config, model: dict) -> Config:
-    m = cfg.model.model_copy(update={"light": "data", "reflectance": model["reflectance"],
-                                     "specular": model.get("specular", "global"),
-                                     "albedo": model.get("albedo", "per_pixel"),
-                                     "albedo_colour": model.get("albedo_colour", "rgb")})
+    m = cfg.model.model_copy(
+        update={
+            "light": "data",
+            "reflectance": model["reflectance"],
+            "specular": model.get("specular", "global"),
+            "albedo": model.get("albedo", "per_pixel"),
+            "albedo_colour": model.get("albedo_colour", "rgb"),
+        }
+    )
     return cfg.model_copy(update={"model": m})
 
 
@@ -243,9 +262,11 @@ def fmt(x) -> str:
 
 
 def rung_line(r: Rung) -> str:
-    return (f"  ladder {r.name:<32} params {r.parameters:7d}  train cost {fmt(r.train_cost)}  "
-            f"held-out {fmt(r.held_out_error)}  BIC {fmt(r.bic)}  {r.seconds:6.1f} s  "
-            f"{'KEPT' if r.kept else '    '}  {r.note}")
+    return (
+        f"  ladder {r.name:<32} params {r.parameters:7d}  train cost {fmt(r.train_cost)}  "
+        f"held-out {fmt(r.held_out_error)}  BIC {fmt(r.bic)}  {r.seconds:6.1f} s  "
+        f"{'KEPT' if r.kept else '    '}  {r.note}"
+    )
 
 
 def ladder_table(ladder: list[dict]) -> str:

@@ -22,10 +22,31 @@ from ..render import SceneParams, as_channels, render
 from ..scene import Scene
 from ..solvers.dense import dense_levenberg_marquardt
 
-__all__ = ["DEPTH_SCALE", "PROBE_STEPS", "PROBE_VARIABLES", "RELIEF", "RUNG_VARIABLES", "SHAPE_PROBES",
-           "SPOT_EXPONENT_INIT", "count_parameters", "directional_deviation", "held_out_error", "held_out_images",
-           "probe_params", "project_albedo", "project_albedo_jit", "projected_residuals", "render_jit", "richer_lights", "solve_projected",
-           "specular_material", "surface_centre", "with_albedo", "with_relief", "without_images"]
+__all__ = [
+    "DEPTH_SCALE",
+    "PROBE_STEPS",
+    "PROBE_VARIABLES",
+    "RELIEF",
+    "RUNG_VARIABLES",
+    "SHAPE_PROBES",
+    "SPOT_EXPONENT_INIT",
+    "count_parameters",
+    "directional_deviation",
+    "held_out_error",
+    "held_out_images",
+    "probe_params",
+    "project_albedo",
+    "project_albedo_jit",
+    "projected_residuals",
+    "render_jit",
+    "richer_lights",
+    "solve_projected",
+    "specular_material",
+    "surface_centre",
+    "with_albedo",
+    "with_relief",
+    "without_images",
+]
 
 #: the light parameters each light rung frees in its full fit
 RUNG_VARIABLES = {
@@ -109,13 +130,15 @@ def richer_lights(lights, rung: str, centre, radius_init: float = 0.1):
     if rung == "spot":
         axis = centre[None, :] - lights.position
         k = lights.intensity.shape[0]
-        fall = L.PowerFalloff(axis, jnp.full((k,), SPOT_EXPONENT_INIT, dtype), jnp.full((k,), -1.0, dtype),
-                              jnp.full((k,), 0.02, dtype))
+        fall = L.PowerFalloff(
+            axis, jnp.full((k,), SPOT_EXPONENT_INIT, dtype), jnp.full((k,), -1.0, dtype), jnp.full((k,), 0.02, dtype)
+        )
         return eqx.tree_at(lambda li: li.falloff, lights, fall)
     if rung == "sphere":
         k = lights.intensity.shape[0]
-        return L.SphereLight(lights.position, jnp.full((k,), radius_init, dtype), lights.intensity,
-                             lights.attenuation, lights.falloff)
+        return L.SphereLight(
+            lights.position, jnp.full((k,), radius_init, dtype), lights.intensity, lights.attenuation, lights.falloff
+        )
     raise ValueError(rung)
 
 
@@ -169,7 +192,9 @@ def project_albedo(params: SceneParams, problem) -> tuple:
     ``albedo_per_pixel`` False) sums over the pixels too, and a grey albedo of colour images
     (``params`` with an (H, W) albedo) over the channels.  Returns (a*, A, B)."""
     mat = params.material
-    at = lambda v: eqx.tree_at(lambda p: p.material.albedo, params, jnp.broadcast_to(v, jnp.shape(mat.albedo)).astype(mat.albedo.dtype))
+    at = lambda v: eqx.tree_at(
+        lambda p: p.material.albedo, params, jnp.broadcast_to(v, jnp.shape(mat.albedo)).astype(mat.albedo.dtype)
+    )
     I = problem.images
     B = as_channels(render(at(0.0), problem.camera, problem.mask, problem.visibility), I)
     A = as_channels(render(at(1.0), problem.camera, problem.mask, problem.visibility), I) - B
@@ -180,7 +205,15 @@ def project_albedo(params: SceneParams, problem) -> tuple:
     num, den = jnp.sum(w * A * (I - B), axes), jnp.sum(w * A * A, axes)
     shape = jnp.shape(mat.albedo) if grey else A.shape[1:]
     a = jnp.broadcast_to(num / jnp.maximum(den, 1e-20), shape)
-    return jnp.where(jnp.broadcast_to(den, shape) > 0, jnp.clip(a, 1e-4, None), jnp.asarray(mat.albedo) * jnp.ones(shape, a.dtype)), A, B
+    return (
+        jnp.where(
+            jnp.broadcast_to(den, shape) > 0,
+            jnp.clip(a, 1e-4, None),
+            jnp.asarray(mat.albedo) * jnp.ones(shape, a.dtype),
+        ),
+        A,
+        B,
+    )
 
 
 #: most LM steps of a probe

@@ -76,8 +76,9 @@ def jaxopt_least_squares(free0: dict, problem: Problem, max_steps: int, rtol: fl
     """jaxopt's Levenberg–Marquardt (matrix-free) on the flattened residuals; returns (value
     like ``free0``, steps, ``"successful"`` or ``"max_steps_reached"``)."""
     x0, unravel, fun = flatten_residuals(residuals, free0)
-    lm = jaxopt.LevenbergMarquardt(residual_fun=fun, maxiter=max_steps, tol=atol, xtol=rtol, gtol=atol,
-                                   materialize_jac=False, jit=True)
+    lm = jaxopt.LevenbergMarquardt(
+        residual_fun=fun, maxiter=max_steps, tol=atol, xtol=rtol, gtol=atol, materialize_jac=False, jit=True
+    )
 
     @jax.jit
     def run(x0, problem):
@@ -96,8 +97,12 @@ class StepPrinter(eqx.Module):
     name: str = eqx.field(static=True)
 
     def __call__(self, **kw):
-        jax.debug.print(self.name + " step {s}: cost {c:.6e}  step size {ss:.3g}", s=kw["num_steps"][1],
-                        c=kw["loss_last_accepted_step"][1], ss=kw["step_size"][1])
+        jax.debug.print(
+            self.name + " step {s}: cost {c:.6e}  step size {ss:.3g}",
+            s=kw["num_steps"][1],
+            c=kw["loss_last_accepted_step"][1],
+            ss=kw["step_size"][1],
+        )
 
 
 # --------------------------------------------------------------------------- compile cache

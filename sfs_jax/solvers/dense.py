@@ -31,8 +31,9 @@ from .backends import flatten_residuals
 __all__ = ["dense_levenberg_marquardt"]
 
 
-def dense_levenberg_marquardt(fn: Callable, x0, args, max_steps: int, rtol: float = 1e-5,
-                              atol: float = 1e-7, lambda0: float = 1e-3):
+def dense_levenberg_marquardt(
+    fn: Callable, x0, args, max_steps: int, rtol: float = 1e-5, atol: float = 1e-7, lambda0: float = 1e-3
+):
     """Minimise Σ fn(x, args)² over the pytree ``x`` (few elements) from ``x0``; returns
     (x, number of steps).  Jittable; ``max_steps`` must be static under jit."""
     v0, unravel, flat = flatten_residuals(fn, x0)

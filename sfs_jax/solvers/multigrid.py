@@ -289,8 +289,7 @@ def build_hierarchy(fine_stencil, fine_mask, num_levels: int, omega=0.6, fine_in
     # diagonal in a near-light fit with albedo free)
     jitter = max(8 * float(jnp.finfo(dtype).eps), 1e-12) * jnp.mean(jnp.diagonal(A)) + jnp.finfo(dtype).tiny
     chol = jnp.linalg.cholesky(A + jitter * jnp.eye(n, dtype=dtype))
-    return Hierarchy(tuple(levels), jnp.where(jnp.isfinite(chol), chol, 0.0), mflat.astype(dtype),
-                     jnp.stack(omegas))
+    return Hierarchy(tuple(levels), jnp.where(jnp.isfinite(chol), chol, 0.0), mflat.astype(dtype), jnp.stack(omegas))
 
 
 def _smooth(S, inv, m, x, b, omega, sweeps):

@@ -105,8 +105,15 @@ class SparseJacobian:
     ``probes`` random perturbations of x0 (relative size ``probe_scale``) find the pattern;
     ``check`` compares jac(x)·ξ with a JVP and raises ``ValueError`` if they differ."""
 
-    def __init__(self, free0: dict, problem: Problem, probes: int = 2, probe_scale: float = 1e-2,
-                 seed: int = 0, check: bool = True):
+    def __init__(
+        self,
+        free0: dict,
+        problem: Problem,
+        probes: int = 2,
+        probe_scale: float = 1e-2,
+        seed: int = 0,
+        check: bool = True,
+    ):
         x0, unravel, fun = flatten_residuals(residuals, free0)
         self.x0, self.unravel, self.problem = x0, unravel, problem
         self.dtype = x0.dtype
@@ -115,8 +122,9 @@ class SparseJacobian:
         n_fields, n_colours = pixel_col.shape[0], 9 * pixel_col.shape[0] + global_cols.size
         layout, m = _row_layout(problem, free0)
         self.shape = (m, x0.size)
-        dense_rows = np.concatenate([np.arange(o, o + int(np.prod(s))) for o, s, p in layout if p is None] or
-                                    [np.zeros(0, np.int64)])
+        dense_rows = np.concatenate(
+            [np.arange(o, o + int(np.prod(s))) for o, s, p in layout if p is None] or [np.zeros(0, np.int64)]
+        )
 
         @eqx.filter_jit
         def compressed(x, problem, col_colour):
@@ -135,8 +143,10 @@ class SparseJacobian:
 
         # ---- the pattern: offsets and global columns seen anywhere, rows alive by construction
         rng = np.random.default_rng(seed)
-        points = [x0] + [x0 + jnp.asarray(probe_scale * (1.0 + np.abs(np.asarray(x0))) * rng.standard_normal(x0.size),
-                                          self.dtype) for _ in range(probes)]
+        points = [x0] + [
+            x0 + jnp.asarray(probe_scale * (1.0 + np.abs(np.asarray(x0))) * rng.standard_normal(x0.size), self.dtype)
+            for _ in range(probes)
+        ]
         jcs = [np.asarray(self._compressed(p)[0]) for p in points]
         mask = np.asarray(problem.mask, bool)
         h, w = hw
@@ -158,8 +168,10 @@ class SparseJacobian:
                     inside = (tv >= 0) & (tv < h) & (tu >= 0) & (tu < w)
                     colour = 9 * f + 3 * (tv % 3) + tu % 3  # (H, W)
                     for c in range(trail):
-                        seen = any(np.any(np.take_along_axis(b[:, :, :, :, c], colour[None, None], 0)[0][:, inside] != 0)
-                                   for b in blocks)
+                        seen = any(
+                            np.any(np.take_along_axis(b[:, :, :, :, c], colour[None, None], 0)[0][:, inside] != 0)
+                            for b in blocks
+                        )
                         if not seen:
                             continue
                         keep = alive & inside[None]
@@ -182,7 +194,9 @@ class SparseJacobian:
             rows.append(np.full(x0.size, r))
             cols.append(np.arange(x0.size))
             src.append(nc + i * x0.size + np.arange(x0.size))
-        rows, cols, src = (np.concatenate(z).astype(np.int64) if z else np.zeros(0, np.int64) for z in (rows, cols, src))
+        rows, cols, src = (
+            np.concatenate(z).astype(np.int64) if z else np.zeros(0, np.int64) for z in (rows, cols, src)
+        )
         order = np.lexsort((cols, rows))
         rows, cols, src = rows[order], cols[order], src[order]
         sparse = src < nc
@@ -215,16 +229,19 @@ class SparseJacobian:
     def _check(self, x, rng):
         """jac(x)·ξ must equal the JVP J(x)·ξ, else some residual reaches beyond the stencil."""
         xi = rng.standard_normal(self.shape[1])
-        _, ref = jax.jvp(lambda xx: self._fun(xx, self.problem), (jnp.asarray(x, self.dtype),),
-                         (jnp.asarray(xi, self.dtype),))
+        _, ref = jax.jvp(
+            lambda xx: self._fun(xx, self.problem), (jnp.asarray(x, self.dtype),), (jnp.asarray(xi, self.dtype),)
+        )
         ref = np.asarray(ref, np.float64)
         got = self.jac(x) @ xi
         tol = np.sqrt(np.finfo(self.dtype).eps) * max(np.max(np.abs(ref)), np.finfo(self.dtype).tiny)
         err = np.max(np.abs(got - ref)) if ref.size else 0.0
         if not err <= tol:
-            raise ValueError(f"the coloured sparse Jacobian differs from a JVP by {err:.3g} (> {tol:.3g}): some "
-                             "residual depends on pixels beyond the 3x3 neighbourhood or on a global sum; "
-                             "use another fit.solver")
+            raise ValueError(
+                f"the coloured sparse Jacobian differs from a JVP by {err:.3g} (> {tol:.3g}): some "
+                "residual depends on pixels beyond the 3x3 neighbourhood or on a global sum; "
+                "use another fit.solver"
+            )
 
 
 def scipy_least_squares(free0: dict, problem: Problem, max_steps: int, rtol: float):
@@ -235,7 +252,16 @@ def scipy_least_squares(free0: dict, problem: Problem, max_steps: int, rtol: flo
     step, accepted or not, plus the start — what optimistix counts as ``max_steps``).
     Returns (value like ``free0``, residual evaluations, ``"successful"`` or scipy's message)."""
     J = SparseJacobian(free0, problem)
-    res = least_squares(J.fun, np.asarray(J.x0, np.float64), jac=J.jac, method="trf", x_scale="jac",
-                        tr_solver="lsmr", ftol=rtol, xtol=rtol, max_nfev=max_steps + 1)
+    res = least_squares(
+        J.fun,
+        np.asarray(J.x0, np.float64),
+        jac=J.jac,
+        method="trf",
+        x_scale="jac",
+        tr_solver="lsmr",
+        ftol=rtol,
+        xtol=rtol,
+        max_nfev=max_steps + 1,
+    )
     value = J.unravel(jnp.asarray(res.x, J.dtype))
     return value, int(res.nfev), "successful" if res.success else str(res.message)

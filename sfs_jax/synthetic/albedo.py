@@ -19,7 +19,15 @@ def uniform_albedo(height: int, width: int, value: float = 0.7, channels: int | 
     return a if t is None else a[..., None] * t
 
 
-def blob_albedo(height: int, width: int, rng=None, num_blobs: int = 10, low: float = 0.3, high: float = 0.9, channels: int | None = None):
+def blob_albedo(
+    height: int,
+    width: int,
+    rng=None,
+    num_blobs: int = 10,
+    low: float = 0.3,
+    high: float = 0.9,
+    channels: int | None = None,
+):
     """Smooth random albedo: a sum of random Gaussian blobs on the pixel grid rescaled to
     [low, high]; each channel an independent draw."""
     rng = np.random.default_rng(0) if rng is None else rng
@@ -38,7 +46,15 @@ def blob_albedo(height: int, width: int, rng=None, num_blobs: int = 10, low: flo
     return one() if channels is None else np.stack([one() for _ in range(channels)], -1)
 
 
-def checker_albedo(height: int, width: int, squares: int = 8, low: float = 0.3, high: float = 0.8, channels: int | None = None, rng=None):
+def checker_albedo(
+    height: int,
+    width: int,
+    squares: int = 8,
+    low: float = 0.3,
+    high: float = 0.8,
+    channels: int | None = None,
+    rng=None,
+):
     """Checkerboard of ``squares`` × ``squares`` cells alternating between ``low`` and ``high``."""
     v, u = np.mgrid[0:height, 0:width]
     cell = ((u * squares) // width + (v * squares) // height) % 2

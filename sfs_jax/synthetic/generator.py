@@ -85,7 +85,9 @@ def make_scene(
     visibility = cast_shadows(camera, surf.depth, surf.mask, lights) if shadows else None
 
     params = SceneParams(jnp.asarray(surf.depth), material, lights, jnp.ones(num_lights))
-    clean = np.asarray(render(params, camera, jnp.asarray(surf.mask), None if visibility is None else jnp.asarray(visibility)))
+    clean = np.asarray(
+        render(params, camera, jnp.asarray(surf.mask), None if visibility is None else jnp.asarray(visibility))
+    )
     images = add_noise(clean, noise, noise_kind, np.random.default_rng(seeds[2]))
 
     meta = {
@@ -116,9 +118,14 @@ def make_scene(
         camera=camera,
         lights=lights,
         valid=None,
-        truth=Truth(depth=cast(surf.depth), normals=cast(surf.normals), albedo=cast(a_map),
-                    specular=None if lobe == "none" else np.full((h, w), specular, dtype),
-                    visibility=cast(visibility), material=material),
+        truth=Truth(
+            depth=cast(surf.depth),
+            normals=cast(surf.normals),
+            albedo=cast(a_map),
+            specular=None if lobe == "none" else np.full((h, w), specular, dtype),
+            visibility=cast(visibility),
+            material=material,
+        ),
         name=f"synthetic_{scene}",
         meta=meta,
     )

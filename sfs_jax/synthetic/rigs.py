@@ -17,7 +17,9 @@ def _unit(v):
 LIGHT_KINDS = ("point", "spot", "directional", "sphere", "disc")
 
 
-def ring_positions(num_lights: int, distance: float, polar_deg: float, target=(0.0, 0.0, OBJECT_DEPTH), azimuth0_deg: float = 0.0):
+def ring_positions(
+    num_lights: int, distance: float, polar_deg: float, target=(0.0, 0.0, OBJECT_DEPTH), azimuth0_deg: float = 0.0
+):
     """Positions (K, 3) on a ring around the optical axis, ``distance`` from ``target`` at polar
     angle a from the axis pointing back to the camera:
         P_k = target + distance · (sin a cos φ_k, -sin a sin φ_k, -cos a),  φ_k = φ0 + 360°·k/K

@@ -41,7 +41,12 @@ def _sample_depth(depth, mask, u, v):
     u1, v1 = np.minimum(u0 + 1, w - 1), np.minimum(v0 + 1, h - 1)
     fu, fv = np.clip(uc - u0, 0, 1), np.clip(vc - v0, 0, 1)
     num, den = np.zeros_like(uc), np.zeros_like(uc)
-    for vv, uu, wt in ((v0, u0, (1 - fu) * (1 - fv)), (v0, u1, fu * (1 - fv)), (v1, u0, (1 - fu) * fv), (v1, u1, fu * fv)):
+    for vv, uu, wt in (
+        (v0, u0, (1 - fu) * (1 - fv)),
+        (v0, u1, fu * (1 - fv)),
+        (v1, u0, (1 - fu) * fv),
+        (v1, u1, fu * fv),
+    ):
         m = mask[vv, uu] * wt
         num += m * depth[vv, uu]
         den += m

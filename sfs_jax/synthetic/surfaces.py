@@ -164,7 +164,11 @@ def gaussian_heightfield(
     """A square patch |X|, |Y| ≤ extent of the surface Z = z0 - h(X, Y), h a sum of Gaussians
     (positive h comes towards the camera).  ``bumps`` (n, 4) rows (x, y, sigma, amplitude), or
     random ones from ``seed``.  Normal: -(h_x, h_y, 1)/|(h_x, h_y, 1)|, from the analytic gradient."""
-    bumps = random_bumps(np.random.default_rng(seed), num_bumps, amplitude, extent) if bumps is None else np.asarray(bumps, np.float64)
+    bumps = (
+        random_bumps(np.random.default_rng(seed), num_bumps, amplitude, extent)
+        if bumps is None
+        else np.asarray(bumps, np.float64)
+    )
     o, d = camera_rays(camera, height, width)
     reach = float(np.abs(bumps[:, 3]).sum()) + 1e-3
 
@@ -181,7 +185,9 @@ def gaussian_heightfield(
 
 def vase_profile(s):
     """Default vase radius ρ(s) over s ∈ [-1, 1] (top to bottom): a neck above a belly."""
-    return 0.5 + 0.18 * np.sin(2.4 * s + 0.9) + 0.05 * np.cos(5.0 * s), 0.18 * 2.4 * np.cos(2.4 * s + 0.9) - 0.25 * np.sin(5.0 * s)
+    return 0.5 + 0.18 * np.sin(2.4 * s + 0.9) + 0.05 * np.cos(5.0 * s), 0.18 * 2.4 * np.cos(
+        2.4 * s + 0.9
+    ) - 0.25 * np.sin(5.0 * s)
 
 
 def vase_depth(

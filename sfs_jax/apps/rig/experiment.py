@@ -112,12 +112,24 @@ def rig_fit_scene(rig: RigConfig, data_lights: list, model_lights: list | None =
         raise ValueError("the fitted light model must be of one light class")
     stacked = L.stack([_scaled(m, s) for m in model])
     a = rig.analysis
-    cfg = config_from_dict({"model": {"light": "data", "reflectance": "lambert"},
-                            "fit": {"solver": a.solver, "max_steps": a.max_steps, "multigrid": 0,
-                                    "init_depth": stated_median_depth(rig)},
-                            "loss": {"data": "l2"}}, "rig analysis")
-    truth = Truth(depth=surf.depth.astype(np.float32), normals=surf.normals.astype(np.float32),
-                  albedo=np.full(surf.mask.shape, a.albedo, np.float32))
+    cfg = config_from_dict(
+        {
+            "model": {"light": "data", "reflectance": "lambert"},
+            "fit": {
+                "solver": a.solver,
+                "max_steps": a.max_steps,
+                "multigrid": 0,
+                "init_depth": stated_median_depth(rig),
+            },
+            "loss": {"data": "l2"},
+        },
+        "rig analysis",
+    )
+    truth = Truth(
+        depth=surf.depth.astype(np.float32),
+        normals=surf.normals.astype(np.float32),
+        albedo=np.full(surf.mask.shape, a.albedo, np.float32),
+    )
     scene = Scene(images=images, mask=surf.mask, camera=cam, lights=stacked, truth=truth, name="rig_sphere").validate()
     return scene, cfg
 
@@ -133,10 +145,15 @@ def point_fit_error(rig: RigConfig, data_lights: list, model_lights: list | None
     scene, cfg = rig_fit_scene(rig, data_lights, model_lights, rendered)
     res = fit_scene(scene, cfg, log=None)
     m = res.metrics
-    return {"mean_deg": m["model_mean_angular_error_deg"], "median_deg": m["model_median_angular_error_deg"],
-            "mean_vs_analytic_deg": m["mean_angular_error_deg"],
-            "steps": int(sum(r.steps for r in res.stages)), "fit_s": res.timing["fit_s"],
-            "compile_s": res.timing["compile_s"], "total_s": res.timing["total_s"]}
+    return {
+        "mean_deg": m["model_mean_angular_error_deg"],
+        "median_deg": m["model_median_angular_error_deg"],
+        "mean_vs_analytic_deg": m["mean_angular_error_deg"],
+        "steps": int(sum(r.steps for r in res.stages)),
+        "fit_s": res.timing["fit_s"],
+        "compile_s": res.timing["compile_s"],
+        "total_s": res.timing["total_s"],
+    }
 
 
 def analyse_rig(rig: RigConfig, log=print) -> dict:
@@ -157,13 +174,23 @@ def analyse_rig(rig: RigConfig, log=print) -> dict:
         eff, info = effective_point_light(area, vol)
         effective.append(eff)
         entries.append(effective_light_entry(area, eff, info))
-        per_light.append({"index": i, "type": light_kind(area), "radius": area_radius(area),
-                          "distance": float(np.linalg.norm(np.asarray(area.position) - centre)), **dev,
-                          "effective_rms": info["effective_rms"], "naive_rms": info["naive_rms"]})
+        per_light.append(
+            {
+                "index": i,
+                "type": light_kind(area),
+                "radius": area_radius(area),
+                "distance": float(np.linalg.norm(np.asarray(area.position) - centre)),
+                **dev,
+                "effective_rms": info["effective_rms"],
+                "naive_rms": info["naive_rms"],
+            }
+        )
     t_dev = time.perf_counter() - t0
     if log:
-        log(f"deviation and effective lights of {len(lights)} lights in {t_dev:.1f} s; fitting a "
-            f"{rig.camera.size}x{rig.camera.size} sphere ...")
+        log(
+            f"deviation and effective lights of {len(lights)} lights in {t_dev:.1f} s; fitting a "
+            f"{rig.camera.size}x{rig.camera.size} sphere ..."
+        )
     rendered = render_rig_sphere(rig, lights)
     fits = {"point": point_fit_error(rig, lights, rendered=rendered)}
     classes = {type(l) for l in lights}

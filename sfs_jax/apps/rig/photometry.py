@@ -54,8 +54,10 @@ def rig_lights(rig: RigConfig) -> list:
     if rig.ring is not None:
         r = rig.ring
         pos = ring_positions(r.num_lights, r.distance, r.polar_deg, (0.0, 0.0, rig.object.distance), r.azimuth0_deg)
-        specs = [dict(type=r.type, position=p, radius=r.radius, intensity=r.intensity, axis=None, falloff=r.falloff)
-                 for p in pos]
+        specs = [
+            dict(type=r.type, position=p, radius=r.radius, intensity=r.intensity, axis=None, falloff=r.falloff)
+            for p in pos
+        ]
     else:
         specs = [l.model_dump() for l in rig.lights]
     out = []
@@ -131,19 +133,24 @@ def deviation_summary(area, point, points) -> dict:
     d = np.linalg.norm(np.asarray(point.position) - points, axis=-1)
     sig = float(np.arcsin(min(area_radius(area) / d.min(), 1.0)))
     om, ps = normal_angles(sig)
-    e_a, e_p, e_f = (np.asarray(x, np.float64) for x in deviation_samples(area, point, jnp.asarray(points),
-                                                                            jnp.asarray(om), jnp.asarray(ps)))
+    e_a, e_p, e_f = (
+        np.asarray(x, np.float64)
+        for x in deviation_samples(area, point, jnp.asarray(points), jnp.asarray(om), jnp.asarray(ps))
+    )
     absdev = np.abs(e_a - e_p) / e_f[:, None, None]
     rel = np.asarray(relative_deviation(e_a, e_p, e_f[:, None, None]))
     near = int(np.argmin(d))
-    return {"worst_of_facing": float(absdev.max()),
-            "worst_relative_60deg": float(np.abs(rel[:, :, om <= np.radians(60.0) + 1e-9]).max()),
-            "axis_relative": float(rel[near, 0, 0]),
-            "r_over_d": float(area_radius(area) / d.min())}
+    return {
+        "worst_of_facing": float(absdev.max()),
+        "worst_relative_60deg": float(np.abs(rel[:, :, om <= np.radians(60.0) + 1e-9]).max()),
+        "axis_relative": float(rel[near, 0, 0]),
+        "r_over_d": float(area_radius(area) / d.min()),
+    }
 
 
-def line_deviation_map(area, point, centre, half_extent: float, num_positions: int = 25, num_angles: int = 46,
-                       omegas=None):
+def line_deviation_map(
+    area, point, centre, half_extent: float, num_positions: int = 25, num_angles: int = 46, omegas=None
+):
     """The deviation chart of one light: δ (:func:`relative_deviation`) over ω × positions on
     the line from the light through ``centre``, ±``half_extent`` about it (near to far), at the
     azimuth of largest |δ|.  ``omegas`` (radians) default:
@@ -157,8 +164,10 @@ def line_deviation_map(area, point, centre, half_extent: float, num_positions: i
     sig = float(np.arcsin(min(area_radius(area) / d.min(), 1.0)))
     om, ps = normal_angles(sig, num_angles)
     om = om if omegas is None else np.asarray(omegas, np.float64)
-    e_a, e_p, e_f = (np.asarray(x, np.float64) for x in deviation_samples(area, point, jnp.asarray(pts),
-                                                                            jnp.asarray(om), jnp.asarray(ps)))
+    e_a, e_p, e_f = (
+        np.asarray(x, np.float64)
+        for x in deviation_samples(area, point, jnp.asarray(pts), jnp.asarray(om), jnp.asarray(ps))
+    )
     rel = np.asarray(relative_deviation(e_a, e_p, e_f[:, None, None]))
     pick = np.argmax(np.abs(rel), axis=1)  # (Pn, W) azimuth index
     worst = np.take_along_axis(rel, pick[:, None, :], axis=1)[:, 0, :]

@@ -29,8 +29,10 @@ def verdict(report: dict) -> str:
     dev = 100.0 * report["worst_deviation_of_facing"]
     err = report["fit"]["point"]["mean_deg"]
     if err < tol:
-        return (f"A point light is accurate enough here: worst irradiance deviation {dev:.2g}% of the facing "
-                f"irradiance, point-model fit error {err:.2f}° (< {tol:g}°).")
+        return (
+            f"A point light is accurate enough here: worst irradiance deviation {dev:.2g}% of the facing "
+            f"irradiance, point-model fit error {err:.2f}° (< {tol:g}°)."
+        )
     kinds = sorted({r["type"] for r in report["lights"] if r["type"] != "point"})
     fits = report["fit"]
     eff = fits.get("effective_point", {}).get("mean_deg")
@@ -41,22 +43,31 @@ def verdict(report: dict) -> str:
     if area is not None:
         alt.append(f"model.light: {'/'.join(kinds)} (area-model fit error {area:.2f}°)")
     elif not alt:
-        alt.append(f"model.light: {'/'.join(kinds)}" if len(kinds) == 1 else
-                   f"area-light models ({'/'.join(kinds)}; the fitter takes one light class, so fit them apart)")
-    return (f"A point light is not accurate enough here: point-model fit error {err:.2f}° (≥ {tol:g}°), worst "
-            f"irradiance deviation {dev:.2g}% of the facing irradiance; use " + " or ".join(alt) + " instead.")
+        alt.append(
+            f"model.light: {'/'.join(kinds)}"
+            if len(kinds) == 1
+            else f"area-light models ({'/'.join(kinds)}; the fitter takes one light class, so fit them apart)"
+        )
+    return (
+        f"A point light is not accurate enough here: point-model fit error {err:.2f}° (≥ {tol:g}°), worst "
+        f"irradiance deviation {dev:.2g}% of the facing irradiance; use " + " or ".join(alt) + " instead."
+    )
 
 
 def format_table(report: dict) -> str:
     """The short table ``sfs-jax rig`` prints: one row per light, then the fit errors."""
     rows = ["light  type    R/d     worst dev   rel dev ω≤60°  effective-point mismatch (rms, naive → effective)"]
     for r in report["lights"]:
-        rows.append(f"{r['index']:5d}  {r['type']:<6}  {r['r_over_d']:.4f}  {100 * r['worst_of_facing']:8.3f}%  "
-                    f"{100 * r['worst_relative_60deg']:10.3f}%    {100 * r['naive_rms']:.3f}% → {100 * r['effective_rms']:.3f}%")
+        rows.append(
+            f"{r['index']:5d}  {r['type']:<6}  {r['r_over_d']:.4f}  {100 * r['worst_of_facing']:8.3f}%  "
+            f"{100 * r['worst_relative_60deg']:10.3f}%    {100 * r['naive_rms']:.3f}% → {100 * r['effective_rms']:.3f}%"
+        )
     for name, f in report["fit"].items():
         if "mean_deg" in f:
-            rows.append(f"{name + '-model fit':<24} mean normal error {f['mean_deg']:.3f}° (median {f['median_deg']:.3f}°, "
-                        f"{f['steps']} LM steps, fit {f['fit_s']:.2f} s, compile {f['compile_s']:.1f} s)")
+            rows.append(
+                f"{name + '-model fit':<24} mean normal error {f['mean_deg']:.3f}° (median {f['median_deg']:.3f}°, "
+                f"{f['steps']} LM steps, fit {f['fit_s']:.2f} s, compile {f['compile_s']:.1f} s)"
+            )
         else:
             rows.append(f"{name + '-model fit':<24} skipped: {f['skipped']}")
     return "\n".join(rows)
@@ -67,13 +78,21 @@ def effective_light_entry(area, eff, info: dict) -> dict:
     (position, intensity, attenuation, axis, falloff) of the effective point light ``eff``
     (:func:`~sfs_jax.lights.effective.effective_point_light`) plus the area light it stands for
     and the remaining mismatch ``info``."""
-    return {"position": np.asarray(eff.position).tolist(), "intensity": float(eff.intensity),
-            "attenuation": np.asarray(eff.attenuation).tolist(), "axis": np.asarray(eff.falloff.axis).tolist(),
-            "falloff": float(eff.falloff.exponent),
-            "area_light": {"type": light_kind(area), "position": np.asarray(area.position).tolist(),
-                           "radius": area_radius(area), "intensity": float(area.intensity)},
-            "offset": (np.asarray(eff.position) - np.asarray(area.position)).tolist(),
-            "mismatch": info}
+    return {
+        "position": np.asarray(eff.position).tolist(),
+        "intensity": float(eff.intensity),
+        "attenuation": np.asarray(eff.attenuation).tolist(),
+        "axis": np.asarray(eff.falloff.axis).tolist(),
+        "falloff": float(eff.falloff.exponent),
+        "area_light": {
+            "type": light_kind(area),
+            "position": np.asarray(area.position).tolist(),
+            "radius": area_radius(area),
+            "intensity": float(area.intensity),
+        },
+        "offset": (np.asarray(eff.position) - np.asarray(area.position)).tolist(),
+        "mismatch": info,
+    }
 
 
 # --------------------------------------------------------------------------- chart and files
@@ -111,9 +130,9 @@ def plot_deviation(path, panels: list, title: str = "", ncols: int = 2):
             ax.set_yscale("log")
         ax.tick_params(labelsize=7)
         ax.set_title(label, fontsize=8)
-    for ax in axes[len(panels):]:
+    for ax in axes[len(panels) :]:
         ax.set_visible(False)
-    cb = fig.colorbar(im, ax=list(axes[:len(panels)]), shrink=0.9)
+    cb = fig.colorbar(im, ax=list(axes[: len(panels)]), shrink=0.9)
     cb.set_label("δ = (E_area − E_point)/E_point (%)\nbeyond ω = 90°: (E_area − E_point)/E_facing", fontsize=8)
     if title:
         fig.suptitle("\n".join(textwrap.wrap(title, 110)), fontsize=8)
@@ -167,12 +186,16 @@ def write_rig_outputs(report: dict, out_dir, overwrite: bool = False) -> Path:
     clean = {k: v for k, v in report.items() if not k.startswith("_")}
     with atomic_output_dir(out_dir, overwrite) as d:
         write_json(d / "rig_report.json", clean)
-        write_json(d / "effective_lights.json", {
-            "frame": "opencv camera frame: x right, y down, z forward; lengths in scene units",
-            "note": "point lights that best mimic each area light over the object's working volume; the 'lights' "
-                    "entries use the light-file keys of sfs_jax.io.folder (att = a + b r + c r^2, falloff exponent "
-                    "of max(-l.S, 0)^e about axis S)",
-            "lights": report["_effective"]})
+        write_json(
+            d / "effective_lights.json",
+            {
+                "frame": "opencv camera frame: x right, y down, z forward; lengths in scene units",
+                "note": "point lights that best mimic each area light over the object's working volume; the 'lights' "
+                "entries use the light-file keys of sfs_jax.io.folder (att = a + b r + c r^2, falloff exponent "
+                "of max(-l.S, 0)^e about axis S)",
+                "lights": report["_effective"],
+            },
+        )
         panels = _distinct_panels(report["_lights"], centre, rig["object"]["radius"])
         if not panels:  # a rig of point lights: nothing deviates; say so on the chart
             _plot_message(d / "deviation.png", "all lights are point lights: no deviation")

@@ -29,8 +29,10 @@ def _check_light(kind: str, radius: float, falloff):
     if kind == "point" and radius != 0:
         raise ValueError(f"a point light has no radius (got {radius}); use type: sphere or disc")
     if kind == "disc" and falloff is not None:
-        raise ValueError("a disc light emits as a Lambertian panel (its falloff is the emitter cosine); "
-                         "remove 'falloff' or use type: sphere")
+        raise ValueError(
+            "a disc light emits as a Lambertian panel (its falloff is the emitter cosine); "
+            "remove 'falloff' or use type: sphere"
+        )
 
 
 class RigLight(StrictModel):
@@ -79,8 +81,10 @@ class RigObject(StrictModel):
     @model_validator(mode="after")
     def _check(self):
         if self.radius >= self.distance:
-            raise ValueError(f"object radius {self.radius} must be below its distance {self.distance} "
-                             "(the camera would be inside it)")
+            raise ValueError(
+                f"object radius {self.radius} must be below its distance {self.distance} "
+                "(the camera would be inside it)"
+            )
         return self
 
 
@@ -117,8 +121,10 @@ class RigConfig(StrictModel):
         for i, (dist, radius, typ) in enumerate(_centre_distances(self)):
             gap = dist - radius - self.object.radius
             if gap <= 0:
-                raise ValueError(f"light {i} ({typ}, radius {radius}) overlaps the object (ball of radius "
-                                 f"{self.object.radius} at distance {self.object.distance}): move it further away")
+                raise ValueError(
+                    f"light {i} ({typ}, radius {radius}) overlaps the object (ball of radius "
+                    f"{self.object.radius} at distance {self.object.distance}): move it further away"
+                )
         return self
 
 
@@ -143,5 +149,7 @@ def rig_from_dict(raw: dict, source: str = "rig") -> RigConfig:
 
 def load_rig(path) -> RigConfig:
     """Read and validate a rig YAML file (see ``configs/rig/ring.yaml``)."""
-    raw = read_yaml_mapping(path, "rig file", "configs/rig/ring.yaml", "keys (lights or ring, object, camera, analysis)")
+    raw = read_yaml_mapping(
+        path, "rig file", "configs/rig/ring.yaml", "keys (lights or ring, object, camera, analysis)"
+    )
     return rig_from_dict(raw, str(path))

@@ -156,8 +156,15 @@ class StructuredDescent(optx.AbstractDescent):
             pix = {n: y[n] for n in layout.names}
             st = self.bind(problem).query(pix, f_info, state)
             _, unravel = ravel_pytree(shared)
-            return StructuredState(y=y, grad={**st.grad, **unravel(gg)}, stencil=st.stencil, global_rows=st.global_rows,
-                                   coupling=coupling, shared_block=C, shared_grad=gg)
+            return StructuredState(
+                y=y,
+                grad={**st.grad, **unravel(gg)},
+                stencil=st.stencil,
+                global_rows=st.global_rows,
+                coupling=coupling,
+                shared_block=C,
+                shared_grad=gg,
+            )
         mask = problem.mask
         tprime = self._tprime(y)
         dg_dz = differenced_derivative(y, problem)
@@ -188,9 +195,15 @@ class StructuredDescent(optx.AbstractDescent):
             S = S + prior_stencil(layout, lin_l, local_kinds, y, mask.shape, H.dtype)
         S = S * stencil_mask(mask.astype(H.dtype))
         grad = {n: jnp.where(mask if grad[n].ndim == 2 else mask[..., None], grad[n], 0.0) for n in grad}
-        return StructuredState(y=y, grad=grad, stencil=S, global_rows=rows,
-                               coupling=state.coupling, shared_block=state.shared_block,
-                               shared_grad=state.shared_grad)
+        return StructuredState(
+            y=y,
+            grad=grad,
+            stencil=S,
+            global_rows=rows,
+            coupling=state.coupling,
+            shared_block=state.shared_block,
+            shared_grad=state.shared_grad,
+        )
 
     def step(self, step_size, state):
         problem, layout = self.problem, self.layout
@@ -221,8 +234,7 @@ class StructuredDescent(optx.AbstractDescent):
         if self.multigrid:
             # coarse grids of this trial's own damped operator: a hierarchy built at another
             # (larger) λ over-damps the least observed modes, which CG then leaves unconverged
-            hierarchy = build_hierarchy(Sd, mask, num_coarse_levels(mask.shape, self.multigrid),
-                                        fine_inv=inv_center)
+            hierarchy = build_hierarchy(Sd, mask, num_coarse_levels(mask.shape, self.multigrid), fine_inv=inv_center)
 
             def precond(r):
                 return v_cycle(hierarchy, Sd, inv_center, mask, r) * fmask

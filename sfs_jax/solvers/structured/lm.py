@@ -45,8 +45,18 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
     search: optx.ClassicalTrustRegion
     verbose: Callable
 
-    def __init__(self, layout: PixelLayout, rtol=1e-5, atol=1e-6, lambda0=1e-3, cg_steps=20, cg_rtol=3e-3,
-                 multigrid=6, verbose=None, norm=optx.rms_norm):
+    def __init__(
+        self,
+        layout: PixelLayout,
+        rtol=1e-5,
+        atol=1e-6,
+        lambda0=1e-3,
+        cg_steps=20,
+        cg_rtol=3e-3,
+        multigrid=6,
+        verbose=None,
+        norm=optx.rms_norm,
+    ):
         self.rtol, self.atol, self.norm = rtol, atol, norm
         self.descent = StructuredDescent(layout, lambda0, cg_steps, cg_rtol, multigrid)
         self.search = optx.ClassicalTrustRegion(high_cutoff=0.5, low_cutoff=0.01, high_constant=4.0, low_constant=0.25)
@@ -69,8 +79,14 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
         per step, and a 512² depth fit whose error was final by step 10 ran 34 steps."""
         y_new, new_state, aux = optx.AbstractGaussNewton.step(self.bind(args), fn, y, args, options, state, tags)
         accepted = new_state.num_accepted_steps > state.num_accepted_steps
-        moved = self.norm(jax.tree.map(lambda a, b, r: jnp.abs(a - b) / (self.atol + self.rtol * jnp.abs(r)), y_new, y,
-                                       self._step_scale(y_new, args)))
+        moved = self.norm(
+            jax.tree.map(
+                lambda a, b, r: jnp.abs(a - b) / (self.atol + self.rtol * jnp.abs(r)),
+                y_new,
+                y,
+                self._step_scale(y_new, args),
+            )
+        )
         small = accepted & ~state.first_step & (moved < 1)  # the first step only evaluates y
         new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | small)
         return y_new, new_state, aux

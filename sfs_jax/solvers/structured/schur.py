@@ -107,7 +107,8 @@ def shared_blocks(layout: PixelLayout, y: dict, problem: Problem):
     r, vjp_pix = jax.vjp(lambda p: ravel_residuals(residuals({**p, **unravel(g0)}, problem)), pix)
     basis = jnp.eye(g0.size, dtype=g0.dtype)
     jg = jax.lax.map(
-        lambda e: jax.jvp(lambda g: ravel_residuals(residuals({**pix, **unravel(g)}, problem)), (g0,), (e,))[1], basis)
+        lambda e: jax.jvp(lambda g: ravel_residuals(residuals({**pix, **unravel(g)}, problem)), (g0,), (e,))[1], basis
+    )
     coupling = jax.lax.map(lambda t: layout.stack(vjp_pix(t)[0]), jg) * problem.mask
     return coupling, jg @ jg.T, jg @ r
 

@@ -65,8 +65,9 @@ def data_stencil(layout: PixelLayout, H, tprime: dict, dg_dz, mask):
             term = shift_plane(c * H[p, p2] * c2, -o[0], -o[1])  # value at i lands on j = i + o
             acc[key] = acc[key] + term if key in acc else term
     zero = jnp.zeros(mask.shape, H.dtype)
-    return jnp.stack([jnp.stack([jnp.stack([acc.get((k, f, g), zero) for g in range(F)]) for f in range(F)])
-                      for k in range(25)])
+    return jnp.stack(
+        [jnp.stack([jnp.stack([acc.get((k, f, g), zero) for g in range(F)]) for f in range(F)]) for k in range(25)]
+    )
 
 
 def prior_stencil(layout: PixelLayout, lin, kinds, y: dict, shape, dtype):
