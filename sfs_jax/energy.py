@@ -29,7 +29,7 @@ from .geometry import (
     normals_from_gradients,
     safe_reciprocal,
 )
-from .losses import robust_residual, smoothness_residuals
+from .losses import loss_switch, smoothness_residuals, switched_residual
 from .render import SceneParams, as_channels, shade_images
 from .variables import ALL_VARS, GLOBAL_VARS, PIXEL_FIELDS  # the names, JAX-free (the config checks them)
 
@@ -66,12 +66,16 @@ def _softplus_inv(x):
 class LossWeights(eqx.Module):
     """Weights of the energy terms.
 
-    The values are dynamic (annealing them does not recompile); which terms exist and which
-    are robust is static: a term with weight 0 is left out, ``eta=None`` means L2.  ``dtype``
-    the problem's (default: JAX's float): a float32 fit run with x64 enabled must not have its
-    residuals promoted to float64 by its weights."""
+    The values are dynamic (annealing them does not recompile); which prior terms exist and
+    which are robust is static: a term with weight 0 is left out, ``eta_albedo=None`` means L2.
+    The data term's loss is dynamic too: ``eta=None`` (L2) or η (Geman–McClure) is held as the
+    switch (``inv_eta``, ``eta_gain``) of :func:`~sfs_jax.losses.switched_residual`, so an L2
+    stage and a robust stage share one compiled program.  ``dtype`` the problem's (default:
+    JAX's float): a float32 fit run with x64 enabled must not have its residuals promoted to
+    float64 by its weights."""
 
-    eta: Array | None
+    inv_eta: Array
+    eta_gain: Array
     lambda_albedo: Array
     eta_albedo: Array | None
     lambda_specular: Array
@@ -105,12 +109,17 @@ class LossWeights(eqx.Module):
         ):
             if not val >= 0:
                 raise ValueError(f"loss.{name} must be >= 0, got {val}")
-        self.eta, self.eta_albedo, self.eta_specular = f(eta), f(eta_albedo), f(eta_specular)
+        self.inv_eta, self.eta_gain = (f(v) for v in loss_switch(eta))
+        self.eta_albedo, self.eta_specular = f(eta_albedo), f(eta_specular)
         self.lambda_albedo, self.lambda_specular = f(lambda_albedo), f(lambda_specular)
         self.lambda_depth, self.depth_prior_weight = f(lambda_depth), f(depth_prior_weight)
         self.terms = tuple(
             n for n, v in (("albedo", lambda_albedo), ("specular", lambda_specular), ("depth", lambda_depth)) if v > 0
         )
+
+    def data_residual(self, x):
+        """The data term's residual of an image difference x: x (L2) or the Geman–McClure one."""
+        return switched_residual(x, self.inv_eta, self.eta_gain)
 
 
 class Problem(eqx.Module):
@@ -320,7 +329,7 @@ def data_residuals_local(z, zu, zv, params: SceneParams, problem: Problem):
     w = problem.weights
     if pred.ndim == 4:
         w = w[..., None]
-    return w * robust_residual(pred - problem.images, problem.loss.eta)
+    return w * problem.loss.data_residual(pred - problem.images)
 
 
 def prior_terms(params: SceneParams, problem: Problem, free_names):

@@ -12,7 +12,15 @@ import jax.numpy as jnp
 
 from .geometry import shift
 
-__all__ = ["geman_mcclure_residual", "robust_residual", "geman_mcclure", "edge_differences", "smoothness_residuals"]
+__all__ = [
+    "geman_mcclure_residual",
+    "loss_switch",
+    "robust_residual",
+    "switched_residual",
+    "geman_mcclure",
+    "edge_differences",
+    "smoothness_residuals",
+]
 
 
 def geman_mcclure(x, eta):
@@ -32,6 +40,29 @@ def geman_mcclure_residual(x, eta):
     ts = jnp.where(small, t, 0.0)  # each branch sees only arguments it is safe for (value and gradient)
     tl = jnp.where(small, 1.0, t)
     return jnp.where(small, ts / jnp.sqrt(1.0 + ts * ts), jnp.sign(tl) / jnp.sqrt(1.0 + jnp.square(1.0 / tl)))
+
+
+def switched_residual(x, inv_eta, gain):
+    """gain · x / sqrt(1 + (x · inv_eta)²): the Geman–McClure residual x/sqrt(η² + x²) with
+    inv_eta = gain = 1/η, and the plain residual x (L2, exactly) with inv_eta = 0, gain = 1.
+    Both losses in one traced form, so an L2 stage and a robust stage run one compiled
+    program.  Overflow-safe as :func:`geman_mcclure_residual` (t = x · inv_eta)."""
+    t = x * inv_eta
+    small = jnp.abs(t) <= 1.0
+    xs = jnp.where(small, x, 0.0)
+    tl = jnp.where(small, 1.0, t)
+    far = gain / jnp.where(inv_eta > 0, inv_eta, 1.0)  # 1 for Geman–McClure; |t| > 1 needs inv_eta > 0
+    return jnp.where(
+        small,
+        gain * xs / jnp.sqrt(1.0 + jnp.square(xs * inv_eta)),
+        far * jnp.sign(tl) / jnp.sqrt(1.0 + jnp.square(1.0 / tl)),
+    )
+
+
+def loss_switch(eta) -> tuple[float, float]:
+    """(inv_eta, gain) of :func:`switched_residual`: (1/η, 1/η) for Geman–McClure at η, (0, 1)
+    for L2 (``eta`` None)."""
+    return (0.0, 1.0) if eta is None else (1.0 / float(eta), 1.0 / float(eta))
 
 
 def robust_residual(x, eta=None):

@@ -24,7 +24,6 @@ from .energy import (
     residuals,
     to_physical,
 )
-from .losses import robust_residual
 from .problem import build_problem, check_free, free_names, image_scale
 from .render import SceneParams
 from .scene import Scene
@@ -135,7 +134,7 @@ def energy_and_outliers(free: dict, problem: Problem, threshold):
     res = residuals(free, problem)
     r = res[0]
     w = problem.weights if r.ndim == 3 else problem.weights[..., None] * jnp.ones(r.shape[-1:], r.dtype)
-    t = robust_residual(jnp.asarray(threshold, r.dtype), problem.loss.eta)
+    t = problem.loss.data_residual(jnp.asarray(threshold, r.dtype))
     big = (jnp.abs(r) > t * jnp.sqrt(w)) & (w > 0)
     return sum(jnp.sum(x * x) for x in res), jnp.sum(big) / jnp.maximum(jnp.sum(w > 0), 1)
 

@@ -264,6 +264,46 @@ def test_bad_free_variables(sphere32):
         fit_scene(sphere32, _cfg(fit={"stages": [{"free": ["albedo", "gain", "light_intensity"]}]}), log=None)
 
 
+def test_one_traced_residual_is_l2_exactly_and_geman_mcclure_to_rounding():
+    """The data term's switch (inv_eta, gain): (0, 1) is the plain residual bitwise, (1/η, 1/η)
+    the Geman–McClure residual to float32 rounding, overflow-safe, with finite gradients at
+    0, at the branch seam |x| = η and far out."""
+    from sfs_jax.losses import geman_mcclure_residual, loss_switch, switched_residual
+
+    x = jnp.asarray([-1e38, -3e20, -0.05, -1e-3, 0.0, 0.03, 0.05, 0.2, 3e20, 1e38], jnp.float32)
+    l2 = switched_residual(x, *(jnp.float32(v) for v in loss_switch(None)))
+    np.testing.assert_array_equal(np.asarray(l2), np.asarray(x))
+    gm = np.asarray(switched_residual(x, *(jnp.float32(v) for v in loss_switch(0.05))))
+    np.testing.assert_allclose(gm, np.asarray(geman_mcclure_residual(x, 0.05)), rtol=2e-7, atol=0)
+    g = jax.vmap(jax.grad(lambda t: switched_residual(t, jnp.float32(20.0), jnp.float32(20.0))))(x)
+    assert np.all(np.isfinite(np.asarray(g)))
+    with jax.enable_x64(True):
+        for eta in (None, 0.05):
+            inv, gain = (jnp.asarray(v, jnp.float64) for v in loss_switch(eta))
+            for x0 in (-1.3, -0.05, -0.0499, 0.0, 0.0501, 0.05, 0.4, 7.0):
+                check_grads(
+                    lambda t: switched_residual(t, inv, gain),
+                    (jnp.asarray(x0, jnp.float64),),
+                    order=2,
+                    modes=["fwd", "rev"],
+                    eps=1e-7,
+                )
+
+
+def test_the_l2_and_robust_stages_share_one_compiled_program():
+    """The default schedule (L2 warm start, then Geman–McClure) and the working-distance trials
+    solve with one program: the loss is a traced switch, not a static choice."""
+    from sfs_jax.solvers import backends
+
+    backends.clear_compiled()
+    scene = make_scene(size=16)
+    cfg = config_from_dict({"data": {"size": 16}, "loss": {"data": "geman_mcclure"}, "fit": {"max_steps": 20}})
+    res = fit_scene(scene, cfg, log=None)
+    assert [s.name for s in res.stages] == ["l2", "robust"]
+    assert len(res.init["working_distance"]["trials"]) == 3
+    assert backends.num_compiled() == 1
+
+
 @pytest.mark.parametrize("solver", ["lm", "lm_generic"], ids=["depth-from-start", "log-depth"])
 @pytest.mark.parametrize("robust", [False, True])
 def test_energy_gradients(robust, solver):

@@ -16,7 +16,6 @@ from .. import lights as L
 from ..camera import backproject
 from ..config import Config
 from ..energy import to_physical
-from ..losses import robust_residual
 from ..reflectance import Material
 from ..render import SceneParams, as_channels, render
 from ..scene import Scene
@@ -272,7 +271,7 @@ def projected_residuals(free, problem):
     w = problem.weights if A.ndim == 3 else problem.weights[..., None]
     a = a[..., None] if a.ndim < A.ndim - 1 else a  # a grey albedo of colour images
     r = jnp.sqrt(w) * (problem.images - (a[None] * A + B))
-    return robust_residual(r, problem.loss.eta)
+    return problem.loss.data_residual(r)
 
 
 @eqx.filter_jit
