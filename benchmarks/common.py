@@ -35,6 +35,18 @@ if str(ROOT) not in sys.path:
 
 #: a fit whose mean angular error (degrees, against the true normals) exceeds this has failed
 FAIL_DEG = 5.0
+#: the synthetic scene the speed benchmarks share: a blob-albedo Lambertian sphere under a ring
+#: of 8 near point lights, noise-free (each benchmark adds its size and variations)
+SPHERE_BLOBS = {
+    "scene": "sphere",
+    "num_lights": 8,
+    "albedo": "blobs",
+    "light_type": "point",
+    "light_distance": 5.0,
+    "reflectance": "lambert",
+    "noise": 0.0,
+    "seed": 0,
+}
 
 #: the metrics a fit row keeps
 METRIC_KEYS = (

@@ -29,16 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-BASE = {
-    "scene": "sphere",
-    "num_lights": 8,
-    "albedo": "blobs",
-    "light_type": "point",
-    "light_distance": 5.0,
-    "reflectance": "lambert",
-    "noise": 0.0,
-    "seed": 0,
-}
+BASE = dict(common.SPHERE_BLOBS)
 
 
 def _rss_mb() -> float | None:

@@ -32,16 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common  # noqa: E402
 
-BASE_DATA = {
-    "scene": "sphere",
-    "num_lights": 8,
-    "albedo": "blobs",
-    "light_type": "point",
-    "light_distance": 5.0,
-    "reflectance": "lambert",
-    "noise": 0.0,
-    "seed": 0,
-}
+BASE_DATA = dict(common.SPHERE_BLOBS)
 SPHERE = {"light_type": "sphere", "light_radius": 0.5}
 BP_DATA = {"reflectance": "blinn_phong", "specular": 0.5, "shininess": 30.0}
 BP_MODEL = {"reflectance": "blinn_phong"}

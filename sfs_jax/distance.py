@@ -24,7 +24,7 @@ import numpy as np
 from . import lights as L
 from .baselines import near_light_ps
 from .reflectance import Material
-from .render import SceneParams, render
+from .render import SceneParams, as_channels, render
 from .scene import Scene
 
 __all__ = [
@@ -67,7 +67,7 @@ def least_squares_residual(scene: Scene, lights, z0: float, valid=None, iteratio
     pred = render(
         SceneParams(z, Material(a, lobe="none"), lights, jnp.ones(scene.num_images, z.dtype)), scene.camera, mask
     )
-    pred = pred if images.ndim == 4 or pred.ndim == 3 else pred[..., 0]
+    pred = as_channels(pred, images)
     w = jnp.broadcast_to(mask, images.shape[:3]) if valid is None else jnp.asarray(valid, bool)
     w = w if images.ndim == 3 else w[..., None]
     r = jnp.where(w, pred - images, 0.0)
