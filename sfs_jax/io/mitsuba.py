@@ -1,4 +1,4 @@
-"""Scenes rendered by Mitsuba 3 (``shared/data/mitsuba_dev`` layout), an independent renderer.
+"""Scenes rendered by Mitsuba 3, an independent renderer: one folder per scene, laid out as below.
 
 A scene folder holds ``scene.json`` (camera, lights, BSDF), ``images.npy`` (K, H, W[, 3]),
 ``mask.npy`` and ground truth: ``depth.npy``, ``normal.npy``, ``albedo.npy``, ``shadow.npy``
@@ -64,7 +64,9 @@ def _read_json(path: Path) -> dict:
 
 def _field(d: dict, key: str, where: str):
     if key not in d:
-        raise DataError(f"{where} has no '{key}' field; the scene.json format is described in mitsuba_dev/README.md")
+        raise DataError(
+            f"{where} has no '{key}' field; scene.json gives the camera, the lights and the BSDF (see the sfs_jax.io.mitsuba docstring)"
+        )
     return d[key]
 
 
