@@ -55,8 +55,8 @@ def evaluation_floor(scene, cfg, params) -> dict:
     import jax.numpy as jnp
 
     from sfs_jax.energy import energy
-    from sfs_jax.problem import as_dtype, build_problem
-    from sfs_jax.pyramid import crop_params, crop_to_mask
+    from sfs_jax.fitting.problem import as_dtype, build_problem
+    from sfs_jax.fitting.pyramid import crop_params, crop_to_mask
 
     cropped, box = crop_to_mask(scene)
     out = {}

@@ -8,7 +8,7 @@ Scene: the synthetic sphere of ``speed_accuracy.py`` (blob albedo, 8 point light
 units from the object, noise-free) rendered with Blinn–Phong highlights s = 0.5, α = 30; every
 fit starts from least squares + integration (for the Blinn–Phong model: highlight-rejecting,
 specular-compensated least squares with (s, α) estimated by variable projection; see
-``sfs_jax.start.initial_params``), default stages, the config's defaults otherwise.
+``sfs_jax.fitting.start.initial_params``), default stages, the config's defaults otherwise.
 Rows: ``model`` (blinn_phong / lambert), ``loss`` (l2 / geman_mcclure), mean angular error
 against the true normals and against the true depth map's own normals (``model_…``, what a
 perfect fit reaches), depth relative RMSE, the fitted and the starting s and α, fit time (the

@@ -261,8 +261,8 @@ def scene_and_config(data: dict, model: dict | None = None, fit: dict | None = N
 @contextlib.contextmanager
 def init_transform(fn):
     """While active, ``fit_scene`` starts from ``fn(params, scene)`` instead of its own start
-    (the driver's ``sfs_jax.start.initial_params`` wrapped; the working-distance trials inside
-    :func:`sfs_jax.start.start_distance` start untransformed; nothing else of the fit changes)."""
+    (the driver's ``sfs_jax.fitting.start.initial_params`` wrapped; the working-distance trials inside
+    :func:`sfs_jax.fitting.start.start_distance` start untransformed; nothing else of the fit changes)."""
     import sfs_jax.fitting as F
 
     orig = F.initial_params
@@ -301,7 +301,7 @@ def run_fit(scene, cfg, repeats: int = 3, transform=None, keep_result: bool = Fa
     ``jaxopt_lm`` and ``scipy_trf`` trace and compile inside their run: for those one more call
     goes first as the warm-up, and ``compile_s`` is that call's time minus the median.
     Never raises: an exception becomes ``failed``.  ``keep_result``: the last run's
-    :class:`~sfs_jax.driver.FitResult` under ``_result`` (not written to JSON: pop it)."""
+    :class:`~sfs_jax.fitting.driver.FitResult` under ``_result`` (not written to JSON: pop it)."""
     from sfs_jax.fitting import fit_scene
 
     warm = cfg.fit.refine and cfg.fit.solver in ("jaxopt_lm", "scipy_trf")

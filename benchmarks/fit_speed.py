@@ -28,12 +28,12 @@ import jax.numpy as jnp  # noqa: E402
 import sfs_jax  # noqa: E402,F401  (XLA:CPU workaround first)
 from sfs_jax.config import config_from_dict  # noqa: E402
 from sfs_jax.energy import to_physical  # noqa: E402
-from sfs_jax.geometry import normals_from_depth  # noqa: E402
-from sfs_jax.metrics import metrics  # noqa: E402
-from sfs_jax.problem import build_problem, image_scale  # noqa: E402
-from sfs_jax.pyramid import crop_to_mask  # noqa: E402
-from sfs_jax.stages import run_stage  # noqa: E402
-from sfs_jax.start import initial_params  # noqa: E402
+from sfs_jax.fitting.metrics import metrics  # noqa: E402
+from sfs_jax.fitting.problem import build_problem, image_scale  # noqa: E402
+from sfs_jax.fitting.pyramid import crop_to_mask  # noqa: E402
+from sfs_jax.fitting.stages import run_stage  # noqa: E402
+from sfs_jax.fitting.start import initial_params  # noqa: E402
+from sfs_jax.model.geometry import normals_from_depth  # noqa: E402
 from sfs_jax.synthetic import OBJECT_DEPTH, make_scene  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"

@@ -42,10 +42,10 @@ def problem_of(data: dict, model: dict):
     """The fit's own problem (cropped to the mask, LS start) and its free depth + albedo."""
     import jax.numpy as jnp
 
-    from sfs_jax.light_model import model_lights
-    from sfs_jax.problem import as_dtype, build_problem
-    from sfs_jax.pyramid import crop_to_mask
-    from sfs_jax.start import initial_params
+    from sfs_jax.fitting.light_model import model_lights
+    from sfs_jax.fitting.problem import as_dtype, build_problem
+    from sfs_jax.fitting.pyramid import crop_to_mask
+    from sfs_jax.fitting.start import initial_params
     from sfs_jax.synthetic import OBJECT_DEPTH
 
     # the start at a stated working distance (the generator's object distance), never the truth's

@@ -24,10 +24,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from sfs_jax.camera import PinholeCamera
-from sfs_jax.lights import PointLight, stack
-from sfs_jax.reflectance import Material
-from sfs_jax.render import SceneParams, render
+from sfs_jax.model.camera import PinholeCamera
+from sfs_jax.model.lights import PointLight, stack
+from sfs_jax.model.reflectance import Material
+from sfs_jax.model.render import SceneParams, render
 
 RESULTS = Path(__file__).parent / "results" / "forward.json"
 

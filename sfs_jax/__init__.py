@@ -19,7 +19,7 @@ _EXPORTS = {
     "fit": "api",
     "as_lights": "api",
     "fit_scene": "fitting",
-    "FitResult": "driver",
+    "FitResult": "fitting.driver",
     "load_scene": "io.load",
     "load_config": "config",
     "config_from_dict": "config",
@@ -28,27 +28,30 @@ _EXPORTS = {
     "DataError": "scene",
     "Scene": "scene",
     "Truth": "scene",
-    "Distortion": "camera",
-    "OrthographicCamera": "camera",
-    "PinholeCamera": "camera",
-    "BeamFalloff": "lights",
-    "DirectionalLight": "lights",
-    "DiscLight": "lights",
-    "HemisphereLight": "lights",
-    "PointLight": "lights",
-    "PolygonLight": "lights",
-    "PowerFalloff": "lights",
-    "SHLight": "lights",
-    "SphereLight": "lights",
-    "Material": "reflectance",
-    "SceneParams": "render",
-    "checked_render": "render",
-    "render_images": "render",
+    "Distortion": "model.camera",
+    "OrthographicCamera": "model.camera",
+    "PinholeCamera": "model.camera",
+    "BeamFalloff": "model.lights",
+    "DirectionalLight": "model.lights",
+    "DiscLight": "model.lights",
+    "HemisphereLight": "model.lights",
+    "PointLight": "model.lights",
+    "PolygonLight": "model.lights",
+    "PowerFalloff": "model.lights",
+    "SHLight": "model.lights",
+    "SphereLight": "model.lights",
+    "Material": "model.reflectance",
+    "SceneParams": "model.render",
+    "checked_render": "model.render",
+    "render": "model.render",
+    "render_images": "model.render",
 }
-_RENAMED = {"render_images": "render"}  # public name: the name in its module
-_SUBMODULES = ("camera", "geometry", "lights", "reflectance", "render", "energy", "solvers", "io", "selection")
+_RENAMED = {"render_images": "render"}  # public name: its name in its module, where they differ
+_SUBMODULES = ("model", "fitting", "energy", "solvers", "io", "synthetic", "apps")
+#: the model's modules, also reachable as sfs_jax.<name> (sfs_jax.lights, sfs_jax.camera, ...)
+_MODEL = ("camera", "geometry", "lights", "reflectance")
 
-__all__ = sorted(_EXPORTS) + list(_SUBMODULES)
+__all__ = sorted(_EXPORTS) + list(_SUBMODULES) + list(_MODEL)
 
 
 def __getattr__(name: str):
@@ -57,6 +60,8 @@ def __getattr__(name: str):
         value = getattr(module, _RENAMED.get(name, name))
     elif name in _SUBMODULES:
         value = _importlib.import_module(f".{name}", __name__)
+    elif name in _MODEL:
+        value = _importlib.import_module(f".model.{name}", __name__)
     else:
         raise AttributeError(f"module 'sfs_jax' has no attribute {name!r}")
     globals()[name] = value

@@ -7,11 +7,11 @@ from collections.abc import Callable
 
 import numpy as np
 
-from .camera import OrthographicCamera, PinholeCamera
 from .config import Config, ConfigError, config_from_dict
-from .driver import FitResult
 from .fitting import fit_scene
-from .lights import DirectionalLight, Light, PointLight, stack
+from .fitting.driver import FitResult
+from .model.camera import OrthographicCamera, PinholeCamera
+from .model.lights import DirectionalLight, Light, PointLight, stack
 from .scene import DataError, Scene
 
 __all__ = ["fit", "as_lights"]

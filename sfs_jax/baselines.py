@@ -17,10 +17,10 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ._math import det3, dot, safe_normalize, small_inverse
-from .camera import backproject
 from .integration import integrate_normals
-from .lights import num_lights
+from .model._math import det3, dot, safe_normalize, small_inverse
+from .model.camera import backproject
+from .model.lights import num_lights
 
 __all__ = ["woodham", "near_light_ps", "light_rows"]
 
@@ -198,7 +198,7 @@ def near_light_ps(
     Parameters
     ----------
     images : (K, H, W[, C]); lights : a stacked light module with leading axis K
-        (:func:`sfs_jax.lights.stack`); camera : pinhole or orthographic; mask : (H, W) bool;
+        (:func:`sfs_jax.model.lights.stack`); camera : pinhole or orthographic; mask : (H, W) bool;
     depth_init : scalar or (H, W) starting depth (its median over the mask fixes the scale);
     iterations : number of solve-and-integrate rounds;
     valid : (K, H, W) bool observations to use (e.g. ``images > threshold`` to drop shadows);

@@ -266,7 +266,7 @@ class CameraConfig(StrictModel):
 
 class ModelConfig(StrictModel):
     """``auto`` (light, reflectance) picks the simplest member of the family that predicts
-    held-out images as well as a richer one (:mod:`sfs_jax.selection`)."""
+    held-out images as well as a richer one (:mod:`sfs_jax.fitting.selection`)."""
 
     light: Literal["directional", "point", "spot", "sphere", "disc", "polygon", "data", "auto"] = "data"
     reflectance: Literal["lambert", "blinn_phong", "phong", "auto"] = "lambert"

@@ -21,16 +21,16 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from ._math import safe_normalize
-from .camera import backproject, view_directions
-from .geometry import (
+from .losses import loss_switch, smoothness_residuals, switched_residual
+from .model._math import safe_normalize
+from .model.camera import backproject, view_directions
+from .model.geometry import (
     depth_gradients,
     neighbour_distances,
     normals_from_gradients,
     safe_reciprocal,
 )
-from .losses import loss_switch, smoothness_residuals, switched_residual
-from .render import SceneParams, as_channels, shade_images
+from .model.render import SceneParams, as_channels, shade_images
 from .variables import ALL_VARS, GLOBAL_VARS, PIXEL_FIELDS  # the names, JAX-free (the config checks them)
 
 __all__ = [
@@ -287,7 +287,7 @@ def depth_reference(camera, depth, mask, dtype) -> tuple:
     floor (6e-7 at the 128² sphere's float64 optimum) above the weakly observed depth scale,
     and float32 stops at a depth error of 2–4e-4.  Measured from z₀ (u = log z/z₀, small), the
     differences are g₀'s exact ones plus those of g − g₀, whose rounding scales with |u|.
-    The differences run in NumPy (:mod:`sfs_jax.geometry` takes NumPy arrays as they are)."""
+    The differences run in NumPy (:mod:`sfs_jax.model.geometry` takes NumPy arrays as they are)."""
     z = np.asarray(depth, np.float64)
     gu, gv = depth_gradients(differenced_depth(camera, z), np.asarray(mask, bool))
     return tuple(jnp.asarray(a, dtype) for a in (np.asarray(depth), gu, gv))

@@ -1,6 +1,6 @@
 """Normal integration: a normal map (H, W, 3) to a depth map (H, W).
 
-Gradients from normals (inverting :func:`sfs_jax.geometry.normals_from_gradients`):
+Gradients from normals (inverting :func:`sfs_jax.model.geometry.normals_from_gradients`):
 
 * orthographic, pixel size s, n ∝ (z_u, z_v, -s):
       z_u = -s·n_x/n_z,   z_v = -s·n_y/n_z
@@ -36,8 +36,8 @@ import scipy.ndimage as ndi
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .camera import pixel_grid
-from .geometry import shift
+from .model.camera import pixel_grid
+from .model.geometry import shift
 
 __all__ = [
     "gradients_from_normals",

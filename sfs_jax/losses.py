@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .geometry import shift
+from .model.geometry import shift
 
 __all__ = [
     "geman_mcclure_residual",
@@ -89,7 +89,7 @@ def smoothness_residuals(field, mask, distances, lam, eta=None):
     λ Σ_i Σ_{j∈N(i)} ρ(a_j - a_i)/d_ji (docs/model.md, Energy: smoothness priors), which visits
     every edge twice.
     ``distances`` are the (right, down) neighbour distances of
-    :func:`sfs_jax.geometry.neighbour_distances` (inf outside the mask)."""
+    :func:`sfs_jax.model.geometry.neighbour_distances` (inf outside the mask)."""
     res = []
     for diff, d in zip(edge_differences(field, mask), distances):
         finite = jnp.isfinite(d)

@@ -38,11 +38,11 @@ import jax.numpy as jnp
 import numpy as np
 import yaml
 
-from .camera import backproject
-from .geometry import normals_from_depth
-from .lights import num_lights
-from .metrics import angular_error_deg
-from .stages import termination
+from .fitting.metrics import angular_error_deg
+from .fitting.stages import termination
+from .model.camera import backproject
+from .model.geometry import normals_from_depth
+from .model.lights import num_lights
 
 try:
     import resource  # peak memory in the report; Unix only
@@ -177,7 +177,7 @@ def _unstack(lights, k: int, i: int):
 
 def lights_to_json(lights) -> dict:
     """``{"frame": ..., "lights": [one entry per light]}`` for a stacked light module (see
-    :func:`sfs_jax.lights.stack`); each entry is :func:`module_to_json` of that light."""
+    :func:`sfs_jax.model.lights.stack`); each entry is :func:`module_to_json` of that light."""
     k = num_lights(lights)
     return {
         "frame": "opencv camera frame: x right, y down, z forward; lengths in scene units",
@@ -309,7 +309,7 @@ def contact_sheet(images, max_images: int = 16, gap: int = 2) -> np.ndarray:
 
 def mesh_from_depth(camera, depth, mask):
     """Triangulate a depth map: the back-projected points X = z·d(u, v) of the in-mask pixels
-    (:func:`sfs_jax.camera.backproject`), and two triangles for every 2×2 block of in-mask
+    (:func:`sfs_jax.model.camera.backproject`), and two triangles for every 2×2 block of in-mask
     pixels, wound so the right-hand face normal points towards the camera (−z).
 
     Returns ``vertices`` (N, 3) float32 in row-major pixel order, ``faces`` (F, 3) int32 and
@@ -491,7 +491,7 @@ def _write_config(d: Path, cfg):
 
 
 def write_outputs(result, scene, cfg, out_dir, overwrite: bool = False, extra_report: dict | None = None) -> Path:
-    """Write a :class:`~sfs_jax.driver.FitResult` of ``scene`` to ``out_dir`` (files listed in the
+    """Write a :class:`~sfs_jax.fitting.driver.FitResult` of ``scene`` to ``out_dir`` (files listed in the
     module docstring), atomically: the folder appears complete or not at all.
 
     ``cfg.output.png`` / ``cfg.output.ply`` switch the PNGs and the mesh off.  ``extra_report``

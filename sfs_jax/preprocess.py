@@ -13,7 +13,7 @@ import numpy as np
 from scipy import ndimage
 from skimage import filters, measure, morphology
 
-from .camera import Distortion, OrthographicCamera, PinholeCamera, undistort_image
+from .model.camera import Distortion, OrthographicCamera, PinholeCamera, undistort_image
 from .scene import DataError, Scene
 
 __all__ = [
@@ -166,7 +166,7 @@ def downsample(scene: Scene, factor: int) -> Scene:
 
 
 def undistort_scene(scene: Scene) -> Scene:
-    """Resample every image and map onto the ideal pinhole grid (:func:`sfs_jax.camera.undistort_image`);
+    """Resample every image and map onto the ideal pinhole grid (:func:`sfs_jax.model.camera.undistort_image`);
     the returned camera has no distortion.  Masks and validity use nearest-neighbour sampling."""
     cam = scene.camera
     if cam.orthographic or cam.distortion.is_identity:

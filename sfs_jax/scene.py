@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from .lights import Light, num_lights
+from .model.lights import Light, num_lights
 
 __all__ = ["TRUTH_FIELDS", "DataError", "Scene", "Truth"]
 
@@ -32,7 +32,7 @@ class Truth:
     albedo:     (H, W) or (H, W, C); specular: (H, W) specular strength
     visibility: (K, H, W) cast-shadow factor (1 lit, 0 in shadow) the images were rendered with
     coverage:   (H, W) fraction of each pixel's footprint the object covers (silhouette pixels < 1)
-    material:   the :class:`~sfs_jax.reflectance.Material` the images were rendered with
+    material:   the :class:`~sfs_jax.model.reflectance.Material` the images were rendered with
     """
 
     depth: np.ndarray | None = None
@@ -66,8 +66,8 @@ class Scene:
 
     images:   (K, H, W) or (K, H, W, C) float32, linear radiance
     mask:     (H, W) bool, pixels of the object
-    camera:   a :class:`~sfs_jax.camera.PinholeCamera` or :class:`~sfs_jax.camera.OrthographicCamera`
-    lights:   one stacked light module with leading axis K (see :func:`sfs_jax.lights.stack`)
+    camera:   a :class:`~sfs_jax.model.camera.PinholeCamera` or :class:`~sfs_jax.model.camera.OrthographicCamera`
+    lights:   one stacked light module with leading axis K (see :func:`sfs_jax.model.lights.stack`)
     valid:    optional (K, H, W) bool, pixels that carry a residual (unsaturated, not known-bad)
     known_depth: optional (H, W) float, sparse known depths for the partial-depth prior (e.g.
               from a depth sensor; camera-frame z in the fit's units), NaN where unknown

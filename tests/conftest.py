@@ -51,7 +51,7 @@ def _release_compiled_programs():
     until a persistent-cache write aborted late in a CI run.  Later modules reload what they
     share from the persistent cache on disk."""
     yield
-    from sfs_jax.stages import clear_compiled
+    from sfs_jax.fitting.stages import clear_compiled
 
     clear_compiled()
     jax.clear_caches()

@@ -7,11 +7,11 @@ import pytest
 from jax.test_util import check_grads
 
 from sfs_jax.baselines import near_light_ps, woodham
-from sfs_jax.camera import PinholeCamera
-from sfs_jax.geometry import normals_from_depth
-from sfs_jax.lights import PointLight, PowerFalloff, stack
-from sfs_jax.reflectance import Material
-from sfs_jax.render import SceneParams, render
+from sfs_jax.model.camera import PinholeCamera
+from sfs_jax.model.geometry import normals_from_depth
+from sfs_jax.model.lights import PointLight, PowerFalloff, stack
+from sfs_jax.model.reflectance import Material
+from sfs_jax.model.render import SceneParams, render
 
 H, W = 24, 28
 

@@ -142,7 +142,7 @@ def test_chrome_calibration_against_uw_lights():
 @pytest.fixture(scope="module")
 def lambert_sphere():
     """A Lambert sphere rendered by sfs_jax.synthetic (orthographic, 8 directional lights, 96²)."""
-    from sfs_jax.camera import OrthographicCamera
+    from sfs_jax.model.camera import OrthographicCamera
     from sfs_jax.synthetic import make_scene
 
     size = 96

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from sfs_jax.camera import (
+from sfs_jax.model.camera import (
     Distortion,
     OrthographicCamera,
     PinholeCamera,

@@ -89,7 +89,7 @@ def test_integrate_round_trip(tmp_path):
     """A sphere's normals (.npy, OpenCV frame) integrate back to its depth."""
     import jax.numpy as jnp
 
-    from sfs_jax.geometry import normals_from_depth
+    from sfs_jax.model.geometry import normals_from_depth
     from sfs_jax.synthetic import default_camera, sphere_depth
 
     cam = default_camera(48)

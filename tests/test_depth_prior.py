@@ -10,15 +10,15 @@ import numpy as np
 import pytest
 
 from sfs_jax.config import ConfigError, config_from_dict, load_config
-from sfs_jax.depth_prior import attach_depth_prior
 from sfs_jax.fitting import fit_scene
-from sfs_jax.metrics import metrics
+from sfs_jax.fitting.depth_prior import attach_depth_prior
+from sfs_jax.fitting.metrics import metrics
+from sfs_jax.fitting.problem import build_problem
+from sfs_jax.fitting.pyramid import crop_to_mask, pyramid
+from sfs_jax.fitting.stages import default_stages
+from sfs_jax.fitting.start import truth_start
 from sfs_jax.preprocess import downsample, downsample_known_depth
-from sfs_jax.problem import build_problem
-from sfs_jax.pyramid import crop_to_mask, pyramid
 from sfs_jax.scene import DataError
-from sfs_jax.stages import default_stages
-from sfs_jax.start import truth_start
 from sfs_jax.synthetic import make_scene
 
 
@@ -182,7 +182,7 @@ def test_crop_and_pyramid_carry_the_known_depths():
 
 
 def test_problem_holds_the_prior_without_nans():
-    from sfs_jax.camera import OrthographicCamera
+    from sfs_jax.model.camera import OrthographicCamera
 
     cam = OrthographicCamera(2.6 / 16, 7.5, 7.5)
     sc = make_scene("sphere", size=16, num_lights=4, light_type="directional", camera=cam)

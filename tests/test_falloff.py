@@ -13,7 +13,7 @@ import pytest
 from test_lights import _normals_at, all_finite, grads2
 
 from sfs_jax import lights as L
-from sfs_jax.lights import BeamFalloff, PointLight, PowerFalloff, SphereLight
+from sfs_jax.model.lights import BeamFalloff, PointLight, PowerFalloff, SphereLight
 
 PI = math.pi
 

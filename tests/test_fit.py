@@ -10,9 +10,9 @@ from jax.test_util import check_grads
 from sfs_jax.config import config_from_dict
 from sfs_jax.energy import LossWeights, residuals
 from sfs_jax.fitting import fit_scene
-from sfs_jax.problem import build_problem
+from sfs_jax.fitting.problem import build_problem
+from sfs_jax.fitting.start import initial_params, truth_start
 from sfs_jax.scene import DataError
-from sfs_jax.start import initial_params, truth_start
 from sfs_jax.synthetic import OBJECT_DEPTH, make_scene
 
 
@@ -72,8 +72,8 @@ def test_the_fit_meets_the_depth_accuracy_target_at_128(scene, dtype):
 def _depth_problems(camera, dtype):
     """The problem of a 16² sphere with the depth measured from a start z₀ (structured LM) and
     with it held as log z (the generic LM), and raw depths of each for one depth z ≠ z₀."""
-    from sfs_jax.camera import OrthographicCamera
-    from sfs_jax.problem import as_dtype
+    from sfs_jax.fitting.problem import as_dtype
+    from sfs_jax.model.camera import OrthographicCamera
 
     cam = OrthographicCamera(2.6 / 16, 7.5, 7.5) if camera == "orthographic" else None
     with jax.enable_x64(True):
@@ -126,7 +126,7 @@ def test_depth_measured_from_the_start_is_the_log_depth_energy_and_rounds_less(c
 def test_relative_depth_keeps_the_log_depth_fits_steps_and_result(sphere32, monkeypatch):
     """The step test measures u's steps against log z (StructuredLevenbergMarquardt._step_scale):
     in float64 the fit with u takes the steps the fit with log z takes, to the same depth."""
-    import sfs_jax.problem as P
+    import sfs_jax.fitting.problem as P
 
     cfg = _cfg(fit={"dtype": "float64"})
     with jax.enable_x64(True):
@@ -413,8 +413,8 @@ def eqx_inexact(x):
 
 
 def test_upsample_field_inverts_block_averaging_of_linear_fields():
+    from sfs_jax.fitting.pyramid import upsample_field
     from sfs_jax.preprocess import block_mean
-    from sfs_jax.pyramid import upsample_field
 
     v, u = np.mgrid[0:16, 0:20].astype(np.float64)
     fine = 3.0 + 0.25 * u - 0.5 * v
@@ -435,7 +435,7 @@ def _border_normal_error(scene, depth):
     border pixels (those with a 4-neighbour outside the mask)."""
     from scipy import ndimage
 
-    from sfs_jax.geometry import normals_from_depth
+    from sfs_jax.model.geometry import normals_from_depth
 
     m = np.asarray(scene.mask, bool)
     border = m & ~ndimage.binary_erosion(m)
@@ -448,7 +448,7 @@ def test_prolonged_depth_keeps_its_slope_at_the_silhouette():
     """Fine pixels beyond the coarse silhouette take the coarse depth's linear extrapolation:
     the nearest-value fill made them flat and their normals tens of degrees off (then a
     Blinn–Phong coarse-to-fine fit ran its border albedos away)."""
-    from sfs_jax.pyramid import pyramid, upsample_field
+    from sfs_jax.fitting.pyramid import pyramid, upsample_field
 
     scene = make_scene(scene="sphere", size=64, num_lights=8)
     coarse, fine = pyramid(scene, 1)
@@ -463,7 +463,7 @@ def test_prolonged_depth_keeps_its_slope_at_the_silhouette():
 
 
 def test_pyramid_halves_and_stops_before_the_mask_vanishes(sphere32):
-    from sfs_jax.pyramid import pyramid
+    from sfs_jax.fitting.pyramid import pyramid
 
     levels = pyramid(sphere32, 6)
     shapes = [s.shape for s in levels]
@@ -506,7 +506,7 @@ def test_specular_start_estimates_the_lobe(highlights32):
     observations, estimates (s, α) by variable projection and takes the lobe off the images
     before solving again: it starts near s = 0.5, α = 30 instead of the config's 0.1, 20."""
     cfg = _cfg(model={"reflectance": "blinn_phong"})
-    from sfs_jax.light_model import model_lights
+    from sfs_jax.fitting.light_model import model_lights
 
     params, info = initial_params(highlights32.inputs(), cfg, model_lights(highlights32.lights, "point"))
     assert abs(float(np.mean(params.material.specular)) - 0.5) < 0.025
@@ -521,7 +521,7 @@ def test_specular_start_estimates_the_lobe(highlights32):
 def test_a_start_with_non_finite_residuals_is_an_error_not_a_result(sphere32):
     """A stage that starts at NaN residuals rejects every step and returns its start: the fit
     says so (FitError naming the stage and what to check) instead of writing NaN outputs."""
-    from sfs_jax.stages import FitError
+    from sfs_jax.fitting.stages import FitError
 
     good = fit_scene(sphere32, _cfg(fit={"max_steps": 2}), log=None)
     depth = np.asarray(good.params.depth).copy()
@@ -541,8 +541,8 @@ def test_specular_start_keeps_a_round_only_while_it_explains_the_images_better()
     sc = make_scene(
         scene="sphere", size=64, num_lights=8, albedo="blobs", reflectance="blinn_phong", specular=0.3, shininess=5.0
     )
-    from sfs_jax.light_model import model_lights
-    from sfs_jax.pyramid import crop_to_mask
+    from sfs_jax.fitting.light_model import model_lights
+    from sfs_jax.fitting.pyramid import crop_to_mask
 
     cfg = config_from_dict({"data": {"size": 64}, "model": {"reflectance": "blinn_phong"}, "loss": {"data": "l2"}})
     cropped, _ = crop_to_mask(sc)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from sfs_jax.camera import OrthographicCamera, PinholeCamera, backproject
-from sfs_jax.geometry import (
+from sfs_jax.model.camera import OrthographicCamera, PinholeCamera, backproject
+from sfs_jax.model.geometry import (
     depth_gradients,
     neighbour_distances,
     normals_from_depth,

@@ -10,8 +10,6 @@ import pytest
 from conftest import shared_data_dir
 from jax.test_util import check_grads
 
-from sfs_jax.camera import OrthographicCamera, PinholeCamera, backproject
-from sfs_jax.geometry import normals_from_depth, normals_from_gradients
 from sfs_jax.integration import (
     METHODS,
     depth_error_after_scale,
@@ -22,6 +20,8 @@ from sfs_jax.integration import (
     masked_poisson,
     poisson_dct,
 )
+from sfs_jax.model.camera import OrthographicCamera, PinholeCamera, backproject
+from sfs_jax.model.geometry import normals_from_depth, normals_from_gradients
 
 H, W = 40, 48
 PERSP = PinholeCamera(70.0, 72.0, 23.5, 19.5)

@@ -16,7 +16,7 @@ from sfs_jax.io.diligent import load_diligent
 from sfs_jax.io.folder import load_folder
 from sfs_jax.io.images import linearize, read_image, srgb_to_linear
 from sfs_jax.io.uw_psm import load_uw_psm
-from sfs_jax.lights import num_lights
+from sfs_jax.model.lights import num_lights
 from sfs_jax.scene import DataError
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"

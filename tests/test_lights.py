@@ -15,7 +15,7 @@ from jax.test_util import check_grads
 from scipy import integrate
 
 from sfs_jax import lights as L
-from sfs_jax.lights import (
+from sfs_jax.model.lights import (
     BeamFalloff,
     DiscLight,
     HemisphereLight,
@@ -559,7 +559,7 @@ def test_polygon_far_field_and_specular_source(x64):
 
 def test_area_point_limit_is_the_far_field_of_stacked_discs_and_polygons(x64):
     """area_point_limit: a rig of discs or polygons as the point lights they become far away."""
-    from sfs_jax.lights import area_point_limit, stack
+    from sfs_jax.model.lights import area_point_limit, stack
 
     rng = np.random.default_rng(5)
     X = jnp.asarray(rng.normal(size=(20, 3)) * 0.2 + [0, 0, 4.0])

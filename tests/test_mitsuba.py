@@ -1,7 +1,7 @@
 """The Mitsuba loader, and the project's forward model against Mitsuba 3's renders.
 
-The oracle checks render the *true* depth, albedo and lights with :func:`sfs_jax.render.render`
-(finite-difference normals of the depth map) and with :func:`sfs_jax.render.shade_images` fed
+The oracle checks render the *true* depth, albedo and lights with :func:`sfs_jax.model.render.render`
+(finite-difference normals of the depth map) and with :func:`sfs_jax.model.render.shade_images` fed
 Mitsuba's own normals, and compare both with ``images.npy`` over the pixels that carry a
 residual (in the mask, light centre visible, full pixel coverage).
 """
@@ -16,9 +16,9 @@ import pytest
 from conftest import shared_data_dir
 
 from sfs_jax import lights as L
-from sfs_jax.camera import backproject, view_directions
 from sfs_jax.io.mitsuba import GL_TO_CV, load_mitsuba
-from sfs_jax.render import SceneParams, render, shade_images
+from sfs_jax.model.camera import backproject, view_directions
+from sfs_jax.model.render import SceneParams, render, shade_images
 from sfs_jax.scene import DataError
 from sfs_jax.synthetic import make_scene
 

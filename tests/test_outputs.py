@@ -12,10 +12,10 @@ import yaml
 
 from sfs_jax import lights as L
 from sfs_jax import outputs
-from sfs_jax.camera import backproject
 from sfs_jax.config import config_from_dict
 from sfs_jax.fitting import fit_scene
-from sfs_jax.stages import StageReport, termination
+from sfs_jax.fitting.stages import StageReport, termination
+from sfs_jax.model.camera import backproject
 from sfs_jax.synthetic import make_scene
 
 ARRAYS = ("depth.npy", "normals.npy", "albedo.npy", "specular.npy")
@@ -283,10 +283,10 @@ def test_write_images_npy(tmp_path):
 def test_colour_specular_orthographic_without_ground_truth(tmp_path):
     """No fit needed: an RGB, specular result on an orthographic camera with no ground truth
     and no solver stages (the baseline method)."""
-    from sfs_jax.camera import OrthographicCamera
     from sfs_jax.fitting import FitResult
-    from sfs_jax.reflectance import Material
-    from sfs_jax.render import SceneParams
+    from sfs_jax.model.camera import OrthographicCamera
+    from sfs_jax.model.reflectance import Material
+    from sfs_jax.model.render import SceneParams
     from sfs_jax.scene import Scene
 
     h, w, k = 9, 11, 4

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sfs_jax.camera import (
+from sfs_jax.model.camera import (
     Distortion,
     OrthographicCamera,
     PinholeCamera,
     backproject,
     undistort_points,
 )
-from sfs_jax.lights import DirectionalLight, stack
+from sfs_jax.model.lights import DirectionalLight, stack
 from sfs_jax.preprocess import (
     auto_mask,
     block_mean,

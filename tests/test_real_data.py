@@ -62,11 +62,11 @@ def test_shipped_real_data_config_makes_an_albedo_runaway_cost_more_than_the_dat
     that pixel (checked on the energy at the least-squares start, downsample 4; no LM solve)."""
     from sfs_jax.config import load_config
     from sfs_jax.energy import energy
-    from sfs_jax.light_model import model_lights
-    from sfs_jax.problem import build_problem, image_scale
-    from sfs_jax.pyramid import crop_to_mask
-    from sfs_jax.stages import default_stages, with_stage_loss
-    from sfs_jax.start import initial_params
+    from sfs_jax.fitting.light_model import model_lights
+    from sfs_jax.fitting.problem import build_problem, image_scale
+    from sfs_jax.fitting.pyramid import crop_to_mask
+    from sfs_jax.fitting.stages import default_stages, with_stage_loss
+    from sfs_jax.fitting.start import initial_params
 
     shared_data_dir()
     cfg = load_config(REPO / "configs" / "fit" / config, ["data.downsample=4"])

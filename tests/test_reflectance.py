@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from sfs_jax.reflectance import Material, blinn_phong_lobe, phong_lobe, shade_pixel
+from sfs_jax.model.reflectance import Material, blinn_phong_lobe, phong_lobe, shade_pixel
 
 
 def unit(v):

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from sfs_jax.camera import OrthographicCamera, PinholeCamera, backproject
-from sfs_jax.lights import DirectionalLight, PointLight, stack
-from sfs_jax.reflectance import Material
-from sfs_jax.render import (
+from sfs_jax.model.camera import OrthographicCamera, PinholeCamera, backproject
+from sfs_jax.model.lights import DirectionalLight, PointLight, stack
+from sfs_jax.model.reflectance import Material
+from sfs_jax.model.render import (
     SceneParams,
     checked_render,
     render,

@@ -6,17 +6,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import sfs_jax.lights as L
-from sfs_jax.camera import backproject
+import sfs_jax.model.lights as L
 from sfs_jax.config import ConfigError, config_from_dict
 from sfs_jax.fitting import fit_scene
-from sfs_jax.selection import (
+from sfs_jax.fitting.selection import (
     count_parameters,
     directional_deviation,
     held_out_images,
     ladder_table,
     richer_lights,
 )
+from sfs_jax.model.camera import backproject
 from sfs_jax.synthetic import make_scene
 
 
@@ -81,8 +81,8 @@ def eqx_replace_positions(lights, distance):
 
 
 def test_count_parameters_counts_pixels_and_rung_globals():
-    from sfs_jax.reflectance import Material
-    from sfs_jax.render import SceneParams
+    from sfs_jax.model.reflectance import Material
+    from sfs_jax.model.render import SceneParams
 
     mask = np.zeros((6, 5), bool)
     mask[1:4, 1:4] = True  # 9 pixels
@@ -103,9 +103,9 @@ def test_count_parameters_counts_pixels_and_rung_globals():
 def test_projected_albedo_is_the_least_squares_value_per_pixel_or_for_the_object():
     import equinox as eqx
 
-    from sfs_jax.problem import build_problem
-    from sfs_jax.selection import project_albedo
-    from sfs_jax.start import truth_start
+    from sfs_jax.fitting.problem import build_problem
+    from sfs_jax.fitting.selection import project_albedo
+    from sfs_jax.fitting.start import truth_start
 
     sc = make_scene(scene="sphere", size=16, num_lights=6, albedo="blobs", ambient=0.02, noise=0.01, seed=3)
     for kind in ("per_pixel", "uniform"):
@@ -129,10 +129,10 @@ def test_relief_scale_flattens_the_shape_about_its_mean_depth_and_has_exact_grad
     import equinox as eqx
     from jax.test_util import check_grads
 
-    from sfs_jax.geometry import normals_from_depth
-    from sfs_jax.problem import build_problem
-    from sfs_jax.selection import projected_residuals, with_relief
-    from sfs_jax.start import truth_start
+    from sfs_jax.fitting.problem import build_problem
+    from sfs_jax.fitting.selection import projected_residuals, with_relief
+    from sfs_jax.fitting.start import truth_start
+    from sfs_jax.model.geometry import normals_from_depth
 
     with jax.enable_x64(True):
         sc = make_scene(scene="sphere", size=16, num_lights=6, albedo="blobs", seed=3)
@@ -281,7 +281,7 @@ def test_a_rung_whose_full_fit_has_no_finite_energy_is_dropped_not_raised(monkey
     """A richer rung's full fit that ends without a finite energy (FitError) is a diverged
     refit: the ladder drops it and keeps the simpler model instead of aborting the choice."""
     import sfs_jax.fitting as fit_module
-    from sfs_jax.stages import FitError
+    from sfs_jax.fitting.stages import FitError
 
     plain = fit_module.fit_scene
 

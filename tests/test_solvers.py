@@ -15,13 +15,14 @@ import pytest
 from jax.flatten_util import ravel_pytree
 from jax.test_util import check_grads
 
-from sfs_jax.camera import OrthographicCamera
 from sfs_jax.config import SOLVERS, config_from_dict
 from sfs_jax.energy import LossWeights, residuals
 from sfs_jax.fitting import fit_scene
-from sfs_jax.geometry import normals_from_depth, shift
-from sfs_jax.metrics import metrics
-from sfs_jax.problem import as_dtype, build_problem
+from sfs_jax.fitting.metrics import metrics
+from sfs_jax.fitting.problem import as_dtype, build_problem
+from sfs_jax.fitting.start import truth_start
+from sfs_jax.model.camera import OrthographicCamera
+from sfs_jax.model.geometry import normals_from_depth, shift
 from sfs_jax.solvers import (
     StepPrinter,
     StructuredLevenbergMarquardt,
@@ -35,7 +36,6 @@ from sfs_jax.solvers import (
 from sfs_jax.solvers import sparse_jacobian as SJ
 from sfs_jax.solvers.multigrid import OFFSETS, apply_stencil, block_inverse, shift_plane
 from sfs_jax.solvers.structured import PixelLayout, StructuredDescent
-from sfs_jax.start import truth_start
 from sfs_jax.synthetic import make_scene
 
 SIZE = 16
@@ -509,7 +509,7 @@ def test_v_cycle_stays_positive_definite_when_jacobi_alone_would_diverge():
 def test_small_inverse_matches_the_dense_inverse_of_badly_scaled_spd_blocks(F):
     """Per-pixel SPD blocks whose unknowns differ in scale by 1e6 (depth against albedo or
     specular): the unrolled Gauss–Jordan inverse agrees with LAPACK's."""
-    from sfs_jax._math import small_inverse
+    from sfs_jax.model._math import small_inverse
 
     with jax.enable_x64(True):
         rng = np.random.default_rng(F)
@@ -524,7 +524,7 @@ def test_small_inverse_matches_the_dense_inverse_of_badly_scaled_spd_blocks(F):
 
 
 def test_det3_matches_numpy():
-    from sfs_jax._math import det3
+    from sfs_jax.model._math import det3
 
     M = np.random.default_rng(0).normal(size=(5, 4, 3, 3))
     np.testing.assert_allclose(np.asarray(det3(jnp.asarray(M))), np.linalg.det(M), rtol=1e-5, atol=1e-5)
@@ -654,11 +654,11 @@ def test_structured_lm_stops_once_its_step_is_small_though_residuals_still_move(
 
     from sfs_jax.config import StageConfig
     from sfs_jax.energy import to_physical
-    from sfs_jax.metrics import metrics
-    from sfs_jax.problem import build_problem, image_scale
-    from sfs_jax.pyramid import crop_to_mask
-    from sfs_jax.stages import run_stage
-    from sfs_jax.start import initial_params
+    from sfs_jax.fitting.metrics import metrics
+    from sfs_jax.fitting.problem import build_problem, image_scale
+    from sfs_jax.fitting.pyramid import crop_to_mask
+    from sfs_jax.fitting.stages import run_stage
+    from sfs_jax.fitting.start import initial_params
 
     sc, _ = crop_to_mask(make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", seed=0))
     cfg = config_from_dict(

@@ -21,11 +21,11 @@ from test_mitsuba import mitsuba_dir, predictions, rel_l2
 
 from sfs_jax import lights as L
 from sfs_jax.baselines import near_light_ps
-from sfs_jax.camera import backproject
 from sfs_jax.config import config_from_dict
 from sfs_jax.fitting import fit_scene
+from sfs_jax.fitting.metrics import angular_error_deg
 from sfs_jax.io.mitsuba import load_mitsuba
-from sfs_jax.metrics import angular_error_deg
+from sfs_jax.model.camera import backproject
 
 SCENE = "sphere_spot_narrow"
 BEAM, CUTOFF = np.radians(8.0), np.radians(16.0)

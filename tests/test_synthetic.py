@@ -11,9 +11,9 @@ import pytest
 from scipy.ndimage import binary_erosion
 
 from sfs_jax import lights as L
-from sfs_jax.camera import OrthographicCamera
 from sfs_jax.config import SyntheticData, config_from_dict
-from sfs_jax.geometry import normals_from_depth
+from sfs_jax.model.camera import OrthographicCamera
+from sfs_jax.model.geometry import normals_from_depth
 from sfs_jax.synthetic import (
     ALBEDOS,
     GEOMETRIES,

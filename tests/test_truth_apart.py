@@ -14,18 +14,18 @@ import pytest
 from conftest import shared_data_dir
 
 from sfs_jax.config import config_from_dict
-from sfs_jax.distance import (
+from sfs_jax.fitting import fit_scene
+from sfs_jax.fitting.distance import (
     estimate_working_distance,
     least_squares_residual,
     working_distance,
 )
-from sfs_jax.fitting import fit_scene
+from sfs_jax.fitting.light_model import model_lights
+from sfs_jax.fitting.pyramid import crop_to_mask
+from sfs_jax.fitting.start import start_distance
 from sfs_jax.io.load import load_scene
 from sfs_jax.io.mitsuba import load_mitsuba
-from sfs_jax.light_model import model_lights
 from sfs_jax.outputs import build_report
-from sfs_jax.pyramid import crop_to_mask
-from sfs_jax.start import start_distance
 from sfs_jax.synthetic import make_scene
 
 DEV_SCENES = (
@@ -101,7 +101,7 @@ def test_synthetic_fit_is_identical_without_truth():
 
 
 def test_initial_params_refuses_a_scene_with_truth():
-    from sfs_jax.start import initial_params
+    from sfs_jax.fitting.start import initial_params
 
     scene = make_scene(size=16)
     cfg = config_from_dict({"data": {"size": 16}})
@@ -156,7 +156,7 @@ def test_working_distance_sources():
 
 def test_least_squares_residual_is_finite_and_smallest_near_the_object():
     """The residual's minimum over z₀ lies within a factor 2 of the true distance (it is a
-    start, refined by fits: :func:`sfs_jax.start.start_distance`)."""
+    start, refined by fits: :func:`sfs_jax.fitting.start.start_distance`)."""
     scene, _ = crop_to_mask(make_scene(size=32).inputs())
     est = estimate_working_distance(scene, scene.lights)
     z_true = 4.2  # the median depth of the generator's unit sphere at depth 5

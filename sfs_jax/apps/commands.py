@@ -20,20 +20,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..calibration import response_exponent_from_reference
-from ..camera import OrthographicCamera, PinholeCamera
 from ..fitting import fit_scene
+from ..fitting.light_model import model_lights
+from ..fitting.problem import material_from_config
+from ..fitting.selection import ladder_table
+from ..fitting.stages import FitError, termination
 from ..integration import depth_error_after_scale, depth_error_after_shift, integrate_normals
 from ..io._common import read_mask
 from ..io.images import read_image
 from ..io.load import load_scene
-from ..light_model import model_lights
-from ..lights import DirectionalLight
+from ..model.camera import OrthographicCamera, PinholeCamera
+from ..model.lights import DirectionalLight
+from ..model.render import SceneParams, render
 from ..outputs import write_depth_outputs, write_images_npy, write_outputs
-from ..problem import material_from_config
-from ..render import SceneParams, render
 from ..scene import DataError
-from ..selection import ladder_table
-from ..stages import FitError, termination
 from .rig.experiment import analyse_rig
 from .rig.report import format_table, write_rig_outputs
 

@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
-from ..camera import OrthographicCamera
-from ..lights import DirectionalLight, stack
+from ..model.camera import OrthographicCamera
+from ..model.lights import DirectionalLight, stack
 from ..scene import DataError, Scene, Truth
 from ._common import (
     read_mask,

@@ -47,8 +47,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from ..camera import Distortion, OrthographicCamera, PinholeCamera
-from ..lights import DirectionalLight, PointLight, PowerFalloff, SphereLight, stack
+from ..model.camera import Distortion, OrthographicCamera, PinholeCamera
+from ..model.lights import DirectionalLight, PointLight, PowerFalloff, SphereLight, stack
 from ..scene import DataError, Scene
 from ._common import (
     read_mask,

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..camera import OrthographicCamera, PinholeCamera
+from ..model.camera import OrthographicCamera, PinholeCamera
 from ..preprocess import downsample
 from ..scene import DataError, Scene
 from ..synthetic import default_camera, make_scene

@@ -10,13 +10,13 @@ camera); everything here is returned in the OpenCV frame (x right, y down, z for
 Radiometry: a Lambertian pixel is ``rho/pi · I · f(θ) · max(n·l, 0)/r²`` (I the radiant intensity
 in W/sr).  The loader folds the 1/π into the **light intensity** (I/π), so ``Scene.truth.albedo`` stays
 Mitsuba's reflectance rho in [0, 1] and rendering the true depth, albedo and lights with
-:func:`sfs_jax.render.render` reproduces the images.  ``meta['intensity_scale']`` records the 1/π.
+:func:`sfs_jax.model.render.render` reproduces the images.  ``meta['intensity_scale']`` records the 1/π.
 The true maps are returned as ``Scene.truth`` (metrics and checks only: a capture has none).
 
-Emitters: ``point`` → :class:`~sfs_jax.lights.PointLight`; ``spot`` → a point light with
-:class:`~sfs_jax.lights.BeamFalloff` (``profile='mitsuba'``: 1 up to the beam width, linear in θ
+Emitters: ``point`` → :class:`~sfs_jax.model.lights.PointLight`; ``spot`` → a point light with
+:class:`~sfs_jax.model.lights.BeamFalloff` (``profile='mitsuba'``: 1 up to the beam width, linear in θ
 to 0 at the cutoff); ``sphere`` (radius R, radiance I/(πR²), the far field of a point light of
-intensity I) → :class:`~sfs_jax.lights.SphereLight`.
+intensity I) → :class:`~sfs_jax.model.lights.SphereLight`.
 """
 
 from __future__ import annotations
@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import lights as L
-from ..camera import PinholeCamera
-from ..lights import BeamFalloff, PointLight, stack
-from ..reflectance import Material
+from ..model import lights as L
+from ..model.camera import PinholeCamera
+from ..model.lights import BeamFalloff, PointLight, stack
+from ..model.reflectance import Material
 from ..scene import DataError, Scene, Truth
 from ._common import require_file, y_up_to_opencv
 from .images import apply_response, raw_valid
@@ -127,7 +127,7 @@ def _lights(J: dict, w2c: np.ndarray, path: Path, point_lights: bool):
         elif kind == "sphere":
             if not hasattr(L, "SphereLight"):
                 raise DataError(
-                    f"{path}: sphere emitters need sfs_jax.lights.SphereLight, which this version lacks; "
+                    f"{path}: sphere emitters need sfs_jax.model.lights.SphereLight, which this version lacks; "
                     "load with point_lights=True to model them as point lights"
                 )
             out.append(L.SphereLight(position=pos, radius=float(_field(e, "radius", where)), intensity=inten))

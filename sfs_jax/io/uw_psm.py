@@ -17,8 +17,8 @@ from pathlib import Path, PurePosixPath
 import numpy as np
 
 from ..calibration import fit_circle_to_mask, sphere_normals_from_mask
-from ..camera import OrthographicCamera
-from ..lights import DirectionalLight, stack
+from ..model.camera import OrthographicCamera
+from ..model.lights import DirectionalLight, stack
 from ..scene import DataError, Scene, Truth
 from ._common import (
     read_mask,

@@ -6,7 +6,7 @@ step solves the Marquardt-damped normal equations
 
     (JᵀJ + λ·diag(JᵀJ)) δ = −Jᵀr
 
-by :func:`~sfs_jax._math.small_inverse`; each step linearises its trial point (P + 1
+by :func:`~sfs_jax.model._math.small_inverse`; each step linearises its trial point (P + 1
 evaluations of the residuals in one batched JVP), which is the next step's when accepted.  λ is divided by 3 after an accepted step and
 multiplied by 4 after a rejected one; the loop stops after a step with
 ‖δ‖ ≤ atol + rtol·‖x‖ (rms; taken when it lowers the cost), after an accepted step that lowers
@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from .._math import small_inverse
+from ..model._math import small_inverse
 from .backends import flatten_residuals
 
 __all__ = ["dense_levenberg_marquardt"]

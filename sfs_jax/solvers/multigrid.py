@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from .._math import small_inverse
+from ..model._math import small_inverse
 
 __all__ = [
     "OFFSETS",

@@ -3,7 +3,7 @@ scipy's trust-region reflective least squares on it.
 
 Every residual of :func:`sfs_jax.energy.residuals` at pixel i = (v, u) depends on the pixel
 fields only inside the 3 × 3 neighbourhood of i: a data residual on the depth at i and its four
-neighbours (the differences of :func:`~sfs_jax.geometry.depth_gradients`) and on albedo and
+neighbours (the differences of :func:`~sfs_jax.model.geometry.depth_gradients`) and on albedo and
 specularity at i; a smoothness residual on the edge's two end pixels (its field and, through
 d_ji, their depths); a depth-prior residual on pixel i alone.  So columns are coloured
 

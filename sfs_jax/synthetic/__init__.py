@@ -12,7 +12,7 @@
 * cast shadows (:mod:`.shadows`: :func:`cast_shadows`): screen-space marching of the depth map towards each light;
 * sensor noise (:mod:`.noise`: :func:`add_noise`): Gaussian or signal-dependent ("shot").
 
-The images are rendered by :func:`sfs_jax.render.render` **from the depth map** (finite-difference
+The images are rendered by :func:`sfs_jax.model.render.render` **from the depth map** (finite-difference
 normals; docs/model.md, Depth to normals), not from the analytic normals: a fit of the depth can then reproduce
 the noise-free images exactly, and the only gap between the true surface and the best fit is the
 finite-difference discretisation.  ``Scene.normals`` holds the analytic normals for the metrics.

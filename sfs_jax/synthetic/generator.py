@@ -5,8 +5,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ..reflectance import Material
-from ..render import SceneParams, render
+from ..model.reflectance import Material
+from ..model.render import SceneParams, render
 from ..scene import Scene, Truth
 from .albedo import ALBEDOS
 from .noise import NOISE_KINDS, add_noise

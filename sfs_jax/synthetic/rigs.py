@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..lights import DirectionalLight, DiscLight, PointLight, PowerFalloff, SphereLight, stack
+from ..model.lights import DirectionalLight, DiscLight, PointLight, PowerFalloff, SphereLight, stack
 from .surfaces import OBJECT_DEPTH
 
 __all__ = ["LIGHT_KINDS", "ring_positions", "ring_rig"]

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..lights import num_lights
+from ..model.lights import num_lights
 from .surfaces import camera_rays
 
 __all__ = ["cast_shadows"]

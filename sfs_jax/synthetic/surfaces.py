@@ -13,7 +13,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from ..camera import PinholeCamera
+from ..model.camera import PinholeCamera
 
 __all__ = [
     "OBJECT_DEPTH",

@@ -29,7 +29,7 @@ One module per concept: :mod:`.schema` (the rig file: :class:`RigConfig` and its
 JAX), :mod:`.photometry` (the rig's lights, deviation maps and summaries, the horizon and
 on-axis formulas), :mod:`.experiment` (the synthetic sphere, its fits, :func:`analyse_rig`)
 and :mod:`.report` (verdict, table, chart, files).  The point lights that stand for area
-lights (naive and effective) are library material in :mod:`sfs_jax.lights.effective`.
+lights (naive and effective) are library material in :mod:`sfs_jax.model.lights.effective`.
 
 The names below resolve on first use (PEP 562): the schema imports no JAX, and the command
 line reads a rig file through it, so a bad rig file is reported in 0.7 s instead of the 6 s
@@ -44,9 +44,9 @@ _EXPORTS = {
     "load_rig": ".schema",
     "rig_from_dict": ".schema",
     "rig_lights": ".photometry",
-    "naive_point_light": "sfs_jax.lights.effective",
+    "naive_point_light": "sfs_jax.model.lights.effective",
     "working_volume": ".photometry",
-    "normals_at_angle": "sfs_jax.lights.effective",
+    "normals_at_angle": "sfs_jax.model.lights.effective",
     "relative_deviation": ".photometry",
     "deviation_samples": ".photometry",
     "deviation_summary": ".photometry",
@@ -59,7 +59,7 @@ _EXPORTS = {
     "stated_median_depth": ".experiment",
     "rig_fit_scene": ".experiment",
     "point_fit_error": ".experiment",
-    "effective_point_light": "sfs_jax.lights.effective",
+    "effective_point_light": "sfs_jax.model.lights.effective",
     "analyse_rig": ".experiment",
     "verdict": ".report",
     "format_table": ".report",

@@ -12,15 +12,15 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ... import lights as L
-from ..._math import safe_normalize
-from ...camera import PinholeCamera
 from ...config import config_from_dict
 from ...fitting import fit_scene
-from ...lights.effective import area_radius, effective_point_light, naive_point_light
+from ...model import lights as L
+from ...model._math import safe_normalize
+from ...model.camera import PinholeCamera
+from ...model.lights.effective import area_radius, effective_point_light, naive_point_light
+from ...model.reflectance import Material
+from ...model.render import SceneParams, render
 from ...outputs import machine
-from ...reflectance import Material
-from ...render import SceneParams, render
 from ...scene import Scene, Truth
 from ...synthetic import sphere_depth
 from .photometry import deviation_summary, light_kind, rig_lights, working_volume
@@ -101,7 +101,7 @@ def rig_fit_scene(rig: RigConfig, data_lights: list, model_lights: list | None =
     """The synthetic fit of a rig: the sphere rendered under ``data_lights``
     (:func:`render_rig_sphere`, or ``rendered`` from an earlier call) as a
     :class:`~sfs_jax.scene.Scene` whose lights are ``model_lights`` (default: the naive point
-    lights, :func:`~sfs_jax.lights.effective.naive_point_light`; one class), and the fit's
+    lights, :func:`~sfs_jax.model.lights.effective.naive_point_light`; one class), and the fit's
     config: the lights held fixed, depth and albedo free, Lambert, L2, ``analysis.solver`` /
     ``max_steps``, from the near-light least-squares start at :func:`stated_median_depth` (the
     rig's stated geometry, a config figure; the rendered depth map stays truth, for the

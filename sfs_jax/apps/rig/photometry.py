@@ -1,4 +1,4 @@
-"""A rig's lights against their point lights: the lights as :mod:`sfs_jax.lights` modules, the
+"""A rig's lights against their point lights: the lights as :mod:`sfs_jax.model.lights` modules, the
 irradiance deviation (E_area - E_point)/E_point over normals and positions of the working
 volume, its summaries and chart data, and the closed forms it is checked against.
 
@@ -6,7 +6,7 @@ Snyder's closed form says a sphere light *is* its point light while the whole sp
 the horizon (ω ≤ π/2 - σ, σ = asin(R/d)): the deviation is exactly zero there and lives only in
 the band around the horizon (:func:`sphere_horizon_irradiance` at ω = π/2); a disc deviates
 everywhere, by -(R/d)²/(1 + (R/d)²) on its axis (:func:`disc_axis_deviation`).  The point
-lights themselves (naive and effective) are library material: :mod:`sfs_jax.lights.effective`.
+lights themselves (naive and effective) are library material: :mod:`sfs_jax.model.lights.effective`.
 """
 
 from __future__ import annotations
@@ -15,9 +15,9 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ... import lights as L
-from ..._math import safe_normalize
-from ...lights.effective import area_radius, normal_angles, normals_at_angle
+from ...model import lights as L
+from ...model._math import safe_normalize
+from ...model.lights.effective import area_radius, normal_angles, normals_at_angle
 from ...synthetic import ring_positions
 from .schema import RigConfig
 
@@ -46,7 +46,7 @@ def unit(v) -> np.ndarray:
 
 
 def rig_lights(rig: RigConfig) -> list:
-    """The rig's lights as :mod:`sfs_jax.lights` modules (one per light, unstacked).
+    """The rig's lights as :mod:`sfs_jax.model.lights` modules (one per light, unstacked).
 
     Defaults: intensity = squared distance from the light to the object centre (E ≈ 1 there,
     facing the light); axis = towards the object centre; falloff exponent 0 (isotropic)."""
@@ -154,7 +154,7 @@ def line_deviation_map(
     """The deviation chart of one light: δ (:func:`relative_deviation`) over ω × positions on
     the line from the light through ``centre``, ±``half_extent`` about it (near to far), at the
     azimuth of largest |δ|.  ``omegas`` (radians) default:
-    :func:`~sfs_jax.lights.effective.normal_angles`.  Returns (ω in degrees (W,), R/d (Pn,),
+    :func:`~sfs_jax.model.lights.effective.normal_angles`.  Returns (ω in degrees (W,), R/d (Pn,),
     δ (Pn, W))."""
     p = np.asarray(point.position, np.float64)
     u = unit(np.asarray(centre) - p)

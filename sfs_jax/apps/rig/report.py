@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ...lights.effective import area_radius, naive_point_light
+from ...model.lights.effective import area_radius, naive_point_light
 from ...outputs import atomic_output_dir, write_json
 from .photometry import horizon_omegas, light_kind, line_deviation_map, unit
 
@@ -76,7 +76,7 @@ def format_table(report: dict) -> str:
 def effective_light_entry(area, eff, info: dict) -> dict:
     """One light of ``effective_lights.json``: the light-file keys of :mod:`sfs_jax.io.folder`
     (position, intensity, attenuation, axis, falloff) of the effective point light ``eff``
-    (:func:`~sfs_jax.lights.effective.effective_point_light`) plus the area light it stands for
+    (:func:`~sfs_jax.model.lights.effective.effective_point_light`) plus the area light it stands for
     and the remaining mismatch ``info``."""
     return {
         "position": np.asarray(eff.position).tolist(),

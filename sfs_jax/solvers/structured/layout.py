@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from ...energy import Problem, data_residuals_local, depth_from_raw, depth_local_quantities, to_physical
-from ...geometry import depth_gradients
+from ...model.geometry import depth_gradients
 
 __all__ = [
     "PixelLayout",

@@ -7,7 +7,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ...geometry import shift
+from ...model.geometry import shift
 from ..multigrid import OFFSETS, shift_plane
 from .layout import PixelLayout
 
@@ -15,7 +15,7 @@ __all__ = ["data_stencil", "difference_weights", "local_entries", "prior_stencil
 
 
 def difference_weights(mask, du: int, dv: int):
-    """Weights (w₋, w₀, w₊) of :func:`~sfs_jax.geometry.depth_gradients` along (du, dv) per pixel:
+    """Weights (w₋, w₀, w₊) of :func:`~sfs_jax.model.geometry.depth_gradients` along (du, dv) per pixel:
     g_u(i) = w₋ g(i−e) + w₀ g(i) + w₊ g(i+e) — central inside the mask, one-sided at its borders."""
     fwd = mask & shift(mask, du, dv, False)
     bwd = mask & shift(mask, -du, -dv, False)

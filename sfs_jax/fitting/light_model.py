@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from . import lights as L
-from .scene import DataError
+from ..model import lights as L
+from ..scene import DataError
 
 __all__ = ["light_model_name", "model_lights"]
 
@@ -44,7 +44,7 @@ def model_lights(lights, kind: str, radius_init: float = 0.1):
 
 def light_model_name(lights) -> str:
     """The light model's name as the config spells it: a point light with an emission profile
-    (a :class:`~sfs_jax.lights.PowerFalloff` lobe or a :class:`~sfs_jax.lights.BeamFalloff`
+    (a :class:`~sfs_jax.model.lights.PowerFalloff` lobe or a :class:`~sfs_jax.model.lights.BeamFalloff`
     beam, e.g. Mitsuba's spot emitters) is ``spot``, as :func:`model_lights` reads it."""
     name = type(lights).__name__.replace("Light", "").lower()
     if name == "point" and not isinstance(lights.falloff, L.Isotropic):

@@ -2,11 +2,11 @@
 
 ``fit_scene`` keeps the ground truth out of the fit: it builds the truth-derived opt-ins the
 config names (``fit.init: truth``, ``depth_prior.fraction``), fits the scene's inputs alone
-(:meth:`Scene.inputs`) — with the stated model (:func:`sfs_jax.driver.fit_inputs`) or, where a
-model key says ``auto``, by climbing the model ladder (:func:`sfs_jax.selection.select_model`) —
-and meets the truth only in the metrics (:func:`sfs_jax.metrics.metrics`).
+(:meth:`Scene.inputs`) — with the stated model (:func:`sfs_jax.fitting.driver.fit_inputs`) or, where a
+model key says ``auto``, by climbing the model ladder (:func:`sfs_jax.fitting.selection.select_model`) —
+and meets the truth only in the metrics (:func:`sfs_jax.fitting.metrics.metrics`).
 
-Solvers (``fit.solver``), all on the same residual function (:mod:`sfs_jax.stages`):
+Solvers (``fit.solver``), all on the same residual function (:mod:`sfs_jax.fitting.stages`):
     ``lm``           structured LM (:mod:`sfs_jax.solvers.structured`): the pixel fields by
                      multigrid-preconditioned CG, the global / light scalars jointly by a
                      Schur complement;
@@ -21,12 +21,12 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 
-from .config import Config
+from ..config import Config
+from ..model.render import SceneParams
+from ..scene import Scene
 from .depth_prior import attach_depth_prior
 from .driver import FitResult, fit_inputs
 from .metrics import metrics
-from .render import SceneParams
-from .scene import Scene
 from .selection import select_model
 from .start import truth_start
 

@@ -12,12 +12,12 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .. import lights as L
-from ..config import Config
+from ...config import Config
+from ...model import lights as L
+from ...scene import Scene
 from ..light_model import light_model_name, model_lights
 from ..problem import as_dtype
 from ..pyramid import crop_to_mask
-from ..scene import Scene
 from ..start import initial_params
 from .ladder import Ladder, Rung, config_for, fmt, model_name, rung_globals, rung_line, rung_stages
 from .probes import (
@@ -225,7 +225,7 @@ def recheck_uniform_albedo(c: Climb) -> None:
 
 def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     """Climb the model ladder on ``scene`` (see the module docstring) and fit the chosen model
-    on all images; returns the :class:`~sfs_jax.driver.FitResult` with ``model['ladder']``."""
+    on all images; returns the :class:`~sfs_jax.fitting.driver.FitResult` with ``model['ladder']``."""
 
     t_start = time.perf_counter()
     sc, box = crop_to_mask(scene)

@@ -1,10 +1,10 @@
 """The fit of one capture with a stated model: from a truth-free Scene and a Config to fitted
 depth, albedo, specularity and lights (:class:`FitResult`).
 
-Pipeline: :func:`sfs_jax.pyramid.crop_to_mask` → :func:`sfs_jax.light_model.model_lights` (the
-light model to fit) → :func:`sfs_jax.start.initial_params` (Woodham / near-light least squares +
+Pipeline: :func:`sfs_jax.fitting.pyramid.crop_to_mask` → :func:`sfs_jax.fitting.light_model.model_lights` (the
+light model to fit) → :func:`sfs_jax.fitting.start.initial_params` (Woodham / near-light least squares +
 normal integration, or a plane, at the working distance) → per pyramid level the stages
-(:func:`sfs_jax.stages.default_stages` or the config's), each a least-squares solve of
+(:func:`sfs_jax.fitting.stages.default_stages` or the config's), each a least-squares solve of
 :mod:`sfs_jax.energy`'s residuals over its free variables → uncrop.  :mod:`sfs_jax.fitting` adds
 the truth's opt-ins, model selection (``model: auto``) and the metrics on top.
 """
@@ -20,15 +20,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .config import Config
+from ..config import Config
+from ..model.geometry import normals_from_depth
+from ..model.render import SceneParams, as_channels, render
+from ..scene import Scene
 from .depth_prior import depth_prior_report
-from .geometry import normals_from_depth
 from .light_model import light_model_name, model_lights
 from .metrics import metrics
 from .problem import as_dtype
 from .pyramid import crop_params, crop_to_mask, prolong_params, pyramid, uncrop, uncrop_params
-from .render import SceneParams, as_channels, render
-from .scene import Scene
 from .stages import check_finite_stages, default_stages, fit_level
 from .start import initial_params
 

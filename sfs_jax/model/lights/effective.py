@@ -36,7 +36,7 @@ __all__ = [
 def naive_point_light(light) -> PointLight:
     """The R = 0 member of an area light's family: a sphere light's centre with its intensity and
     falloff; a disc's centre with the emitter cosine max(-l·S, 0) as falloff (its far field,
-    :class:`~sfs_jax.lights.DiscLight`).  Always a :class:`PointLight` with a
+    :class:`~sfs_jax.model.lights.DiscLight`).  Always a :class:`PointLight` with a
     :class:`PowerFalloff`, so the point lights of any rig stack into one module."""
     if isinstance(light, DiscLight):
         return PointLight(light.position, light.intensity, falloff=PowerFalloff(light.axis, 1.0))

@@ -16,18 +16,17 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 
-from .config import Config, DepthPriorConfig, StageConfig
-from .energy import (
+from ..config import Config, DepthPriorConfig, StageConfig
+from ..energy import (
     PIXEL_FIELDS,
     LossWeights,
     Problem,
     residuals,
     to_physical,
 )
-from .problem import build_problem, check_free, free_names, image_scale
-from .render import SceneParams
-from .scene import Scene
-from .solvers import (
+from ..model.render import SceneParams
+from ..scene import Scene
+from ..solvers import (
     PixelLayout,
     StepPrinter,
     StructuredLevenbergMarquardt,
@@ -37,6 +36,7 @@ from .solvers import (
     scipy_least_squares,
     solve_least_squares,
 )
+from .problem import build_problem, check_free, free_names, image_scale
 
 __all__ = [
     "FitError",

@@ -11,13 +11,13 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..config import Config, StageConfig
+from ...config import Config, StageConfig
+from ...energy import energy_jit
+from ...model.render import SceneParams
+from ...scene import Scene
 from ..driver import fit_inputs
-from ..energy import energy_jit
 from ..problem import build_problem, image_scale, valid_weights
 from ..pyramid import crop_params, uncrop_params
-from ..render import SceneParams
-from ..scene import Scene
 from ..stages import FitError, default_stages, with_stage_loss
 from .probes import (
     PROBE_STEPS,
@@ -89,7 +89,7 @@ class Ladder:
         return cost, held, float(bic), p
 
     def fit(self, model: dict, template: SceneParams, stages, note: str = "") -> tuple[SceneParams, Rung]:
-        """Fit ``model`` from ``template`` on all images (:func:`~sfs_jax.driver.fit_inputs` with these stages); keep
+        """Fit ``model`` from ``template`` on all images (:func:`~sfs_jax.fitting.driver.fit_inputs` with these stages); keep
         the FitResult, and score the fit on the training images like a probe."""
         cfg = config_for(self.cfg, model)
         cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"stages": list(stages)})})

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Config
-from .preprocess import downsample_known_depth
-from .scene import DataError, Scene
+from ..config import Config
+from ..preprocess import downsample_known_depth
+from ..scene import DataError, Scene
 
 __all__ = ["attach_depth_prior", "depth_prior_report"]
 

@@ -11,16 +11,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import lights as L
-from .baselines import near_light_ps, woodham
-from .config import Config
+from ..baselines import near_light_ps, woodham
+from ..config import Config
+from ..integration import integrate_normals
+from ..model import lights as L
+from ..model.reflectance import Material
+from ..model.render import SceneParams, render
+from ..scene import DataError, Scene
 from .distance import observes_scale, working_distance
-from .integration import integrate_normals
 from .light_model import model_lights
 from .problem import as_dtype, material_from_config, valid_weights
-from .reflectance import Material
-from .render import SceneParams, render
-from .scene import DataError, Scene
 from .stages import default_stages, fit_level
 
 __all__ = [
@@ -307,7 +307,7 @@ DISTANCE_TRIAL_STEPS = 20
 
 
 def start_distance(scene: Scene, cfg: Config, lights, log: Callable | None = None) -> tuple[dict, Config]:
-    """The working distance of the start (:func:`sfs_jax.distance.working_distance`) and the
+    """The working distance of the start (:func:`sfs_jax.fitting.distance.working_distance`) and the
     config that starts there.  Where the images observe the scale (a pinhole camera, near
     lights), an estimated or roughly given distance z₀ is refined by fits: from z₀ times each of
     :data:`DISTANCE_TRIALS` (estimated) or :data:`GIVEN_DISTANCE_TRIALS` (``data.working_distance``)

@@ -12,14 +12,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import lights as L
-from ..camera import backproject
-from ..config import Config
-from ..energy import to_physical
-from ..reflectance import Material
-from ..render import SceneParams, as_channels, render
-from ..scene import Scene
-from ..solvers.dense import dense_levenberg_marquardt
+from ...config import Config
+from ...energy import to_physical
+from ...model import lights as L
+from ...model.camera import backproject
+from ...model.reflectance import Material
+from ...model.render import SceneParams, as_channels, render
+from ...scene import Scene
+from ...solvers.dense import dense_levenberg_marquardt
 
 __all__ = [
     "DEPTH_SCALE",

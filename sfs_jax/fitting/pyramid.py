@@ -10,9 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
-from .preprocess import downsample
-from .render import SceneParams
-from .scene import DataError, Scene
+from ..model.render import SceneParams
+from ..preprocess import downsample
+from ..scene import DataError, Scene
 
 __all__ = ["crop_params", "crop_to_mask", "prolong_params", "pyramid", "uncrop", "uncrop_params", "upsample_field"]
 

@@ -5,7 +5,7 @@ falls as 1/r² and the direction to each light turns across the object, and both
 the surface is, not only on its shape.  A capture rarely says the distance precisely, so:
 
 * ``data.working_distance``, a rough figure the user measured (source ``config``), is the centre
-  of the trials that refine it (:func:`sfs_jax.start.start_distance`); ``fit.init_depth`` is the
+  of the trials that refine it (:func:`sfs_jax.fitting.start.start_distance`); ``fit.init_depth`` is the
   start's median depth exactly, unrefined;
 * otherwise, under near lights, it is **estimated** (:func:`estimate_working_distance`): a 1-D
   search over z₀ of the near-light least-squares residual (the images re-rendered from the
@@ -21,11 +21,11 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from . import lights as L
-from .baselines import near_light_ps
-from .reflectance import Material
-from .render import SceneParams, as_channels, render
-from .scene import Scene
+from ..baselines import near_light_ps
+from ..model import lights as L
+from ..model.reflectance import Material
+from ..model.render import SceneParams, as_channels, render
+from ..scene import Scene
 
 __all__ = [
     "estimate_working_distance",

@@ -8,9 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import lights as L
-from .config import Config
-from .energy import (
+from ..config import Config
+from ..energy import (
     LossWeights,
     Problem,
     depth_reference,
@@ -18,9 +17,10 @@ from .energy import (
     to_raw,
     uniform_albedo_raw,
 )
-from .reflectance import Material
-from .render import SceneParams
-from .scene import DataError, Scene
+from ..model import lights as L
+from ..model.reflectance import Material
+from ..model.render import SceneParams
+from ..scene import DataError, Scene
 
 __all__ = [
     "as_dtype",

@@ -5,8 +5,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import normals_from_depth
-from .scene import Scene, Truth
+from ..model.geometry import normals_from_depth
+from ..scene import Scene, Truth
 
 __all__ = ["angular_error_deg", "metrics"]
 
