@@ -280,17 +280,17 @@ def test_auto_picks_blinn_phong_where_highlights_exist():
 def test_a_rung_whose_full_fit_has_no_finite_energy_is_dropped_not_raised(monkeypatch):
     """A richer rung's full fit that ends without a finite energy (FitError) is a diverged
     refit: the ladder drops it and keeps the simpler model instead of aborting the choice."""
-    import sfs_jax.fitting as fit_module
+    import sfs_jax.fitting.selection.ladder as fit_module  # the ladder's full fits call its fit_inputs
     from sfs_jax.fitting.stages import FitError
 
-    plain = fit_module.fit_scene
+    plain = fit_module.fit_inputs
 
     def fit_without_lobes(scene, cfg, *a, init_params=None, **kw):
         if init_params is not None and cfg.model.reflectance == "blinn_phong":
             raise FitError("stage 'l2': the energy is nan after 0 steps")
         return plain(scene, cfg, *a, init_params=init_params, **kw)
 
-    monkeypatch.setattr(fit_module, "fit_scene", fit_without_lobes)
+    monkeypatch.setattr(fit_module, "fit_inputs", fit_without_lobes)
     res = _select(reflectance="blinn_phong", specular=0.5, shininess=30.0)
     table = ladder_table(res.model["ladder"])
     assert res.model["reflectance"] == "lambert", table
