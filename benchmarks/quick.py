@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cold", action="store_true", help="run with a fresh, empty JAX compile cache")
     ap.add_argument("--scripts", nargs="*", choices=SCRIPTS, help="run only these (default: all)")
-    ap.add_argument("--no-report", action="store_true", help="do not rewrite the README section afterwards")
+    ap.add_argument("--no-report", action="store_true", help="do not rewrite docs/benchmarks.md afterwards")
     args = ap.parse_args(argv)
     env = dict(os.environ)
     tmp = None
