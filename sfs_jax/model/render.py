@@ -93,7 +93,7 @@ def _rig_size(lights) -> int:
     if not leaves or len(sizes) != 1 or None in sizes:
         raise ValueError(
             "params.lights must be a rig of K lights stacked along a leading axis (leading sizes "
-            f"{sorted(str(k) for k in sizes)} found); build it with sfs_jax.model.lights.stack([...])"
+            f"{sorted(str(k) for k in sizes)} found); build it with sfs_jax.lights.stack([...])"
         )
     return sizes.pop()
 
