@@ -121,5 +121,5 @@ def fit(
     elif not isinstance(camera, (PinholeCamera, OrthographicCamera)):
         raise DataError(f"camera must be a PinholeCamera or OrthographicCamera, got {type(camera).__name__}")
     scene = Scene(images=ims, mask=m, camera=camera, lights=light_obj, name="arrays").validate()
-    cfg: Config = config_from_dict({k: v for k, v in sections.items()}, "sfs_jax.fit")
+    cfg: Config = config_from_dict(dict(sections), "sfs_jax.fit")
     return fit_scene(scene, cfg, log=log)

@@ -35,18 +35,15 @@ def geman_mcclure_residual(x, eta):
     neither it nor its derivative overflows: written directly, x² is infinite in float32 for
     |x| > 1.8e19 (an albedo run off to exp(80) where every observation of a pixel is an
     outlier), x/∞ gives 0 instead of ±1 and the derivative x·x·∞^(-3/2) gives NaN."""
-    t = x / eta
-    small = jnp.abs(t) <= 1.0
-    ts = jnp.where(small, t, 0.0)  # each branch sees only arguments it is safe for (value and gradient)
-    tl = jnp.where(small, 1.0, t)
-    return jnp.where(small, ts / jnp.sqrt(1.0 + ts * ts), jnp.sign(tl) / jnp.sqrt(1.0 + jnp.square(1.0 / tl)))
+    return switched_residual(x, 1.0 / eta, 1.0 / eta)
 
 
 def switched_residual(x, inv_eta, gain):
     """gain · x / sqrt(1 + (x · inv_eta)²): the Geman–McClure residual x/sqrt(η² + x²) with
     inv_eta = gain = 1/η, and the plain residual x (L2, exactly) with inv_eta = 0, gain = 1.
     Both losses in one traced form, so an L2 stage and a robust stage run one compiled
-    program.  Overflow-safe as :func:`geman_mcclure_residual` (t = x · inv_eta)."""
+    program.  With t = x · inv_eta the far branch |t| > 1 is written sign(t)/sqrt(1 + 1/t²) so that
+    neither the value nor its derivative overflows (see :func:`geman_mcclure_residual`)."""
     t = x * inv_eta
     small = jnp.abs(t) <= 1.0
     xs = jnp.where(small, x, 0.0)

@@ -257,6 +257,33 @@ def test_light_intensity_refinement_with_gauge(sphere32):
     np.testing.assert_allclose(fitted, np.asarray(sphere32.lights.intensity), rtol=2e-2)
 
 
+def test_light_intensity_refinement_by_alternation(sphere32, monkeypatch):
+    """More shared scalars than the structured step takes jointly (MAX_SHARED, here 0): the
+    stage alternates shape | intensities for its rounds, then polishes them jointly."""
+    import dataclasses
+
+    import equinox as eqx
+
+    from sfs_jax.fitting import stages as S
+
+    monkeypatch.setattr(S, "MAX_SHARED", 0)
+    rng = np.random.default_rng(0)
+    scale = jnp.asarray(np.r_[1.0, 1 + 0.2 * rng.uniform(-1, 1, 7)], jnp.float32)
+    wrong = eqx.tree_at(lambda l: l.intensity, sphere32.lights, sphere32.lights.intensity * scale)
+    sc = dataclasses.replace(sphere32, lights=wrong)
+    stages = [
+        {"name": "shape", "free": ["depth", "albedo"]},
+        {"name": "alternate", "free": ["depth", "albedo", "light_intensity"], "rounds": 2},
+    ]
+    res = fit_scene(sc, _cfg(fit={"stages": stages, "max_steps": 60, "cg_steps": 100}), log=None)
+    assert res.stages[1].steps > 0 and np.isfinite(res.stages[1].cost)
+    true = np.asarray(sphere32.lights.intensity)
+    before = np.max(np.abs(np.asarray(wrong.intensity) / true - 1))
+    after = np.max(np.abs(np.asarray(res.params.lights.intensity) / true - 1))
+    # the alternation refines the ±20 % error tenfold or so (the joint step reaches < 2 %)
+    assert after < 0.15 * before, (before, after)
+
+
 def test_bad_free_variables(sphere32):
     with pytest.raises(DataError, match="light_radius"):
         fit_scene(sphere32, _cfg(fit={"stages": [{"free": ["depth", "light_radius"]}]}), log=None)

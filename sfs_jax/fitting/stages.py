@@ -278,7 +278,7 @@ def _solve_scipy(free0, problem, cfg: Config, max_steps):
     return scipy_least_squares(free0, problem, max_steps, cfg.fit.rtol)
 
 
-def _run_solver(kind, free0, problem, cfg, max_steps, verbose, name):
+def _run_solver(kind, free0, problem, cfg, max_steps, verbose):
     t0 = time.perf_counter()
     if kind in ("jaxopt_lm", "scipy_trf"):
         fn = _solve_jaxopt if kind == "jaxopt_lm" else _solve_scipy
@@ -329,24 +329,15 @@ def run_stage(
     passes = [g for _ in range(rounds) for g in groups]
     if len(groups) > 1:
         passes.append(None)  # the joint pass
-    if True:
-        for g in passes:
-            if g is None:
-                problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
-                value, s, res, dt, ct = _run_solver(
-                    "lm_generic", {n: raw[n] for n in names}, problem, cfg, max_steps, vb, stage.name
-                )
-                raw = {**raw, **value}
-                steps, total_t, comp_t = steps + s, total_t + dt, comp_t + ct
-                continue
+    for g in passes:
+        if g is None:  # the joint pass of an alternation, on the generic path
+            gkind, g = "lm_generic", names
+        else:
             gkind = "lm_globals" if (kind == "lm" and not any(_is_pixel_field(n, problem) for n in g)) else kind
-            problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
-            free0 = {n: raw[n] for n in g}
-            value, s, res, dt, ct = _run_solver(gkind, free0, problem, cfg, max_steps, vb, stage.name)
-            raw = {**raw, **value}
-            steps += s
-            total_t += dt
-            comp_t += ct
+        problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
+        value, s, res, dt, ct = _run_solver(gkind, {n: raw[n] for n in g}, problem, cfg, max_steps, vb)
+        raw = {**raw, **value}
+        steps, total_t, comp_t = steps + s, total_t + dt, comp_t + ct
     problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
     cost, outliers = energy_and_outliers(
         {n: raw[n] for n in names}, problem, _outlier_threshold(cfg.loss.eta, cfg, scale)
