@@ -244,19 +244,20 @@ def _package_imports(module: Path) -> set[str]:
 
 def test_config_imports_nothing_of_the_jax_model():
     pkg = Path(__file__).resolve().parents[1] / "sfs_jax"
-    assert _package_imports(pkg / "config.py") == {"variables"}
+    files = sorted((pkg / "config").glob("*.py"))
+    assert {f.name for f in files} == {"__init__.py", "base.py", "data.py", "sections.py"}
+    inside = set().union(*(_package_imports(f) for f in files))
+    assert inside <= {"base", "data", "sections", "variables"}, inside
     assert _package_imports(pkg / "variables.py") == set()
-    tops = {
-        a.name.split(".")[0]
-        for node in ast.walk(ast.parse((pkg / "config.py").read_text()))
-        if isinstance(node, ast.Import)
-        for a in node.names
-    }
-    tops |= {
-        (node.module or "").split(".")[0]
-        for node in ast.walk(ast.parse((pkg / "config.py").read_text()))
-        if isinstance(node, ast.ImportFrom) and not node.level
-    }
+    tops = set()
+    for f in files:
+        tree = ast.parse(f.read_text())
+        tops |= {a.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import) for a in node.names}
+        tops |= {
+            (node.module or "").split(".")[0]
+            for node in ast.walk(tree)
+            if isinstance(node, ast.ImportFrom) and not node.level
+        }
     assert tops <= {"__future__", "copy", "math", "pathlib", "typing", "yaml", "pydantic"}, tops
 
 

@@ -1,5 +1,5 @@
 """The docs: docs/configuration.md's key reference is current (regenerated in memory from
-sfs_jax/config.py and compared), the generator walks any pydantic schema, and every relative
+sfs_jax/config/ and compared), the generator walks any pydantic schema, and every relative
 link in README.md and docs/*.md points at a file that exists."""
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def test_configuration_md_is_current():
     text = (DOCS / "configuration.md").read_text()
     assert gen.START in text and gen.END in text, "docs/configuration.md lost its generated-reference markers"
     assert gen.rewrite(text, gen.reference()) == text, (
-        "docs/configuration.md is stale against sfs_jax/config.py: run python docs/gen_configuration.py"
+        "docs/configuration.md is stale against sfs_jax/config/: run python docs/gen_configuration.py"
     )
 
 

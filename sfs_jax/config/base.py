@@ -1,0 +1,17 @@
+"""The base of every config section: unknown keys are errors, and a problem is one line."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict
+
+__all__ = ["ConfigError", "StrictModel"]
+
+
+class ConfigError(ValueError):
+    """A configuration problem, with a one-line message naming the key and the fix."""
+
+
+class StrictModel(BaseModel):
+    """A config section: unknown keys are errors, assignments are validated."""
+
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
