@@ -34,7 +34,7 @@ class DataBase(StrictModel):
     format: str = "synthetic"
     #: the camera-to-object distance along the optical axis, roughly (e.g. measured with a
     #: ruler), in the lights' units; none: estimated from the images under near lights
-    working_distance: float | None = Field(None, gt=0.0, allow_inf_nan=False)
+    working_distance: float | None = Field(None, gt=0.0)
     #: block-average the images (and mask, camera, truth) by this factor
     downsample: int = Field(1, ge=1)
     #: raw values at or above it (any channel) carry no residual: loaded data marks them on the
