@@ -220,7 +220,18 @@ class RenderConfig(StrictModel):
 
 
 class OutputConfig(StrictModel):
+    """The output folder of ``sfs-jax fit`` (see [the output folder](#the-output-folder))."""
+
+    #: the folder written (atomically: it appears complete or not at all); ``--out`` sets it
     dir: str = "runs/fit"
+    #: replace an existing folder (never a file); ``--overwrite`` sets it
     overwrite: bool = False
+    #: normals.png, albedo.png, depth.png, residuals.png (and angular_error.png with ground truth)
     png: bool = True
+    #: mesh.ply, the depth map as a triangle mesh with albedo vertex colours
     ply: bool = True
+    #: a 16-bit normals.png (8 bit quantises the normals to 0.17° mean angular error)
+    normals_16bit: bool = False
+    #: axes of mesh.ply: opengl (x right, y up, z towards the viewer, what viewers expect) or
+    #: opencv (the camera frame: x right, y down, z forward); named in the PLY header
+    mesh_frame: Literal["opengl", "opencv"] = "opengl"
