@@ -13,6 +13,7 @@ import numpy as np
 from scipy import ndimage
 from skimage import filters, measure, morphology
 
+from .errors import InputError
 from .model.camera import Distortion, OrthographicCamera, PinholeCamera, undistort_image
 from .scene import DataError, Scene
 
@@ -35,7 +36,7 @@ def auto_mask(
     holes filled, and (``largest``) only the largest connected component kept."""
     a = np.asarray(images, np.float64)
     if a.ndim not in (2, 3, 4):
-        raise ValueError(f"auto_mask: images must be (H, W), (K, H, W) or (K, H, W, C), got shape {a.shape}")
+        raise InputError(f"auto_mask: images must be (H, W), (K, H, W) or (K, H, W, C), got shape {a.shape}")
     bright = {2: lambda: a, 3: lambda: a.max(axis=0), 4: lambda: a.max(axis=(0, 3))}[a.ndim]()
     if not np.isfinite(bright).all():
         raise DataError("auto_mask: images contain NaN/Inf; fix them before masking")
@@ -123,7 +124,7 @@ def downsample(scene: Scene, factor: int) -> Scene:
     partial-depth prior averaged over each block's known entries
     (:func:`downsample_known_depth`)."""
     if int(factor) != factor or factor < 1:
-        raise ValueError(f"downsample: factor must be a positive integer, got {factor}")
+        raise InputError(f"downsample: factor must be a positive integer, got {factor}")
     factor = int(factor)
     if factor == 1:
         return scene
@@ -166,8 +167,9 @@ def downsample(scene: Scene, factor: int) -> Scene:
 
 
 def undistort_scene(scene: Scene) -> Scene:
-    """Resample every image and map onto the ideal pinhole grid (:func:`sfs_jax.model.camera.undistort_image`);
-    the returned camera has no distortion.  Masks and validity use nearest-neighbour sampling."""
+    """Resample every image and map onto the ideal pinhole grid (:func:`sfs_jax.model.camera.undistort_image`,
+    all of OpenCV's k1 k2 p1 p2 k3 k4 k5 k6); the returned camera has no distortion.  Masks and
+    validity use nearest-neighbour sampling."""
     cam = scene.camera
     if cam.orthographic or cam.distortion.is_identity:
         return scene
@@ -225,8 +227,8 @@ def separate_direct_global(images_under_shifted_patterns, lit_fraction: float = 
     """
     a = np.asarray(images_under_shifted_patterns, np.float64)
     if a.ndim < 3 or a.shape[0] < 2:
-        raise ValueError("separate_direct_global: give a stack (N, H, W[, C]) of N >= 2 pattern images")
+        raise InputError("separate_direct_global: give a stack (N, H, W[, C]) of N >= 2 pattern images")
     if not 0.0 < lit_fraction < 1.0:
-        raise ValueError(f"separate_direct_global: lit_fraction must be in (0, 1), got {lit_fraction}")
+        raise InputError(f"separate_direct_global: lit_fraction must be in (0, 1), got {lit_fraction}")
     l_max, l_min = a.max(axis=0), a.min(axis=0)
     return l_max - l_min, l_min / lit_fraction

@@ -1,10 +1,12 @@
-"""Cameras: projection and back-projection, Brown–Conrady distortion, image undistortion."""
+"""Cameras: projection and back-projection, OpenCV distortion (Brown–Conrady and the rational
+model), image undistortion, gradients through the distorted camera inside the renderer."""
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.test_util import check_grads
 
 from sfs_jax.model.camera import (
     Distortion,
@@ -17,6 +19,9 @@ from sfs_jax.model.camera import (
     undistort_points,
     view_directions,
 )
+from sfs_jax.model.lights import PointLight, stack
+from sfs_jax.model.reflectance import Material
+from sfs_jax.model.render import SceneParams, render_terms
 
 # Realistic lens coefficients (k1, k2, k3, p1, p2): a barrel-distorting webcam, a
 # machine-vision lens with a mild pincushion term, and a stronger wide-angle lens.
@@ -24,13 +29,17 @@ LENSES = [
     dict(k1=-0.28, k2=0.07, k3=0.0, p1=2e-4, p2=-3e-4),
     dict(k1=0.12, k2=-0.25, k3=0.09, p1=-1e-3, p2=5e-4),
     dict(k1=-0.35, k2=0.15, k3=-0.03, p1=1e-3, p2=1e-3),
+    # OpenCV's rational model (CALIB_RATIONAL_MODEL, 8 coefficients): a calibration whose numerator
+    # and denominator partly cancel, and a wide-angle lens of the kind it is used for
+    dict(k1=0.21, k2=-0.05, k3=0.002, p1=1e-3, p2=-5e-4, k4=0.3, k5=-0.02, k6=0.004),
+    dict(k1=0.8, k2=-0.3, k3=0.02, p1=-4e-4, p2=8e-4, k4=1.2, k5=-0.2, k6=0.05),
 ]
 
 
-def opencv_distort(x, y, k1, k2, k3, p1, p2):
+def opencv_distort(x, y, k1, k2, k3, p1, p2, k4=0.0, k5=0.0, k6=0.0):
     """OpenCV's distortion model (cv::projectPoints documentation), written out independently."""
     r2 = x**2 + y**2
-    radial = 1.0 + k1 * r2 + k2 * r2**2 + k3 * r2**3
+    radial = (1.0 + k1 * r2 + k2 * r2**2 + k3 * r2**3) / (1.0 + k4 * r2 + k5 * r2**2 + k6 * r2**3)
     xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x**2)
     yd = y * radial + p1 * (r2 + 2.0 * y**2) + 2.0 * p2 * x * y
     return xd, yd
@@ -117,6 +126,70 @@ def test_distort_undistort_points_round_trip(x64, lens):
     ub, vb = undistort_points(cam, jnp.asarray(u), jnp.asarray(v))
     uf, vf = distort_points(cam, ub, vb)
     assert float(jnp.max(jnp.hypot(uf - u, vf - v))) < 1e-6
+
+
+def test_rational_projection_by_hand(x64):
+    """X = (0.4, -0.2, 2): x = 0.2, y = -0.1, r² = 0.05; k1..k6 = 0.1, 0.2, 0.4, 0.5, 0, 0 and
+    p1, p2 = 0.01, 0.02 give R = (1 + 0.005 + 0.0005 + 0.00005) / (1 + 0.025) = 1.00555 / 1.025,
+    Δx = 2·0.01·0.2·(−0.1) + 0.02·(0.05 + 0.08) = 0.0022, Δy = 0.01·(0.05 + 0.02) + 2·0.02·0.2·(−0.1)
+    = −0.0001; u = 320.5 + 800 (0.2 R + Δx), v = 240.2 + 810 (−0.1 R + Δy)."""
+    lens = Distortion(k1=0.1, k2=0.2, k3=0.4, p1=0.01, p2=0.02, k4=0.5)
+    u, v = PinholeCamera(800.0, 810.0, 320.5, 240.2, lens).project(jnp.array([0.4, -0.2, 2.0]))
+    R = 1.00555 / 1.025
+    assert abs(float(u) - (320.5 + 800 * (0.2 * R + 0.0022))) < 1e-10
+    assert abs(float(v) - (240.2 + 810 * (-0.1 * R - 0.0001))) < 1e-10
+    # and a few more points against the formula written out independently (k5, k6 too)
+    lens = dict(k1=0.1, k2=0.2, k3=0.4, p1=0.01, p2=0.02, k4=0.5, k5=-0.1, k6=0.03)
+    X = np.array([[0.1, 0.05, 1.0], [-0.3, 0.2, 1.5], [0.25, -0.4, 2.0], [0.0, 0.0, 3.0]])
+    u, v = vga_camera(lens).project(jnp.asarray(X))
+    xd, yd = opencv_distort(X[:, 0] / X[:, 2], X[:, 1] / X[:, 2], **lens)
+    np.testing.assert_allclose(u, 800.0 * xd + 320.5, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(v, 810.0 * yd + 240.2, rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("lens", LENSES)
+def test_distortion_jacobian(x64, lens):
+    """The Newton step's hand-written Jacobian is forward-mode's."""
+    d = Distortion(**lens)
+    x, y = jnp.meshgrid(jnp.linspace(-0.45, 0.45, 7), jnp.linspace(-0.33, 0.33, 5))
+    a, b, dd = d.jacobian(x, y)
+    (ax, cx), (bx, dy) = (jax.jvp(d.apply, (x, y), t)[1] for t in ((1.0 + 0 * x, 0 * y), (0 * x, 1.0 + 0 * y)))
+    for got, want in ((a, ax), (b, bx), (b, cx), (dd, dy)):
+        np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-15)
+
+
+def _lens(c):
+    return Distortion(**dict(zip(("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6"), c)))
+
+
+C8 = jnp.array([0.21, -0.05, 1e-3, -5e-4, 0.002, 0.3, -0.02, 0.004])  # k1 k2 p1 p2 k3 k4 k5 k6
+
+
+def test_check_grads_rays_and_projection(x64):
+    """Reverse-mode gradients of the rays (undistortion: fixed point + Newton) in the 8
+    coefficients, and of the distorted projection in the points and the coefficients."""
+    check_grads(lambda c: PinholeCamera(9.0, 9.5, 3.5, 2.5, _lens(c)).rays(5, 6), (C8,), order=1, modes=("rev",))
+    X = jnp.array([[0.3, -0.2, 1.1], [-0.25, 0.15, 0.9]])
+    check_grads(
+        lambda X, c: jnp.stack(PinholeCamera(9.0, 9.5, 3.5, 2.5, _lens(c)).project(X)), (X, C8), order=1, modes=("rev",)
+    )
+
+
+def test_check_grads_render_through_distorted_camera(x64):
+    """The renderer's images, through backproject/normals of the distorted camera, in depth and
+    in the 8 coefficients (the gradients the fit and a calibration refinement take)."""
+    h, w = 5, 6
+    v, u = np.mgrid[:h, :w].astype(float)
+    depth = jnp.asarray(2.0 - 0.1 * np.exp(-((u - 2.5) ** 2 + (v - 2.0) ** 2) / 5.0))
+    lights = stack([PointLight(p) for p in [(0.6, 0.0, 0.1), (-0.4, 0.5, 0.0)]])
+    material = Material(jnp.full((h, w), 0.7), specular=0.0, shininess=8.0, ambient=0.0, lobe="blinn_phong")
+
+    def images(z, c):
+        params = SceneParams(z, material, lights, jnp.ones(2))
+        return render_terms(params, PinholeCamera(7.0, 7.5, 2.5, 2.0, _lens(c)))["images"]
+
+    assert float(jnp.max(jnp.abs(images(depth, C8) - images(depth, 0 * C8)))) > 1e-3  # the lens matters
+    check_grads(images, (depth, C8), order=1, modes=("rev",))
 
 
 def _interior(cam, h, w, margin=1.0):

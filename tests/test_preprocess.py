@@ -21,6 +21,7 @@ from sfs_jax.preprocess import (
     undistort_scene,
 )
 from sfs_jax.scene import DataError, Scene, Truth
+from sfs_jax.synthetic import make_scene
 
 
 def disc(h, w, cx, cy, r):
@@ -62,6 +63,18 @@ def test_auto_mask_otsu_recovers_disc():
         auto_mask(imgs, threshold=5.0)
     with pytest.raises(ValueError, match="shape"):
         auto_mask(np.zeros(5))
+
+
+def test_auto_mask_of_a_sphere_capture_is_its_silhouette():
+    """Eight point-lit images of the synthetic sphere with a dim background and noise: the
+    automatic mask is the sphere's silhouette (IoU > 0.95), though the attached shadows darken a
+    different part of it in each image."""
+    s = make_scene("sphere", size=64, num_lights=8, noise=0.01, seed=4)
+    rng = np.random.default_rng(4)
+    images = 0.04 + 0.7 * s.images + rng.normal(0, 0.01, s.images.shape)
+    m = auto_mask(images)
+    assert (m & s.mask).sum() / (m | s.mask).sum() > 0.95
+    assert 0.3 < s.mask.mean() < 0.9  # a silhouette, not the whole frame
 
 
 def test_block_mean():
@@ -113,9 +126,18 @@ def test_downsample_pinhole_projects_consistently():
         downsample(s, 16)
 
 
-def test_undistort_scene_recovers_ideal_image():
+@pytest.mark.parametrize(
+    "lens",
+    [
+        dict(k1=-0.3, k2=0.05, p1=0.003),
+        # OpenCV's rational model: all 8 coefficients reach the resampling
+        dict(k1=-0.3, k2=0.05, p1=0.003, p2=-0.002, k3=0.01, k4=0.4, k5=-0.1, k6=0.02),
+    ],
+    ids=["brown-conrady", "rational"],
+)
+def test_undistort_scene_recovers_ideal_image(lens):
     h, w = 40, 48
-    cam = PinholeCamera(50.0, 50.0, 23.5, 19.5, Distortion(k1=-0.3, k2=0.05, p1=0.003))
+    cam = PinholeCamera(50.0, 50.0, 23.5, 19.5, Distortion(**lens))
 
     def ideal(u, v):
         return 0.5 + 0.25 * np.sin(u / 5.0) * np.cos(v / 6.0)

@@ -154,6 +154,24 @@ class FolderData(LoadedData):
     """``format: folder``: images and a YAML/JSON light file (:mod:`sfs_jax.io.folder`)."""
 
     format: Literal["folder"] = "folder"
+    #: the object mask: a mask image (white = object; relative to the working folder, or else to
+    #: ``path``), ``auto`` (computed from the images, :func:`sfs_jax.preprocess.auto_mask`) or
+    #: ``none`` (every pixel); unset: the light file's ``mask``, else mask.png, else ``auto`` with
+    #: a notice
+    mask: str | None = None
+    #: the camera's intrinsics file: K as 3×3 text, OpenCV FileStorage .yaml/.yml/.xml or COLMAP
+    #: cameras.txt (:mod:`sfs_jax.io.intrinsics`; relative to the working folder, or else to
+    #: ``path``), for a light file without ``camera``; a size in the file must be the images'
+    intrinsics: str | None = None
+
+    @field_validator("mask", "intrinsics")
+    @classmethod
+    def _not_empty(cls, v, info):
+        if v is not None and not v.strip():
+            raise ValueError(f"data.{info.field_name} must not be empty: give a file (or leave the key out)")
+        if info.field_name == "mask" and v is not None and v.strip().lower() in ("auto", "none"):
+            return v.strip().lower()
+        return v
 
 
 #: ``data.format`` → its schema

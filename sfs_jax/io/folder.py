@@ -1,12 +1,15 @@
 """A plain folder of images plus a YAML or JSON light file.
 
-Images: PNG (8 or 16 bit), TIFF (integer or float), EXR (where an imageio plugin reads it), JPEG,
-TGA.  The light file (``lights.yaml``, ``lights.yml`` or ``lights.json`` in the folder, or the
-``light_file`` argument) says everything else; every key but ``lights`` is optional::
+Images: PNG (8 or 16 bit), TIFF (integer or float), Radiance HDR, OpenEXR (extra ``[exr]``),
+camera RAW/DNG (extra ``[raw]``), JPEG, TGA (:mod:`sfs_jax.io.formats`).  The light file
+(``lights.yaml``, ``lights.yml`` or ``lights.json`` in the folder, or the ``light_file``
+argument) says everything else; every key but ``lights`` is optional::
 
     images: [img_00.png, img_01.png]   # default: the image files of the folder, sorted by name
                                        # (not the mask or dark image)
-    mask: mask.png                     # default: mask.png if there is one, else every pixel
+    mask: mask.png                     # a mask image (white = object), "auto" or "none" (every
+                                       # pixel); default: mask.png if there is one, else "auto"
+                                       # with a notice (the config's data.mask overrides this)
     dark: dark.png                     # ambient / dark frame, subtracted from every image
     gamma: 2.2                         # or "srgb": files store I^(1/gamma); I = c^gamma
     response: [0.0, 0.1, ..., 1.0]     # or a text file: tabulated inverse response (N,) or (N, C)
@@ -22,7 +25,12 @@ TGA.  The light file (``lights.yaml``, ``lights.yml`` or ``lights.json`` in the 
       fy: 800.0
       cx: 31.5
       cy: 31.5
-      distortion: {k1: 0.0, k2: 0.0, p1: 0.0, p2: 0.0, k3: 0.0}   # or OpenCV's [k1, k2, p1, p2, k3]
+      distortion: {k1: 0.0, k2: 0.0, p1: 0.0, p2: 0.0, k3: 0.0}   # or OpenCV's list [k1, k2, p1,
+                                       # p2[, k3[, k4, k5, k6]]] (k4..k6: the rational model)
+    camera: calib.yaml                 # ... or an intrinsics file (in the folder): K as 3×3 text,
+                                       # OpenCV FileStorage .yaml/.yml/.xml, COLMAP cameras.txt
+                                       # (sfs_jax.io.intrinsics); its image size must be the images'
+    camera: {file: cameras.txt, camera_id: 2}   # ... the COLMAP camera of that id
     lights:                            # one entry per image, in image order
       - direction: [0.0, 0.0, -1.0]    # a directional light (unit vector towards the light) ...
         intensity: 1.0                 # scalar; or [r, g, b]: each image is divided by it
@@ -42,13 +50,15 @@ response) → subtract the linearised dark image (clipped at 0) → divide by RG
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from ..model.camera import Distortion, OrthographicCamera, PinholeCamera
+from ..model.camera import OrthographicCamera, PinholeCamera
 from ..model.lights import DirectionalLight, PointLight, PowerFalloff, SphereLight, stack
+from ..preprocess import auto_mask
 from ..scene import DataError, Scene
 from ._common import (
     read_mask,
@@ -57,12 +67,14 @@ from ._common import (
     unit_directions,
     y_up_to_opencv,
 )
+from .formats import IMAGE_SUFFIXES
 from .images import apply_response, raw_valid, read_image, read_response_table
+from .intrinsics import check_image_size, distortion_from_list, distortion_from_mapping, read_intrinsics
 
 __all__ = ["load_folder", "read_light_file", "IMAGE_SUFFIXES"]
 
-IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".exr", ".jpg", ".jpeg", ".tga")
 LIGHT_FILES = ("lights.yaml", "lights.yml", "lights.json")
+log = logging.getLogger("sfs_jax")
 _LIGHT_KEYS = {"image", "direction", "position", "intensity", "attenuation", "axis", "falloff", "radius"}
 
 
@@ -94,6 +106,15 @@ def _vec(entry, key, where, n=3):
     return v
 
 
+def _numbers(entry, key, where, default):
+    """``entry[key]`` (or ``default``) as a float64 vector, or a one-line DataError naming it."""
+    value = entry.get(key, default)
+    try:
+        return np.asarray(value, np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise DataError(f"{where}: '{key}' must be a number (or a list of numbers), got {value!r}") from None
+
+
 def _frame_converter(frame, source):
     if frame in (None, "opencv"):
         return lambda v: np.asarray(v, np.float64)
@@ -121,7 +142,7 @@ def _build_lights(entries, frame, source):
 
     scalar, rgb = [], []
     for i, e in enumerate(entries):
-        val = np.asarray(e.get("intensity", 1.0), np.float64).reshape(-1)
+        val = _numbers(e, "intensity", f"{source} light {i}", 1.0)
         if not np.isfinite(val).all() or np.any(val <= 0):
             raise DataError(f"{source}: light {i} intensity must be > 0, got {e.get('intensity')!r}")
         scalar.append(float(val[0]) if val.size == 1 else 1.0)
@@ -129,9 +150,9 @@ def _build_lights(entries, frame, source):
     if any(r is not None for r in rgb) and any(r is None for r in rgb):
         raise DataError(f"{source}: give every light a scalar intensity or every light an [r, g, b] one, not a mix")
     channel_intensity = np.stack(rgb) if rgb[0] is not None else None
-    radii = np.array([float(e.get("radius", 0.0)) for e in entries])
-    if np.any(radii < 0):
-        raise DataError(f"{source}: light radii must be >= 0")
+    radii = np.array([_numbers(e, "radius", f"{source} light {i}", 0.0)[0] for i, e in enumerate(entries)])
+    if not np.all(np.isfinite(radii) & (radii >= 0)):
+        raise DataError(f"{source}: light radii must be finite and >= 0, got {radii.tolist()}")
 
     if directional:
         dirs = unit_directions(
@@ -150,8 +171,8 @@ def _build_lights(entries, frame, source):
             axis = conv(_vec(e, "axis", where)) if "axis" in e else np.array([0.0, 0.0, 1.0])
             if np.linalg.norm(axis) < 1e-8:
                 raise DataError(f"{where}: 'axis' must be a non-zero vector")
-            exponent = float(e.get("falloff", 0.0))
-            if exponent < 0:
+            exponent = float(_numbers(e, "falloff", where, 0.0)[0])
+            if not exponent >= 0:
                 raise DataError(f"{where}: 'falloff' exponent must be >= 0, got {exponent}")
             falloff = PowerFalloff(axis / np.linalg.norm(axis), exponent)
         position = conv(_vec(e, "position", where))
@@ -162,8 +183,35 @@ def _build_lights(entries, frame, source):
     return stack(lights), channel_intensity, radii
 
 
-def _camera(cfg, h, w, source):
-    cam = cfg.get("camera") or {}
+def _local(name, folder: Path) -> Path:
+    """A config's path: as given (relative to the working folder) where that file exists, else in ``folder``."""
+    p = Path(name)
+    return p.resolve() if p.is_file() else folder / p
+
+
+def _camera_file(cam: dict, folder: Path, h, w, source):
+    """The pinhole camera of an intrinsics file (sfs_jax.io.intrinsics), checked against the image size."""
+    extra = sorted(set(cam) - {"file", "camera_id"})
+    if extra:
+        raise DataError(f"{source}: camera with 'file' takes only 'camera_id' besides, not {extra}")
+    intrinsics = read_intrinsics(folder / cam["file"], cam.get("camera_id"))
+    check_image_size(intrinsics, h, w)
+    return intrinsics.camera()
+
+
+def _camera(cfg, h, w, source, folder: Path, intrinsics=None):
+    cam = cfg.get("camera")
+    if intrinsics is not None:
+        if cam is not None:
+            raise DataError(
+                f"data.intrinsics {str(intrinsics)!r} and the 'camera' of {source} both give the camera: remove one"
+            )
+        cam = {"file": str(_local(intrinsics, folder))}
+    cam = {"file": cam} if isinstance(cam, str) else (cam or {})
+    if not isinstance(cam, dict):
+        raise DataError(f"{source}: 'camera' must be a mapping or an intrinsics file name, got {cam!r}")
+    if "file" in cam:
+        return _camera_file(cam, folder, h, w, source)
     model = cam.get("model", "pinhole" if ("fx" in cam or "K" in cam) else "orthographic")
     try:
         if model == "orthographic":
@@ -184,10 +232,9 @@ def _camera(cfg, h, w, source):
             )
         dist = cam.get("distortion")
         if isinstance(dist, dict):
-            dist = Distortion(**{k: float(v) for k, v in dist.items()})
+            dist = distortion_from_mapping(dist, f"{source} camera.distortion")
         elif dist is not None:
-            d = [float(x) for x in dist] + [0.0] * (5 - len(dist))
-            dist = Distortion(k1=d[0], k2=d[1], p1=d[2], p2=d[3], k3=d[4])
+            dist = distortion_from_list(dist, f"{source} camera.distortion")
         return PinholeCamera(fx, fy, cx, cy, dist)
     except (KeyError, TypeError, ValueError) as e:
         if isinstance(e, DataError):
@@ -237,6 +284,37 @@ def _camera_response(cfg, light_file, folder, gamma, response, response_source):
     return gamma, response
 
 
+def _mask(spec, folder: Path, images) -> tuple[np.ndarray, str]:
+    """The object mask and where it came from: ``spec`` a mask image, "auto"
+    (:func:`sfs_jax.preprocess.auto_mask` of the images) or "none" (every pixel); None: mask.png
+    if the folder has one, else the automatic mask, with a one-line notice."""
+    h, w = images.shape[1:3]
+    if spec is None and (folder / "mask.png").is_file():
+        spec = "mask.png"
+    if spec == "none":
+        return np.ones((h, w), bool), "none"
+    if spec == "auto":
+        try:
+            return auto_mask(images), "auto"
+        except DataError as e:
+            raise DataError(
+                f"{folder}: mask: auto found no object standing out of the images; give a mask image "
+                "(data.mask: PATH) or data.mask: none"
+            ) from e
+    if spec is not None:
+        return read_mask(folder / spec, (h, w)), str(spec)
+    how = "give mask.png (white = object) or data.mask: PATH, or data.mask: auto or none to choose this"
+    try:
+        mask = auto_mask(images)
+    except DataError:  # no object against a background (e.g. uniform images): every pixel
+        log.warning(f"{folder}: no mask file, and no object stands out of the images: fitting every pixel; {how}")
+        return np.ones((h, w), bool), "none (no mask file; auto found no object)"
+    log.warning(
+        f"{folder}: no mask file; computed one from the images (auto_mask: {int(mask.sum())} of {h * w} pixels); {how}"
+    )
+    return mask, "auto (no mask file)"
+
+
 def load_folder(
     path,
     light_file=None,
@@ -245,13 +323,18 @@ def load_folder(
     response=None,
     response_source=None,
     saturation: float | None = None,
+    mask: str | None = None,
+    intrinsics=None,
 ) -> Scene:
     """Load a folder of images described by a light file (schema in the module docstring).
 
     gamma, response: the camera response (the config's ``data.gamma``/``data.response``), used
     where the light file gives none; if both give one they must agree (else a DataError).
     ``response_source`` names the table's file in messages.  saturation: the config's
-    ``data.saturation``, applied to the raw values as well as the light file's."""
+    ``data.saturation``, applied to the raw values as well as the light file's.  mask: the
+    config's ``data.mask`` (a mask image, "auto" or "none"), which overrides the light file's.
+    intrinsics: the config's ``data.intrinsics``, an intrinsics file (relative to the working
+    folder, or else to the folder) used where the light file has no ``camera``."""
     folder = Path(path)
     if not folder.is_dir():
         raise DataError(f"image folder {folder} not found")
@@ -263,9 +346,15 @@ def load_folder(
     light_file = Path(light_file)
     cfg = read_light_file(light_file)
     entries = cfg["lights"]
-    mask_name = cfg.get("mask", "mask.png" if (folder / "mask.png").is_file() else None)
+    if mask not in (None, "auto", "none"):
+        mask = str(_local(mask, folder))
+    mask_spec = mask if mask is not None else cfg.get("mask")
+    if mask_spec is not None and not isinstance(mask_spec, str):
+        raise DataError(f"{light_file}: 'mask' must be a mask image's name, 'auto' or 'none', got {mask_spec!r}")
     dark_name = cfg.get("dark")
-    paths = _image_list(folder, cfg, entries, {mask_name, dark_name, light_file.name})
+    mask_path = folder / mask_spec if mask_spec not in (None, "auto", "none") else None
+    mask_file = mask_path.name if mask_path is not None and mask_path.parent.resolve() == folder.resolve() else None
+    paths = _image_list(folder, cfg, entries, {"mask.png", mask_file, dark_name, light_file.name})
     if len(paths) != len(entries):
         raise DataError(
             f"{light_file} lists {len(entries)} lights but there are {len(paths)} images "
@@ -299,14 +388,11 @@ def load_folder(
             )
         images = images / channel_intensity[:, None, None, :]
 
-    if mask_name is not None:
-        mask = read_mask(folder / mask_name, (h, w))
-    else:
-        mask = np.ones((h, w), bool)
+    mask, mask_source = _mask(mask_spec, folder, images)
     scene = Scene(
         images=images.astype(np.float32),
         mask=mask,
-        camera=_camera(cfg, h, w, light_file),
+        camera=_camera(cfg, h, w, light_file, folder, intrinsics),
         lights=lights,
         valid=valid,
         name=name or folder.name,
@@ -318,6 +404,7 @@ def load_folder(
             "channel_intensity": channel_intensity,
             "gamma": gamma,
             "response": None if response is None else "table",
+            "mask": mask_source,
         },
     )
     return scene.validate()

@@ -1,4 +1,5 @@
-"""Cameras: pinhole and orthographic projection, Brown–Conrady lens distortion, back-projection.
+"""Cameras: pinhole and orthographic projection, OpenCV lens distortion (Brown–Conrady and the
+rational model), back-projection.
 
 Conventions (docs/model.md, Conventions): OpenCV camera frame, x right, y down, z forward, centre at the origin;
 pixel (u, v) is the centre of column u, row v; depth z is the distance along the optical axis.
@@ -13,6 +14,7 @@ import numpy as np
 from jaxtyping import Array, Float
 from skimage.transform import warp
 
+from ..errors import InputError
 from ._math import safe_normalize
 
 __all__ = [
@@ -40,39 +42,79 @@ def pixel_grid(height: int, width: int, dtype=None):
 
 
 class Distortion(eqx.Module):
-    """Brown–Conrady distortion (OpenCV's k1, k2, p1, p2, k3) of normalised image coordinates."""
+    """OpenCV's lens distortion of normalised image coordinates: Brown–Conrady (k1, k2, p1, p2,
+    k3) and the rational model's denominator (k4, k5, k6); all zero is the ideal pinhole.
+
+        r² = x² + y²,   R = (1 + k1 r² + k2 r⁴ + k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶)
+        x_d = x R + 2 p1 x y + p2 (r² + 2 x²),   y_d = y R + p1 (r² + 2 y²) + 2 p2 x y
+    """
 
     k1: Float[Array, ""] = 0.0
     k2: Float[Array, ""] = 0.0
     k3: Float[Array, ""] = 0.0
     p1: Float[Array, ""] = 0.0
     p2: Float[Array, ""] = 0.0
+    k4: Float[Array, ""] = 0.0
+    k5: Float[Array, ""] = 0.0
+    k6: Float[Array, ""] = 0.0
+
+    def radial(self, r2):
+        """R(r²) = (1 + k1 r² + k2 r⁴ + k3 r⁶) / (1 + k4 r² + k5 r⁴ + k6 r⁶) and dR/d(r²)."""
+        num = 1 + r2 * (self.k1 + r2 * (self.k2 + r2 * self.k3))
+        den = 1 + r2 * (self.k4 + r2 * (self.k5 + r2 * self.k6))
+        d_num = self.k1 + r2 * (2 * self.k2 + 3 * r2 * self.k3)
+        d_den = self.k4 + r2 * (2 * self.k5 + 3 * r2 * self.k6)
+        return num / den, (d_num * den - num * d_den) / (den * den)
+
+    def tangential(self, x, y, r2):
+        """The decentring terms (2 p1 x y + p2 (r² + 2x²), p1 (r² + 2y²) + 2 p2 x y)."""
+        return 2 * self.p1 * x * y + self.p2 * (r2 + 2 * x * x), self.p1 * (r2 + 2 * y * y) + 2 * self.p2 * x * y
 
     def apply(self, x, y):
         """Distort normalised coordinates (x, y) = ((u-cx)/fx, (v-cy)/fy) of an ideal pinhole."""
         r2 = x * x + y * y
-        radial = 1 + self.k1 * r2 + self.k2 * r2**2 + self.k3 * r2**3
-        xd = x * radial + 2 * self.p1 * x * y + self.p2 * (r2 + 2 * x * x)
-        yd = y * radial + self.p1 * (r2 + 2 * y * y) + 2 * self.p2 * x * y
-        return xd, yd
+        radial, _ = self.radial(r2)
+        dx, dy = self.tangential(x, y, r2)
+        return x * radial + dx, y * radial + dy
 
-    def invert(self, xd, yd, iterations: int = 20):
-        """Undistort by the fixed-point iteration OpenCV uses (exact for small distortion)."""
+    def jacobian(self, x, y):
+        """∂(x_d, y_d)/∂(x, y) as (a, b, d) of the symmetric matrix [[a, b], [b, d]]:
+        a = R + 2x² R' + 2 p1 y + 6 p2 x,  b = 2xy R' + 2 p1 x + 2 p2 y,  d = R + 2y² R' + 6 p1 y + 2 p2 x."""
+        r2 = x * x + y * y
+        radial, slope = self.radial(r2)
+        a = radial + 2 * x * x * slope + 2 * self.p1 * y + 6 * self.p2 * x
+        b = 2 * x * y * slope + 2 * self.p1 * x + 2 * self.p2 * y
+        d = radial + 2 * y * y * slope + 6 * self.p1 * y + 2 * self.p2 * x
+        return a, b, d
+
+    def invert(self, xd, yd, iterations: int = 8, newton: int = 3):
+        """Undistort: OpenCV's fixed-point iteration x ← (x_d − Δx(x)) / R(r²) from x = x_d, then
+        Newton steps on apply(x) = x_d (the 2×2 :meth:`jacobian`), which converge where the
+        fixed point is slow (strong or rational lenses)."""
         x, y = xd, yd
         for _ in range(iterations):
             r2 = x * x + y * y
-            radial = 1 + self.k1 * r2 + self.k2 * r2**2 + self.k3 * r2**3
-            dx = 2 * self.p1 * x * y + self.p2 * (r2 + 2 * x * x)
-            dy = self.p1 * (r2 + 2 * y * y) + 2 * self.p2 * x * y
-            x = (xd - dx) / radial
-            y = (yd - dy) / radial
+            radial, _ = self.radial(r2)
+            dx, dy = self.tangential(x, y, r2)
+            x, y = (xd - dx) / radial, (yd - dy) / radial
+        for _ in range(newton):
+            ex, ey = self.apply(x, y)
+            ex, ey = ex - xd, ey - yd
+            a, b, d = self.jacobian(x, y)
+            det = a * d - b * b
+            x, y = x - (d * ex - b * ey) / det, y - (a * ey - b * ex) / det
         return x, y
+
+    @property
+    def coefficients(self) -> tuple:
+        """(k1, k2, p1, p2, k3, k4, k5, k6): OpenCV's order."""
+        return (self.k1, self.k2, self.p1, self.p2, self.k3, self.k4, self.k5, self.k6)
 
     @property
     def is_identity(self) -> bool:
         """True when every coefficient is a concrete zero; traced coefficients (under jit, grad
         or vmap) count as a distortion, so it is applied and differentiated."""
-        coeffs = (self.k1, self.k2, self.k3, self.p1, self.p2)
+        coeffs = self.coefficients
         if any(isinstance(c, jax.core.Tracer) for c in coeffs):
             return False
         return all(np.all(np.asarray(c) == 0.0) for c in coeffs)
@@ -93,7 +135,7 @@ class PinholeCamera(eqx.Module):
     def __init__(self, fx, fy, cx, cy, distortion: Distortion | None = None):
         for name, val in (("fx", fx), ("fy", fy)):
             if not np.all(np.asarray(val) > 0):
-                raise ValueError(f"camera.{name} must be > 0 (got {val}); focal lengths are in pixels")
+                raise InputError(f"camera.{name} must be > 0 (got {val}); focal lengths are in pixels")
         self.fx, self.fy, self.cx, self.cy = _f(fx), _f(fy), _f(cx), _f(cy)
         self.distortion = Distortion() if distortion is None else distortion
 
@@ -128,7 +170,7 @@ class OrthographicCamera(eqx.Module):
 
     def __init__(self, scale, cx, cy):
         if not np.all(np.asarray(scale) > 0):
-            raise ValueError(f"camera.scale must be > 0 (got {scale}); it is the pixel size")
+            raise InputError(f"camera.scale must be > 0 (got {scale}); it is the pixel size")
         self.scale, self.cx, self.cy = _f(scale), _f(cx), _f(cy)
 
     orthographic = True
