@@ -8,6 +8,7 @@ import yaml
 
 from sfs_jax.config import (
     DATA_FORMATS,
+    DEMO_CONFIG,
     RENAMED_KEYS,
     ConfigError,
     DiligentData,
@@ -72,9 +73,8 @@ def test_load_config_errors(tmp_path):
 def test_every_shipped_config_is_valid():
     from sfs_jax.apps.rig import load_rig
 
-    paths = sorted(CONFIGS.glob("*/*.yaml"))
-    assert any(p.name == "demo.yaml" for p in paths)
-    assert {p.parent.name for p in paths} == {"fit", "rig"} and not list(CONFIGS.glob("*.yaml"))
+    paths = sorted(CONFIGS.glob("*/*.yaml")) + [DEMO_CONFIG]
+    assert {p.parent.name for p in paths} == {"fit", "rig", "config"} and not list(CONFIGS.glob("*.yaml"))
     for path in paths:
         (load_rig if path.parent.name == "rig" else load_config)(path)
 
@@ -247,7 +247,7 @@ def test_config_imports_nothing_of_the_jax_model():
     files = sorted((pkg / "config").glob("*.py"))
     assert {f.name for f in files} == {"__init__.py", "base.py", "data.py", "sections.py"}
     inside = set().union(*(_package_imports(f) for f in files))
-    assert inside <= {"base", "data", "sections", "variables"}, inside
+    assert inside <= {"base", "data", "sections", "errors", "variables"}, inside
     assert _package_imports(pkg / "variables.py") == set()
     tops = set()
     for f in files:
@@ -274,3 +274,125 @@ def test_a_bare_yaml_on_for_a_switch_names_the_quoted_spelling():
         with pytest.raises(ConfigError, match=f'write "{word}" in quotes'):
             config_from_dict(yaml.safe_load(text))
     assert config_from_dict(yaml.safe_load('loss: {gnc: "on"}')).loss.gnc == "on"
+
+
+# --------------------------------------------------------------------------- parsing errors: one line each
+
+
+def _load_error(path, sets=()) -> str:
+    with pytest.raises(ConfigError) as e:
+        load_config(path, list(sets))
+    msg = str(e.value)
+    assert "\n" not in msg, msg
+    return msg
+
+
+DEMO = DEMO_CONFIG
+
+
+def test_a_set_value_that_is_not_yaml_names_the_item_and_the_quoting():
+    msg = _load_error(DEMO, ["data.size=[1"])
+    assert msg.startswith("--set 'data.size=[1': the value '[1' is not valid YAML (line 1, column 3: "), msg
+    assert "put it in quotes" in msg
+
+
+@pytest.mark.parametrize(
+    "sets, needle",
+    [
+        (["data.size=-3"], "--set 'data.size=-3': data.size: Input should be greater than or equal to 8 (got -3)"),
+        (["fit.solvr=lm"], "--set 'fit.solvr=lm': unknown key 'fit.solvr'"),
+        (["data.noise=.inf"], "--set 'data.noise=.inf': data.noise: Input should be a finite number (got inf)"),
+        (["data.noise=.nan"], "--set 'data.noise=.nan': data.noise: Input should be a finite number (got nan)"),
+        (["data.noise=-.inf"], "data.noise: Input should be a finite number (got -inf)"),
+        (["fit.method=baseline"], "--set 'fit.method=baseline': fit.method was renamed fit.refine"),
+        (["data.format=diligent"], "demo.yaml with --set 'data.format=diligent': data: data.path is required"),
+    ],
+)
+def test_an_error_in_a_set_value_names_the_set_item_not_the_file(sets, needle):
+    msg = _load_error(DEMO, sets)
+    assert needle in msg, msg
+
+
+def test_an_error_in_the_file_still_names_the_file(tmp_path):
+    path = tmp_path / "run.yaml"
+    path.write_text("data: {size: 3}\nfit: {max_steps: 4}\n")
+    msg = _load_error(path, ["fit.max_steps=5"])
+    assert msg.startswith(f"{path}: data.size:"), msg
+    path.write_text("data: {noise: .inf}\n")
+    assert _load_error(path) == f"{path}: data.noise: Input should be a finite number (got inf)"
+
+
+def test_set_indexes_a_list_with_a_number():
+    stages = "fit.stages=[{free: [depth]}, {free: [depth, albedo]}]"
+    cfg = load_config(DEMO, [stages, "fit.stages.1.max_steps=3"])
+    assert [s.max_steps for s in cfg.fit.stages] == [None, 3] and cfg.fit.stages[1].free == ["depth", "albedo"]
+    raw = apply_overrides({"fit": {"stages": [{"free": ["depth"]}]}}, ["fit.stages.0={free: [albedo]}"])
+    assert raw["fit"]["stages"] == [{"free": ["albedo"]}]
+    assert "--set 'fit.stages.0.max_steps=-1': fit.stages.0.max_steps: Input should be greater" in _load_error(
+        DEMO, [stages, "fit.stages.0.max_steps=-1"]
+    )
+
+
+@pytest.mark.parametrize(
+    "sets, message",
+    [
+        (
+            ["fit.stages=[{free: [depth]}]", "fit.stages.3.max_steps=3"],
+            "--set 'fit.stages.3.max_steps=3': fit.stages has 1 item(s): index 3 is out of range (0..0)",
+        ),
+        (
+            ["fit.stages=[]", "fit.stages.0=3"],
+            "--set 'fit.stages.0=3': fit.stages has 0 item(s): index 0 is out of range; give the whole list instead",
+        ),
+        (
+            ["fit.stages=[{free: [depth]}]", "fit.stages.x.max_steps=3"],
+            "--set 'fit.stages.x.max_steps=3': fit.stages is a list of 1 item(s), so the key after it must be "
+            "an item index 0..0, not 'x'",
+        ),
+        (
+            ["fit.stages.0.max_steps=3"],
+            "--set 'fit.stages.0.max_steps=3': fit.stages is not a list in the config, so it has no item 0; "
+            "give the whole list instead (e.g. --set 'fit.stages=[...]')",
+        ),
+        (["fit..max_steps=3"], "--set 'fit..max_steps=3': the key 'fit..max_steps' has an empty part"),
+    ],
+)
+def test_set_list_index_errors_are_one_line(sets, message):
+    assert _load_error(DEMO, sets).startswith(message)
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        (
+            b"fit: [unclosed\n",
+            "not valid YAML at line 2, column 1: expected ',' or ']', but got '<stream end>' "
+            "(while parsing a flow sequence started at line 1, column 6)",
+        ),
+        (b"data:\n  size: 3\n   noise: 1\n", "not valid YAML at line 3, column 9: mapping values are not allowed here"),
+        (
+            b"data:\n\tsize: 3\n",
+            "not valid YAML at line 2, column 1: found character '\\t' that cannot start any token",
+        ),
+        (b"\x89PNG\r\n\x1a\n\x00\x00", "not a text YAML file (byte 0x89 at offset 0 is not UTF-8)"),
+        (b"data: {}\x00\n", "not a text YAML file (it holds NUL bytes)"),
+        (b"", "the config file is empty: give at least a data section (sfs-jax fit --demo"),
+        (b"# only a comment\n\n", "the config file is empty"),
+        (b"- a\n- b\n", "the top level must be a mapping"),
+        (b"0\n", "the top level must be a mapping"),
+    ],
+)
+def test_a_bad_config_file_is_one_line_naming_the_file(tmp_path, content, message):
+    path = tmp_path / "run.yaml"
+    path.write_bytes(content)
+    msg = _load_error(path)
+    assert msg.startswith(f"{path}: {message}"), msg
+
+
+def test_an_empty_file_is_refused_but_an_empty_dict_is_the_defaults(tmp_path):
+    from sfs_jax.apps.rig import load_rig
+
+    (tmp_path / "rig.yaml").write_text("")
+    with pytest.raises(ConfigError, match="the rig file is empty: give its keys"):
+        load_rig(tmp_path / "rig.yaml")
+    assert config_from_dict({}) == config_from_dict(None) and isinstance(config_from_dict({}).data, SyntheticData)

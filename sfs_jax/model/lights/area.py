@@ -8,10 +8,17 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .._math import dot, eps_for, safe_norm, safe_normalize, safe_sqrt
-from .base import Light, as_float, concrete, require, to_light
+from ...errors import InputError
+from .._math import dot, safe_norm, safe_normalize, safe_sqrt
+from .base import Light, as_float, attenuation, concrete, require, to_light
 from .falloff import PowerFalloff
 from .point import PointLight
+
+
+def _r2(r):
+    """r², floored as :func:`~.base.attenuation` floors it (at a point on the light the float32
+    gradient is then 0, not 0·∞ = NaN, as it was with max(r², 1e-20))."""
+    return attenuation(r, jnp.asarray([0.0, 0.0, 1.0], jnp.result_type(r)))
 
 
 def rotate_z_to(axis, v):
@@ -72,7 +79,7 @@ class DiscLight(Light):
         self.radius = as_float(radius)
         self.intensity = as_float(intensity)
         if int(rings) != rings or rings < 1 or int(segments) != segments or segments < 1:
-            raise ValueError(f"DiscLight rings and segments must be positive integers, got {rings}, {segments}")
+            raise InputError(f"DiscLight rings and segments must be positive integers, got {rings}, {segments}")
         self.rings, self.segments = int(rings), int(segments)
         require(safe_norm(as_float(axis)) > 0, "DiscLight axis must be a non-zero vector")
         require(self.radius >= 0, f"DiscLight radius must be >= 0, got {concrete(self.radius)}")
@@ -87,7 +94,7 @@ class DiscLight(Light):
     def specular_source(self, points):
         l, r = to_light(self.position, points)
         emit = jnp.maximum(-dot(l, safe_normalize(self.axis)), 0.0)
-        return l, self.intensity * emit / jnp.maximum(r * r, eps_for(r))
+        return l, self.intensity * emit / _r2(r)
 
     def irradiance(self, points, normals):
         q, w = self.sample_points()
@@ -95,7 +102,7 @@ class DiscLight(Light):
         l, r = to_light(q, points[..., None, :])  # (..., J, 3), (..., J)
         emit = jnp.maximum(-dot(l, axis), 0.0)
         cos_n = jnp.maximum(dot(normals[..., None, :], l), 0.0)
-        return self.intensity * jnp.sum(w * emit * cos_n / jnp.maximum(r * r, eps_for(r)), -1)
+        return self.intensity * jnp.sum(w * emit * cos_n / _r2(r), -1)
 
 
 # --------------------------------------------------------------------------- polygon light
@@ -105,17 +112,22 @@ def _edge_term(a, b, n):
     """Θ (Γ·n) for one edge seen from X: a, b = V_i - X, V_{i+1} - X; Γ = unit (b × a).
 
     Θ Γ = atan2(|b×a|, a·b) (b×a)/|b×a|, with atan(x)/x by its series at small angles and zero
-    for a degenerate edge (a or b = 0), so values and gradients stay finite."""
+    for a degenerate edge (a or b = 0), so values and gradients stay finite.  Θ Γ depends on
+    the directions of a and b only, so they are normalised first: with a and b both short
+    (X at a vertex, where the horizon clip makes the edge a point), s2/d² of lengths near 1e-13
+    took the series branch and its derivative s2/d⁴ underflowed to 0/0 (NaN) in float32."""
+    a, b = safe_normalize(a), safe_normalize(b)
     cr = jnp.cross(b, a)
     s2 = dot(cr, cr)
     d = dot(a, b)
     ncr = dot(n, cr)
-    tiny = eps_for(a)
     small = (d > 0) & (s2 < 1e-6 * d * d)  # angle below 1e-3
     ds = jnp.where(small, d, 1.0)
     x2 = s2 / (ds * ds)
     series = ncr / ds * (1.0 - x2 / 3.0 + x2 * x2 / 5.0)
-    degenerate = (s2 <= tiny * tiny) & ~small
+    # a or b zero, or the edge through X (a, b opposite within sin θ = 1e-12, where Γ is undefined;
+    # the derivative of atan2(s, d)/s, ~1/s³, would overflow float32 below that)
+    degenerate = (s2 <= 1e-24) & ~small
     s = safe_sqrt(jnp.where(small | degenerate, 1.0, s2))
     exact = ncr * jnp.arctan2(s, jnp.where(small | degenerate, 1.0, d)) / s
     return jnp.where(small, series, jnp.where(degenerate, 0.0, exact))
@@ -146,7 +158,11 @@ def lambert_polygon(vertices, points, normals):
     in0, in1 = d0 >= 0, d1 >= 0
     exits, enters = in0 & ~in1, ~in0 & in1
     cross = exits | enters
-    t = d0 / jnp.where(cross, d0 - d1, 1.0)
+    # a crossing's |d0 - d1| = |d0| + |d1| is floored at 1e-15 (float32; 1e-12 in float64): with
+    # both ends on the horizon it was as small as 1e-34, and t's derivative d0/(d0 - d1)² 0/0
+    floor = 1e-12 if jnp.result_type(d0) == jnp.float64 else 1e-15
+    gap = jnp.where(jnp.abs(d0 - d1) > floor, d0 - d1, jnp.where(in0, floor, -floor))
+    t = d0 / jnp.where(cross, gap, 1.0)
     t = jnp.where(cross, t, 0.0)
     t_start = jnp.where(in0, 0.0, jnp.where(enters, t, 0.0))
     t_end = jnp.where(in1, 1.0, jnp.where(exits, t, 0.0))
@@ -184,7 +200,7 @@ class PolygonLight(Light):
         self.vertices = as_float(vertices)
         self.radiance = as_float(radiance)
         if self.vertices.ndim != 2 or self.vertices.shape[-1] != 3 or self.vertices.shape[0] < 3:
-            raise ValueError(f"PolygonLight vertices must have shape (M, 3) with M >= 3, got {self.vertices.shape}")
+            raise InputError(f"PolygonLight vertices must have shape (M, 3) with M >= 3, got {self.vertices.shape}")
         require(
             safe_norm(polygon_area_normal(self.vertices)) > 0,
             "PolygonLight vertices span no area (collinear or repeated)",
@@ -198,7 +214,7 @@ class PolygonLight(Light):
         centroid = jnp.mean(self.vertices, -2)
         l, r = to_light(centroid, points)
         emit = jnp.maximum(-dot(l, safe_normalize(an)), 0.0)
-        return l, self.radiance * safe_norm(an) * emit / jnp.maximum(r * r, eps_for(r))
+        return l, self.radiance * safe_norm(an) * emit / _r2(r)
 
 
 def area_point_limit(lights):

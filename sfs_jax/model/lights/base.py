@@ -8,7 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._math import eps_for, safe_norm, safe_normalize
+from ...errors import InputError
+from .._math import safe_norm, safe_normalize
 
 
 def as_float(x):
@@ -27,7 +28,7 @@ def require(ok, message: str):
     """Raise ``ValueError(message)`` unless ``ok`` holds (skipped for traced values)."""
     ok = concrete(ok)
     if ok is not None and not bool(np.all(ok)):
-        raise ValueError(message)
+        raise InputError(message)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -37,10 +38,15 @@ def attenuation(r, coeffs):
     """att(r) = a + b·r + c·r² with ``coeffs = (a, b, c)``; (0, 0, 1) is the physical r².
 
     Floored at a tiny positive number, so a point exactly at the light gives a large finite
-    factor (multiplied there by n·l = 0) rather than 0/0."""
+    factor (multiplied there by n·l = 0) rather than 0/0.  The floor is 1e-12 in float64 and
+    1e-15 in float32 (not float32's zero length 1e-20): the derivative of I0/att in att is
+    -I0/att², which must stay finite at the floor (1e30·I0 in float32; 1e40 overflowed, and
+    0·∞ made the gradient NaN at the light).  It is applied with ``where``, not ``maximum``,
+    so the floored branch passes no gradient (``maximum``'s derivative multiplies by 0)."""
     a, b, c = coeffs[..., 0], coeffs[..., 1], coeffs[..., 2]
     att = a + b * r + c * r * r
-    return jnp.maximum(att, eps_for(r))
+    floor = 1e-12 if jnp.asarray(r).dtype == jnp.float64 else 1e-15
+    return jnp.where(att > floor, att, floor)
 
 
 def check_attenuation(coeffs):

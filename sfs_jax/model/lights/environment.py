@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ...errors import InputError
 from .._math import dot, safe_acos, safe_norm, safe_normalize, safe_sqrt
 from .base import Light, as_float, clip_cos, concrete, require
 
@@ -65,11 +66,11 @@ class HemisphereLight(Light):
 
     def __init__(self, up=(0.0, -1.0, 0.0), intensity=1.0, mix=None, weighting="mix"):
         if weighting not in HEMISPHERE_WEIGHTINGS:
-            raise ValueError(
+            raise InputError(
                 f"HemisphereLight weighting must be one of {tuple(HEMISPHERE_WEIGHTINGS)}, got {weighting!r}"
             )
         if mix is not None and weighting != "mix":
-            raise ValueError(f"HemisphereLight mix is only used with weighting='mix' (got weighting={weighting!r})")
+            raise InputError(f"HemisphereLight mix is only used with weighting='mix' (got weighting={weighting!r})")
         self.up = safe_normalize(as_float(up))
         self.intensity = as_float(intensity)
         self.mix = as_float(HEMISPHERE_WEIGHTINGS[weighting] if mix is None else mix)
@@ -159,7 +160,7 @@ class SHLight(Light):
     def __init__(self, coeffs):
         self.coeffs = as_float(coeffs)
         if self.coeffs.ndim not in (1, 2) or self.coeffs.shape[0] != 9:
-            raise ValueError(f"SHLight coeffs must have shape (9,) or (9, C), got {self.coeffs.shape}")
+            raise InputError(f"SHLight coeffs must have shape (9,) or (9, C), got {self.coeffs.shape}")
 
     def irradiance(self, points, normals):
         e = sh_irradiance(self.coeffs, normals)

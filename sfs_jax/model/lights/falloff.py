@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ...errors import InputError
 from .._math import dot, safe_acos, safe_norm, safe_normalize, safe_pow, smoothstep
 from .base import as_float, concrete, require
 
@@ -88,7 +89,7 @@ class BeamFalloff(Falloff):
 
     def __init__(self, axis, beam, cutoff, profile="mitsuba", corner=None):
         if profile not in ("mitsuba", "pbrt"):
-            raise ValueError(f"BeamFalloff profile must be 'mitsuba' or 'pbrt', got {profile!r}")
+            raise InputError(f"BeamFalloff profile must be 'mitsuba' or 'pbrt', got {profile!r}")
         self.axis = safe_normalize(as_float(axis))
         self.beam = as_float(beam)
         self.cutoff = as_float(cutoff)

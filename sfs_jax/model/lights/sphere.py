@@ -134,7 +134,11 @@ def sphere_cap_irradiance(cos_omega, sin_sigma):
     c = clip_cos(cos_omega)
     ss = clamp(sin_sigma, 0.0, 1.0)
     above = c >= ss
-    band = (c < ss) & (c > -ss)
+    # below sin σ = 1e-9 (float32; 1e-60 in float64) the band is left to the outer branches (0
+    # there, off by less than sin σ): its derivatives divide by sin⁴σ, which underflows below
+    # that (NaN in float32 at sin σ = 1e-38 on the horizon, cos ω = 0)
+    ss_min = 1e-60 if jnp.result_type(ss) == jnp.float64 else 1e-9
+    band = (c < ss) & (c > -ss) & (ss > ss_min)
     value = _band(jnp.where(band, c, 0.0), jnp.where(band, ss, 0.5)) / jnp.pi
     return jnp.where(above, c, jnp.where(band, value, 0.0))
 
