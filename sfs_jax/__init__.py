@@ -6,6 +6,7 @@ import os as _os
 # broadcast-multiply-reduce kernels above ~90x90 pixels (the renderer's vmap over lights hits it;
 # jax-ml/jax#39103).  Disable that fusion unless the user chose a setting; XLA reads the flag when
 # the first computation starts, so this works as long as sfs_jax is imported before one runs.
+# Older jaxlibs abort on a flag they do not know (0.4.30 did): pyproject.toml's floor is 0.10.2.
 if "xla_cpu_experimental_ynn_fusion_type" not in _os.environ.get("XLA_FLAGS", ""):
     _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " --xla_cpu_experimental_ynn_fusion_type=").strip()
 
@@ -22,6 +23,7 @@ _EXPORTS = {
     "FitResult": "fitting.driver",
     "load_scene": "io.load",
     "load_config": "config",
+    "DEMO_CONFIG": "config",
     "config_from_dict": "config",
     "Config": "config",
     "ConfigError": "config",

@@ -18,6 +18,7 @@ from sfs_jax.calibration import (
     sphere_normals,
     sphere_normals_from_mask,
 )
+from sfs_jax.config import DEMO_CONFIG
 from sfs_jax.scene import DataError
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
@@ -241,7 +242,7 @@ def test_cli_calibrate_response(tmp_path, capsys):
     assert main(["calibrate", "response", str(cfg), "--out", str(out)]) == 2  # exists, no --overwrite
     err = capsys.readouterr().err
     assert "--overwrite" in err and err.count("\n") == 1
-    demo = Path(__file__).resolve().parents[1] / "configs" / "fit" / "demo.yaml"
+    demo = DEMO_CONFIG
     assert main(["calibrate", "response", str(demo), "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err
     assert "matte sphere" in err and err.count("\n") == 1 and not (tmp_path / "x").exists()

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from sfs_jax.apps.cli import main
+from sfs_jax.config import DEMO_CONFIG
 
 TINY = [
     "--set",
@@ -25,9 +26,8 @@ TINY = [
 
 @pytest.fixture()
 def demo(tmp_path):
-    from pathlib import Path
 
-    return str(Path(__file__).resolve().parents[1] / "configs" / "fit" / "demo.yaml")
+    return str(DEMO_CONFIG)
 
 
 def test_fit_writes_outputs_and_refuses_existing(demo, tmp_path, capsys):

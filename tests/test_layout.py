@@ -15,9 +15,13 @@ MODULES = sorted(PKG.rglob("*.py"))
 #: imports that stay inside functions, each for a measured reason (see the comment at each)
 LAZY = {
     ("sfs_jax.apps.cli", "sfs_jax.apps"),  # the command bodies load JAX: --help answers without
-    ("sfs_jax.outputs", "matplotlib"),  # only the PNG writers need it
-    ("sfs_jax.outputs", "resource"),  # Unix only (peak memory in the report)
+    ("sfs_jax.__main__", "sfs_jax.apps.cli"),  # after the signal handlers: Ctrl-C answered in the imports
+    ("sfs_jax.outputs.images", "matplotlib"),  # only the PNG writers need it
+    ("sfs_jax.outputs.images", "OpenEXR"),  # optional extra [exr]: depth.exr where it is installed
+    ("sfs_jax.outputs.report", "resource"),  # Unix only (peak memory in the report)
     ("sfs_jax.apps.rig.report", "matplotlib"),  # only the chart needs it
+    ("sfs_jax.io.formats", "OpenEXR"),  # optional extra [exr]: only an EXR file needs it
+    ("sfs_jax.io.formats", "rawpy"),  # optional extra [raw]: only a RAW/DNG file needs it
 }
 
 

@@ -1,13 +1,21 @@
 """Command line: ``sfs-jax fit | render | integrate | rig | calibrate``.
 
-    sfs-jax fit CONFIG.yaml [--set key.sub=value ...] [--out DIR] [--overwrite] [--verbose]
+    sfs-jax fit CONFIG.yaml [--set key.sub=value ...] [--out DIR] [--overwrite] [--verbose] [--quiet]
+    sfs-jax fit --demo [--out DIR]          (the packaged demo: a generated scene)
     sfs-jax render CONFIG.yaml --out DIR [--set ...] [--overwrite]
-    sfs-jax integrate NORMALS --mask MASK [--K K.txt] --out DIR [--method ...] [--overwrite]
+    sfs-jax integrate NORMALS [--mask MASK] [--K K.txt] --out DIR [--method ...] [--overwrite]
     sfs-jax rig RIG.yaml [--out DIR] [--overwrite]
     sfs-jax calibrate response CONFIG.yaml [--set ...] [--out DIR] [--overwrite]
+    sfs-jax --version                        (also: python -m sfs_jax ...)
 
-Errors in the input (config keys and values, files, shapes) print one line naming the problem
-and the fix, and exit with status 2; nothing is written.
+Errors in the input (config keys and values, files, shapes: :class:`sfs_jax.errors.InputError`
+and the fit's :class:`~sfs_jax.fitting.stages.FitError`) print one line naming the problem and
+the fix, and exit with status 2; nothing is written.  Any other exception is a bug: its traceback
+is shown, with a line asking for a report.  SIGINT exits 130 and SIGTERM 143, at any phase, with
+the partly written output folder removed.
+
+Messages go through :mod:`logging` (logger ``sfs_jax``): results to stdout, warnings to stderr;
+``--quiet`` keeps warnings and errors only.
 
 This module parses the command line and reads and checks the config (or rig file) and the
 output folder without importing JAX, so that ``--help`` and input errors answer at once; the
@@ -17,13 +25,29 @@ commands themselves (:mod:`sfs_jax.apps.commands`) are imported only then.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
+import traceback
 from pathlib import Path
 
-from ..config import ConfigError, load_config
+from .. import __version__
+from ..config import DEMO_CONFIG, ConfigError, load_config
+from ..errors import InputError
+from ..outputs.folder import check_output_dir
 from .rig.schema import load_rig
+from .signals import remove_partial_outputs
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "setup_logging", "BUG_REPORT"]
+
+#: what follows the traceback of an exception that is not an input error
+BUG_REPORT = (
+    "sfs-jax: this is a bug, not a problem with your input: please report it with the command, "
+    "the config and the traceback above"
+)
+#: input problems found by the operating system while checking the output folder
+_PATH_ERRORS = (FileExistsError, FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError)
+
+log = logging.getLogger("sfs_jax")
 
 
 def _load(args):
@@ -36,8 +60,9 @@ def _load(args):
 
 
 def _check_out(out: Path, overwrite: bool):
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"output folder {out} exists: pass --overwrite or choose another --out")
+    """``--out`` can become the output folder (before any data is loaded): see
+    :func:`sfs_jax.outputs.check_output_dir`."""
+    check_output_dir(out, overwrite)
 
 
 def _fail(command: str, e: BaseException) -> int:
@@ -60,6 +85,11 @@ def _run(name: str, args, *inputs) -> int:
 
 
 def cmd_fit(args) -> int:
+    if args.demo == (args.config is not None):
+        raise ConfigError("give a config file or --demo (the packaged demo scene), not both or neither")
+    if args.demo:
+        args.config = str(DEMO_CONFIG)
+        args.out = args.out or "runs/demo"
     cfg = _load(args)
     out = Path(cfg.output.dir)
     _check_out(out, cfg.output.overwrite)
@@ -94,31 +124,57 @@ def cmd_calibrate_response(args) -> int:
     return _run("calibrate_response", args, cfg, out)
 
 
+def _common(p: argparse.ArgumentParser, out_default: str | None = None, overrides: bool = True):
+    """The options every command takes: --set, --out, --overwrite, --quiet."""
+    if overrides:
+        p.add_argument(
+            "--set",
+            action="append",
+            default=[],
+            metavar="KEY=VALUE",
+            help="override a config key, value in YAML (repeatable; list items by index: fit.stages.0.max_steps=3)",
+        )
+    if out_default is None:
+        p.add_argument("--out", required=True, help="output folder")
+    else:
+        p.add_argument(
+            "--out", default=out_default or None, help=f"output folder (default: {out_default or 'output.dir'})"
+        )
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.add_argument("-q", "--quiet", action="store_true", help="print warnings and errors only")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="sfs-jax", description="Shape from shading and photometric stereo in JAX.")
-    sub = p.add_subparsers(dest="command", required=True)
+    p.add_argument("--version", action="version", version=f"sfs-jax {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     f = sub.add_parser("fit", help="fit depth, albedo, material and lights to a config's images")
-    f.add_argument("config")
-    f.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (YAML value)")
-    f.add_argument("--out", help="output folder (default: output.dir)")
-    f.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    f.add_argument("config", nargs="?", help="YAML config (see configs/fit/); or --demo")
+    f.add_argument("--demo", action="store_true", help="fit the packaged demo scene (a generated 64x64 heightfield)")
+    _common(f, out_default="")
     f.add_argument("--verbose", action="store_true", help="print every LM step")
     f.set_defaults(fn=cmd_fit)
 
     r = sub.add_parser("render", help="render a config's scene to DIR/images.npy")
-    r.add_argument("config")
-    r.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    r.add_argument("--out", required=True)
-    r.add_argument("--overwrite", action="store_true")
+    r.add_argument("config", help="YAML config whose data and model are rendered")
+    _common(r)
     r.set_defaults(fn=cmd_render)
 
     g = sub.add_parser("integrate", help="integrate a normal map (PNG or .npy) to depth")
-    g.add_argument("normals")
-    g.add_argument("--mask", help="mask image (default: pixels with a normal)")
-    g.add_argument("--K", help="3x3 intrinsics (text); without it the normals are integrated orthographically")
-    g.add_argument("--out", required=True)
-    g.add_argument("--method", default="masked_poisson", choices=["masked_poisson", "poisson", "fft"])
+    g.add_argument("normals", help="normal map: PNG (RGB = (n + 1) / 2) or .npy (H, W, 3)")
+    g.add_argument("--mask", help="mask image (default: the PNG's alpha, or the .npy's finite normals)")
+    g.add_argument(
+        "--K",
+        help="intrinsics: 3x3 text, OpenCV YAML/XML or COLMAP cameras.txt; without it the normals are "
+        "integrated orthographically",
+    )
+    g.add_argument(
+        "--method",
+        default="masked_poisson",
+        choices=["masked_poisson", "poisson", "fft"],
+        help="integrator (default: masked_poisson)",
+    )
     g.add_argument(
         "--frame",
         default="opengl",
@@ -127,30 +183,23 @@ def build_parser() -> argparse.ArgumentParser:
     )
     g.add_argument("--depth", type=float, help="median depth to scale the result to (perspective)")
     g.add_argument("--depth-gt", help="true depth (.npy/.npz) to report the error against")
-    g.add_argument("--overwrite", action="store_true")
+    _common(g, overrides=False)
     g.set_defaults(fn=cmd_integrate)
 
     q = sub.add_parser(
         "rig", help="is a point light good enough for a rig? deviation maps, fit error, effective lights"
     )
     q.add_argument("config", help="rig YAML (see configs/rig/ring.yaml)")
-    q.add_argument("--out", default="runs/rig", help="output folder (default: runs/rig)")
-    q.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    _common(q, out_default="runs/rig", overrides=False)
     q.set_defaults(fn=cmd_rig)
 
     c = sub.add_parser("calibrate", help="calibrate from a reference object (response: the camera-response exponent)")
-    csub = c.add_subparsers(dest="what", required=True)
+    csub = c.add_subparsers(dest="what", required=True, metavar="WHAT")
     cr = csub.add_parser(
         "response", help="fit data.gamma to a config's images of a matte sphere (normals from its mask)"
     )
     cr.add_argument("config", help="config whose data are the sphere (e.g. configs/fit/uw_gray.yaml)")
-    cr.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key (YAML value)"
-    )
-    cr.add_argument(
-        "--out", default="runs/calibrate_response", help="folder for response.json (default: runs/calibrate_response)"
-    )
-    cr.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    _common(cr, out_default="runs/calibrate_response")
     cr.add_argument("--min-cos", type=float, default=0.2, help="use pixels with n.l above this (default 0.2)")
     cr.add_argument("--erode", type=int, default=2, help="pixels taken off the mask's edge (default 2)")
     cr.add_argument(
@@ -163,16 +212,37 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def setup_logging(quiet: bool = False) -> None:
+    """Logger ``sfs_jax``: plain messages, info to stdout, warnings and errors to stderr."""
+    log.setLevel(logging.WARNING if quiet else logging.INFO)
+    log.propagate = False
+    for h in list(log.handlers):
+        log.removeHandler(h)
+    out = logging.StreamHandler(sys.stdout)
+    out.addFilter(lambda r: r.levelno < logging.WARNING)
+    err = logging.StreamHandler(sys.stderr)
+    err.setLevel(logging.WARNING)
+    out.setFormatter(logging.Formatter("%(message)s"))
+    err.setFormatter(logging.Formatter("warning: %(message)s"))  # the logger's errors are raised, not logged
+    for h in (out, err):
+        log.addHandler(h)
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    setup_logging(getattr(args, "quiet", False))
     try:
         return args.fn(args)
-    # ConfigError and sfs_jax.scene.DataError are ValueErrors; FitError is caught in _run
-    except (ConfigError, FileExistsError, FileNotFoundError, ValueError) as e:
+    except (InputError, *_PATH_ERRORS) as e:
         return _fail(args.command, e)
-    except KeyboardInterrupt:  # pragma: no cover
+    except KeyboardInterrupt:
+        remove_partial_outputs()
         print("sfs-jax: interrupted; nothing was written", file=sys.stderr)
         return 130
+    except Exception:
+        traceback.print_exc()
+        print(BUG_REPORT, file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -10,7 +10,7 @@ line turns both into one line and exit status 2.
 
 from __future__ import annotations
 
-import json
+import logging
 import os
 import time
 from pathlib import Path
@@ -20,22 +20,27 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..calibration import response_exponent_from_reference
+from ..errors import InputError
 from ..fitting import fit_scene
 from ..fitting.light_model import model_lights
 from ..fitting.problem import material_from_config
 from ..fitting.selection import ladder_table
 from ..fitting.stages import FitError, termination
 from ..integration import depth_error_after_scale, depth_error_after_shift, integrate_normals
-from ..io._common import read_mask
-from ..io.images import read_image
+from ..io._common import read_mask, read_npy
+from ..io.formats import decode
+from ..io.images import to_unit_float
+from ..io.intrinsics import check_image_size, read_intrinsics
 from ..io.load import load_scene
 from ..model.camera import OrthographicCamera, PinholeCamera
 from ..model.lights import DirectionalLight
 from ..model.render import SceneParams, render
-from ..outputs import write_depth_outputs, write_images_npy, write_outputs
+from ..outputs import atomic_output_dir, write_depth_outputs, write_images_npy, write_json, write_outputs
 from ..scene import DataError
 from .rig.experiment import analyse_rig
 from .rig.report import format_table, write_rig_outputs
+
+log = logging.getLogger("sfs_jax")
 
 __all__ = [
     "FitError",
@@ -68,12 +73,12 @@ def fit(args, cfg, out: Path) -> int:
     scene = load_scene(cfg)
     load_s = time.perf_counter() - t0
     h, w = scene.shape
-    print(
+    log.info(
         f"sfs-jax fit: {scene.name}: {scene.num_images} images {h}x{w}, {int(np.sum(scene.mask))} mask pixels, "
         f"model light={cfg.model.light} reflectance={cfg.model.reflectance}, refine={cfg.fit.refine} "
         f"solver={cfg.fit.solver} (loaded in {load_s:.2f} s)"
     )
-    result = fit_scene(scene, cfg, log=print, verbose=args.verbose)
+    result = fit_scene(scene, cfg, log=log.info, verbose=args.verbose)
     path = write_outputs(result, scene, cfg, out, overwrite=cfg.output.overwrite, extra_report={"load_s": load_s})
     m = result.metrics
     line = f"done in {result.timing['total_s']:.2f} s (compile {result.timing['compile_s']:.2f} s, fit {result.timing['fit_s']:.2f} s)"
@@ -81,12 +86,12 @@ def fit(args, cfg, out: Path) -> int:
         line += (
             f"; mean angular error {m['mean_angular_error_deg']:.3f} deg (median {m['median_angular_error_deg']:.3f})"
         )
-    print(line)
+    log.info(line)
     if result.model.get("ladder"):
-        print("model ladder (held-out error: mean data cost per residual on the held-out images):")
-        print(ladder_table(result.model["ladder"]))
+        log.info("model ladder (held-out error: mean data cost per residual on the held-out images):")
+        log.info(ladder_table(result.model["ladder"]))
     amb = result.model.get("ambient")
-    print(
+    log.info(
         f"model fitted: light={result.model['light']} reflectance={result.model['reflectance']}"
         f" albedo={result.model.get('albedo')}"
         + (f" ambient={amb:.4g}" if amb else "")
@@ -98,7 +103,7 @@ def fit(args, cfg, out: Path) -> int:
         if term["converged"]
         else f"not converged: stage(s) {', '.join(term['stages'])} ended with {term['result']}"
     )
-    print(f"{state}; outputs in {path}")
+    log.info(f"{state}; outputs in {path}")
     return 0
 
 
@@ -107,7 +112,7 @@ def render_images(args, cfg, out: Path) -> int:
     scene = load_scene(cfg)
     if cfg.render.geometry == "synthetic":
         if cfg.data.format != "synthetic":
-            raise ValueError(
+            raise InputError(
                 "render.geometry: synthetic needs data.format: synthetic; "
                 "use render.geometry: ground_truth to render loaded data"
             )
@@ -115,7 +120,7 @@ def render_images(args, cfg, out: Path) -> int:
     else:
         truth = scene.truth
         if truth is None or truth.depth is None or truth.albedo is None:
-            raise ValueError(f"render.geometry: ground_truth needs true depth and albedo, which {scene.name} lacks")
+            raise InputError(f"render.geometry: ground_truth needs true depth and albedo, which {scene.name} lacks")
         lights = model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init)
         mat = material_from_config(scene, cfg, jnp.asarray(truth.albedo))
         if truth.material is not None and cfg.model.reflectance == "lambert":
@@ -124,43 +129,52 @@ def render_images(args, cfg, out: Path) -> int:
         vis = None if truth.visibility is None else jnp.asarray(truth.visibility)
         images = np.asarray(render(params, scene.camera, jnp.asarray(scene.mask), vis))
     path = write_images_npy(np.asarray(images, np.float32), out, overwrite=cfg.output.overwrite)
-    print(f"rendered {images.shape} ({cfg.render.geometry}, light model {cfg.model.light}) to {path}/images.npy")
+    log.info(f"rendered {images.shape} ({cfg.render.geometry}, light model {cfg.model.light}) to {path}/images.npy")
     return 0
 
 
-def read_normals(path: Path, frame: str) -> np.ndarray:
-    """A normal map (PNG or .npy, (H, W, 3)) as unit normals in the OpenCV frame; ``frame``
-    opengl (x right, y up, z towards the camera: the usual PNG) or opencv."""
+def read_normals(path: Path, frame: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """A normal map (image or .npy, (H, W, 3)) as unit normals in the OpenCV frame, and the mask
+    it carries: an image's alpha channel (≥ half opaque = inside; ``normals.png`` of a fit), the
+    finite pixels of a .npy with NaNs (``normals.npy``), else None.  ``frame`` opengl (x right,
+    y up, z towards the camera: the usual PNG) or opencv.  Outside the mask the normals are 0."""
     if not path.is_file():
         raise DataError(f"normal map {path} not found")
+    mask = None
     if path.suffix == ".npy":
-        n = np.load(path).astype(np.float64)
+        n = np.asarray(read_npy(path, "normal map"), np.float64)
+        if n.ndim == 3 and not np.isfinite(n).all():
+            mask = np.isfinite(n).all(-1)
     else:
-        rgb = read_image(path).astype(np.float64)[..., :3]
-        n = rgb * 2.0 - 1.0
+        px = to_unit_float(decode(path), path).astype(np.float64)  # alpha kept
+        if px.ndim == 3 and px.shape[-1] in (2, 4):
+            px, mask = px[..., :-1], px[..., -1] >= 0.5
+        n = px * 2.0 - 1.0
     if n.ndim != 3 or n.shape[-1] != 3:
         raise DataError(f"{path}: a normal map must be (H, W, 3), got shape {n.shape}")
+    if mask is not None:
+        n = np.where(mask[..., None], n, 0.0)
     if frame == "opengl":  # x right, y up, z towards the camera → OpenCV
         n = n * np.array([1.0, -1.0, -1.0])
     norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    return n / np.where(norm > 0, norm, 1.0)
+    return n / np.where(norm > 0, norm, 1.0), mask
 
 
 def integrate(args, out: Path) -> int:
     """``sfs-jax integrate``: a normal map integrated to depth (orthographic, or perspective with --K)."""
-    normals = read_normals(Path(args.normals), args.frame)
+    normals, carried = read_normals(Path(args.normals), args.frame)
     h, w = normals.shape[:2]
-    mask = read_mask(Path(args.mask), (h, w)) if args.mask else np.linalg.norm(normals, axis=-1) > 0.5
+    if args.mask:
+        mask = read_mask(Path(args.mask), (h, w))
+    else:  # the normal map's alpha or NaNs, else the pixels with a normal
+        mask = carried if carried is not None else np.linalg.norm(normals, axis=-1) > 0.5
     if not mask.any():
-        raise DataError(f"mask {args.mask} has no pixels: check the file")
+        raise DataError(f"the mask of {args.mask or args.normals} has no pixels: check the file")
     if args.K:
-        Kp = Path(args.K)
-        if not Kp.is_file():
-            raise DataError(f"intrinsics file {Kp} not found: give a 3x3 K matrix as text")
-        K = np.loadtxt(Kp)
-        if K.shape != (3, 3):
-            raise DataError(f"{Kp}: expected a 3x3 intrinsics matrix, got shape {K.shape}")
-        camera = PinholeCamera(K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        intrinsics = read_intrinsics(args.K)  # 3x3 text, OpenCV YAML/XML or COLMAP cameras.txt
+        check_image_size(intrinsics, h, w)
+        # the normals are of the (undistorted) image: the pinhole without its distortion
+        camera = PinholeCamera(intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy)
         scale = args.depth if args.depth else 1.0
     else:
         camera = OrthographicCamera(1.0, (w - 1) / 2, (h - 1) / 2)
@@ -178,25 +192,26 @@ def integrate(args, out: Path) -> int:
         "median_depth": scale,
     }
     if args.depth_gt:
-        gt = np.load(args.depth_gt)
-        gt = gt[list(gt.keys())[0]] if hasattr(gt, "keys") else gt
+        gt = np.asarray(read_npy(args.depth_gt, "--depth-gt"), np.float64)
+        if gt.shape != (h, w):
+            raise DataError(f"--depth-gt {args.depth_gt}: shape {gt.shape}, expected the normal map's ({h}, {w})")
         fn = depth_error_after_scale if args.K else depth_error_after_shift
         report["mean_abs_depth_error"] = float(fn(jnp.asarray(depth), jnp.asarray(gt), jnp.asarray(mask & (gt > 0))))
     path = write_depth_outputs(depth, mask, camera, out, overwrite=args.overwrite, report=report)
     line = f"integrated {h}x{w} normals ({args.method}, {report['camera']}) in {dt:.2f} s"
     if "mean_abs_depth_error" in report:
         line += f"; mean absolute depth error {report['mean_abs_depth_error']:.4g}"
-    print(line + f"; outputs in {path}")
+    log.info(line + f"; outputs in {path}")
     return 0
 
 
 def rig(args, rig_cfg, out: Path) -> int:
     """``sfs-jax rig``: the rig analysis (:mod:`sfs_jax.apps.rig`) and its output folder."""
-    report = analyse_rig(rig_cfg, log=print)
+    report = analyse_rig(rig_cfg, log=log.info)
     path = write_rig_outputs(report, out, overwrite=args.overwrite)
-    print(format_table(report))
-    print(report["verdict"])
-    print(
+    log.info(format_table(report))
+    log.info(report["verdict"])
+    log.info(
         f"outputs in {path} (rig_report.json, deviation.png, effective_lights.json; {report['timing']['total_s']:.1f} s)"
     )
     return 0
@@ -249,21 +264,21 @@ def calibrate_response(args, cfg, out: Path) -> int:
         "intensities": np.asarray(cal.intensities).tolist(),
         "normals": "sphere fitted to the mask's outline (orthographic), not any ground truth",
     }
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "response.json").write_text(json.dumps(report, indent=1))
+    with atomic_output_dir(out, overwrite=args.overwrite) as d:  # complete or not there
+        write_json(d / "response.json", report)
     chans = "" if cal.per_channel is None else " (per channel " + ", ".join(f"{g:.4f}" for g in cal.per_channel) + ")"
-    print(
+    log.info(
         f"response exponent of {scene.name}: gamma = {cal.gamma:.4f}{chans}; raw rms {cal.rms:.5f} "
         f"(exponent 1: {cal.rms_linear:.5f}) over {cal.n_pixels} values"
     )
     if cal.gamma_check is not None:
-        print(f"check: the pixels with n.l > {cal.check_cos} alone give gamma = {cal.gamma_check:.4f}")
+        log.info(f"check: the pixels with n.l > {cal.check_cos} alone give gamma = {cal.gamma_check:.4f}")
     if not cal.stable():
-        print(
-            f"warning: the exponent is not stable ({cal.gamma:.4f} vs {cal.gamma_check:.4f}): this shading is not "
+        log.warning(
+            f"the exponent is not stable ({cal.gamma:.4f} vs {cal.gamma_check:.4f}): this shading is not "
             "a power of n.l (light model or response not a power law); it is no camera property, do not use it"
         )
     else:
-        print(f"use it with: data: {{gamma: {cal.gamma:.4f}}}   (or --set data.gamma={cal.gamma:.4f})")
-    print(f"outputs in {out}/response.json")
+        log.info(f"use it with: data: {{gamma: {cal.gamma:.4f}}}   (or --set data.gamma={cal.gamma:.4f})")
+    log.info(f"outputs in {out}/response.json")
     return 0

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict
 
+from ..errors import InputError
+
 __all__ = ["ConfigError", "StrictModel"]
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A configuration problem, with a one-line message naming the key and the fix."""
 
 

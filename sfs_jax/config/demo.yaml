@@ -1,5 +1,5 @@
 # A real fit of a generated scene, in well under a minute on a laptop CPU:
-#   sfs-jax fit configs/fit/demo.yaml --out runs/demo
+#   sfs-jax fit --demo   (the file: sfs_jax/config/demo.yaml, shipped with the package)
 # An 64x64 heightfield with a blob albedo, lit by a ring of 8 near point lights (LED ring),
 # 0.5% Gaussian noise; depth and albedo fitted from the least-squares + integration start
 # with an L2 warm start and then the Geman-McClure robust loss.

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ...config import config_from_dict
+from ...errors import InputError
 from ...fitting import fit_scene
 from ...model import lights as L
 from ...model._math import safe_normalize
@@ -109,7 +110,7 @@ def rig_fit_scene(rig: RigConfig, data_lights: list, model_lights: list | None =
     surf, cam, images, s = rendered if rendered is not None else render_rig_sphere(rig, data_lights)
     model = [naive_point_light(l) for l in data_lights] if model_lights is None else model_lights
     if len({type(m) for m in model}) != 1:
-        raise ValueError("the fitted light model must be of one light class")
+        raise InputError("the fitted light model must be of one light class")
     stacked = L.stack([_scaled(m, s) for m in model])
     a = rig.analysis
     cfg = config_from_dict(

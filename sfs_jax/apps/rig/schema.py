@@ -9,6 +9,7 @@ import numpy as np
 from pydantic import Field, ValidationError, model_validator
 
 from ...config import ConfigError, StrictModel, format_error, read_yaml_mapping
+from ...errors import InputError
 
 __all__ = [
     "RigLight",
@@ -25,11 +26,11 @@ __all__ = [
 def _check_light(kind: str, radius: float, falloff):
     """Impossible light parameters → ValueError naming the fix."""
     if kind in ("sphere", "disc") and not radius > 0:
-        raise ValueError(f"a {kind} light needs radius > 0 (got {radius}); use type: point for R = 0")
+        raise InputError(f"a {kind} light needs radius > 0 (got {radius}); use type: point for R = 0")
     if kind == "point" and radius != 0:
-        raise ValueError(f"a point light has no radius (got {radius}); use type: sphere or disc")
+        raise InputError(f"a point light has no radius (got {radius}); use type: sphere or disc")
     if kind == "disc" and falloff is not None:
-        raise ValueError(
+        raise InputError(
             "a disc light emits as a Lambertian panel (its falloff is the emitter cosine); "
             "remove 'falloff' or use type: sphere"
         )
@@ -49,7 +50,7 @@ class RigLight(StrictModel):
     def _check(self):
         _check_light(self.type, self.radius, self.falloff)
         if self.axis is not None and not any(self.axis):
-            raise ValueError("axis must be a non-zero vector")
+            raise InputError("axis must be a non-zero vector")
         return self
 
 
@@ -81,7 +82,7 @@ class RigObject(StrictModel):
     @model_validator(mode="after")
     def _check(self):
         if self.radius >= self.distance:
-            raise ValueError(
+            raise InputError(
                 f"object radius {self.radius} must be below its distance {self.distance} "
                 "(the camera would be inside it)"
             )
@@ -115,13 +116,13 @@ class RigConfig(StrictModel):
     @model_validator(mode="after")
     def _check(self):
         if (self.lights is None) == (self.ring is None):
-            raise ValueError("give exactly one of 'lights' (a list) or 'ring' (a generator)")
+            raise InputError("give exactly one of 'lights' (a list) or 'ring' (a generator)")
         if self.lights is not None and not self.lights:
-            raise ValueError("'lights' is empty: list at least one light")
+            raise InputError("'lights' is empty: list at least one light")
         for i, (dist, radius, typ) in enumerate(_centre_distances(self)):
             gap = dist - radius - self.object.radius
             if gap <= 0:
-                raise ValueError(
+                raise InputError(
                     f"light {i} ({typ}, radius {radius}) overlaps the object (ball of radius "
                     f"{self.object.radius} at distance {self.object.distance}): move it further away"
                 )
