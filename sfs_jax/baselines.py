@@ -17,6 +17,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from .errors import InputError
 from .integration import integrate_normals
 from .model._math import det3, dot, safe_normalize, small_inverse
 from .model.camera import backproject
@@ -84,21 +85,21 @@ def light_rows(light_dirs, shape):
 
 def _check_woodham_inputs(images, light_dirs, mask, valid, intensities):
     if images.ndim not in (3, 4):
-        raise ValueError(f"images must be (K, H, W) or (K, H, W, C), got shape {images.shape}")
+        raise InputError(f"images must be (K, H, W) or (K, H, W, C), got shape {images.shape}")
     k, h, w = images.shape[:3]
     if light_dirs.shape not in ((k, 3), (k, h, w, 3)):
-        raise ValueError(
+        raise InputError(
             f"light_dirs must be (K, 3) or (K, H, W, 3) = ({k}, 3) or ({k}, {h}, {w}, 3), "
             f"got shape {light_dirs.shape}: give one light per image"
         )
     if mask is not None and mask.shape != (h, w):
-        raise ValueError(f"mask must be (H, W) = ({h}, {w}), got shape {mask.shape}")
+        raise InputError(f"mask must be (H, W) = ({h}, {w}), got shape {mask.shape}")
     if valid is not None and valid.shape != (k, h, w):
-        raise ValueError(f"valid must be (K, H, W) = ({k}, {h}, {w}), got shape {valid.shape}")
+        raise InputError(f"valid must be (K, H, W) = ({k}, {h}, {w}), got shape {valid.shape}")
     if k < 3:
-        raise ValueError(f"photometric stereo needs at least 3 images, got {k}")
+        raise InputError(f"photometric stereo needs at least 3 images, got {k}")
     if intensities is not None and intensities.shape not in ((k,), (k,) + images.shape[3:]):
-        raise ValueError(f"intensities must be (K,) or (K, C), got shape {intensities.shape} for images {images.shape}")
+        raise InputError(f"intensities must be (K,) or (K, C), got shape {intensities.shape} for images {images.shape}")
 
 
 def woodham(
@@ -213,18 +214,18 @@ def near_light_ps(
     images = jnp.asarray(images)
     mask = jnp.asarray(mask, bool)
     if images.ndim not in (3, 4):
-        raise ValueError(f"images must be (K, H, W) or (K, H, W, C), got shape {images.shape}")
+        raise InputError(f"images must be (K, H, W) or (K, H, W, C), got shape {images.shape}")
     if num_lights(lights) != images.shape[0]:
-        raise ValueError(f"{images.shape[0]} images but {num_lights(lights)} lights: give one light per image")
+        raise InputError(f"{images.shape[0]} images but {num_lights(lights)} lights: give one light per image")
     if mask.shape != images.shape[1:3]:
-        raise ValueError(f"mask must be (H, W) = {images.shape[1:3]}, got shape {mask.shape}")
+        raise InputError(f"mask must be (H, W) = {images.shape[1:3]}, got shape {mask.shape}")
     if iterations < 1:
-        raise ValueError(f"iterations must be ≥ 1, got {iterations}")
+        raise InputError(f"iterations must be ≥ 1, got {iterations}")
     # the widest of the images, the rig and the camera (a float64 fit of float32 images)
     dtype = jnp.result_type(images.dtype, float, *jax.tree.leaves(eqx.filter((lights, camera), eqx.is_inexact_array)))
     depth0 = jnp.broadcast_to(jnp.asarray(depth_init, dtype), mask.shape)
     if not camera.orthographic and not bool(jnp.all(depth0[mask] > 0)):
-        raise ValueError("depth_init must be > 0 inside the mask for a pinhole camera (depth along the optical axis)")
+        raise InputError("depth_init must be > 0 inside the mask for a pinhole camera (depth along the optical axis)")
     median_depth = jnp.median(depth0[mask])
     valid = None if valid is None else jnp.asarray(valid, bool)
     z, n, a = _near_light_iterations(

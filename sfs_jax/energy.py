@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
+from .errors import InputError
 from .losses import loss_switch, smoothness_residuals, switched_residual
 from .model._math import safe_normalize
 from .model.camera import backproject, view_directions
@@ -100,7 +101,7 @@ class LossWeights(eqx.Module):
         f = lambda x: None if x is None else np.asarray(x, dt)  # noqa: E731
         for name, val in (("eta", eta), ("eta_albedo", eta_albedo), ("eta_specular", eta_specular)):
             if val is not None and not val > 0:
-                raise ValueError(f"loss.{name} must be > 0 (or null for L2), got {val}")
+                raise InputError(f"loss.{name} must be > 0 (or null for L2), got {val}")
         for name, val in (
             ("lambda_albedo", lambda_albedo),
             ("lambda_specular", lambda_specular),
@@ -108,7 +109,7 @@ class LossWeights(eqx.Module):
             ("depth_prior_weight", depth_prior_weight),
         ):
             if not val >= 0:
-                raise ValueError(f"loss.{name} must be >= 0, got {val}")
+                raise InputError(f"loss.{name} must be >= 0, got {val}")
         self.inv_eta, self.eta_gain = (f(v) for v in loss_switch(eta))
         self.eta_albedo, self.eta_specular = f(eta_albedo), f(eta_specular)
         self.lambda_albedo, self.lambda_specular = f(lambda_albedo), f(lambda_specular)
@@ -185,7 +186,7 @@ def to_raw(params: SceneParams, names, log_depth=False) -> dict:
         elif n == "light_radius":
             out[n] = jnp.log(jnp.maximum(L.radius, 1e-9))
         else:
-            raise ValueError(f"unknown fit variable {n!r}; choose from {ALL_VARS}")
+            raise InputError(f"unknown fit variable {n!r}; choose from {ALL_VARS}")
     return out
 
 
@@ -209,7 +210,7 @@ def gauge_anchors(names) -> tuple[str, ...]:
     both be free: they multiply each image alike."""
     names = set(names)
     if {"gain", "light_intensity"} <= names:
-        raise ValueError(
+        raise InputError(
             "fit variables 'gain' and 'light_intensity' cannot both be free: each image has "
             "one light, so only their product is observed; free one of them"
         )

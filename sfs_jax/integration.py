@@ -36,6 +36,7 @@ import scipy.ndimage as ndi
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .errors import InputError
 from .model.camera import pixel_grid
 from .model.geometry import shift
 
@@ -230,7 +231,7 @@ def masked_poisson(p, q, mask, solver: str = "spsolve", tol: float = 1e-10, maxi
         p, q = jnp.asarray(p), jnp.asarray(q)
         maxiter = 20 * sum(p.shape) if maxiter is None else maxiter
         return _masked_cg(p, q, jnp.asarray(mask, bool), tol, maxiter)
-    raise ValueError(f"masked_poisson solver must be 'spsolve' or 'cg', got {solver!r}")
+    raise InputError(f"masked_poisson solver must be 'spsolve' or 'cg', got {solver!r}")
 
 
 # --------------------------------------------------------------------------- normals → depth
@@ -255,12 +256,12 @@ def integrate_normals(
     """
     normals = jnp.asarray(normals)
     if normals.ndim != 3 or normals.shape[-1] != 3:
-        raise ValueError(f"normals must be (H, W, 3), got shape {normals.shape}")
+        raise InputError(f"normals must be (H, W, 3), got shape {normals.shape}")
     mask = jnp.asarray(mask, bool) if mask is not None else jnp.ones(normals.shape[:2], bool)
     if mask.shape != normals.shape[:2]:
-        raise ValueError(f"mask shape {mask.shape} differs from the normal map's {normals.shape[:2]}")
+        raise InputError(f"mask shape {mask.shape} differs from the normal map's {normals.shape[:2]}")
     if method not in METHODS:
-        raise ValueError(f"integration method must be one of {METHODS}, got {method!r}")
+        raise InputError(f"integration method must be one of {METHODS}, got {method!r}")
     p, q = gradients_from_normals(normals, camera, eps)
     p, q = jnp.where(mask, p, 0.0), jnp.where(mask, q, 0.0)
     if method == "poisson":
@@ -286,7 +287,7 @@ def _error(residual, metric):
         return float(np.mean(np.abs(residual)))
     if metric == "rmse":
         return float(np.sqrt(np.mean(residual**2)))
-    raise ValueError(f"metric must be 'mae' or 'rmse', got {metric!r}")
+    raise InputError(f"metric must be 'mae' or 'rmse', got {metric!r}")
 
 
 def depth_error_after_scale(pred, gt, mask, metric: str = "mae"):

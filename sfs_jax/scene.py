@@ -3,20 +3,64 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 from typing import Any
 
 import numpy as np
 
-from .model.lights import Light, num_lights
+from .errors import InputError
+from .model.lights import DirectionalLight, Light, num_lights
 
-__all__ = ["TRUTH_FIELDS", "DataError", "Scene", "Truth"]
+log = logging.getLogger("sfs_jax")
+
+__all__ = ["check_shading", "check_light_sides", "TRUTH_FIELDS", "DataError", "Scene", "Truth"]
 
 #: what a renderer or generator knows about a scene and a capture does not
 TRUTH_FIELDS = ("depth", "normals", "albedo", "specular", "visibility", "coverage", "material")
 
 
-class DataError(ValueError):
+class DataError(InputError):
     """Bad input data: the message names the file or array and says how to fix it."""
+
+
+def check_shading(values, valid=None) -> None:
+    """Refuse a stack that carries no shading: all zero, or one value everywhere (all saturated,
+    or blank), or every pixel marked saturated.  ``values`` are the (K, P[, C]) pixels inside
+    the mask, ``valid`` their (K, P) residual flags."""
+    if valid is not None and not np.asarray(valid).any():
+        raise DataError(
+            "every pixel inside the mask is saturated (at or above data.saturation) in every image: "
+            "take the images with a shorter exposure, or raise data.saturation"
+        )
+    lo, hi = float(np.min(values)), float(np.max(values))
+    if hi <= 0.0:
+        raise DataError("the images are all zero inside the mask: check the exposure, the files and the mask")
+    if hi - lo <= 1e-6 * max(abs(hi), 1.0):
+        raise DataError(
+            f"the images have one value ({hi:.4g}) everywhere inside the mask, so they carry no shading "
+            "(all saturated, or blank): take them with a shorter exposure, or check the files"
+        )
+
+
+def check_light_sides(lights) -> None:
+    """Directional lights must light the side the camera sees (direction towards the light with
+    z < 0 in the camera frame, z forward).  All of them on the far side is a frame or sign error:
+    refused; some of them: a warning naming them."""
+    if not isinstance(lights, DirectionalLight):
+        return
+    z = np.asarray(lights.direction, np.float64).reshape(-1, 3)[:, 2]
+    behind = np.flatnonzero(z > 0.0)
+    if behind.size == z.size:
+        raise DataError(
+            f"every light points at the object's far side (direction towards the light with z > 0 in the "
+            f"camera frame: x right, y down, z forward; first {z[0]:+.3f}): check the light file's frame "
+            "(opengl: y up, z towards the camera) or the sign of the directions"
+        )
+    if behind.size:
+        log.warning(
+            f"light(s) {', '.join(map(str, behind[:8]))}{' ...' if behind.size > 8 else ''} are behind the "
+            "object (direction z > 0): they light only what the camera cannot see"
+        )
 
 
 @dataclasses.dataclass
@@ -120,6 +164,7 @@ class Scene:
                 f"images contain {bad} non-finite values (NaN/Inf) inside the mask; "
                 "fix the files or mark those pixels invalid"
             )
+        check_shading(im[:, self.mask], None if self.valid is None else self.valid[:, self.mask])
         if not isinstance(self.lights, Light):
             raise DataError(
                 f"Scene.lights must be one light object with a light per image (e.g. "
@@ -129,6 +174,7 @@ class Scene:
         k = num_lights(self.lights)
         if k != im.shape[0]:
             raise DataError(f"{im.shape[0]} images but {k} lights: give one light per image")
+        check_light_sides(self.lights)
         for name in ("depth", "normals", "albedo", "coverage"):
             a = None if self.truth is None else getattr(self.truth, name)
             if a is not None and a.shape[:2] != self.mask.shape:

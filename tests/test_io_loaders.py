@@ -101,7 +101,6 @@ def test_png16_with_alpha(tmp_path):
     rgba = rng.integers(0, 65536, (6, 5, 4), dtype=np.uint16)
     write_png(tmp_path / "rgba.png", rgba)
     np.testing.assert_array_equal(read_image(tmp_path / "rgba.png", as_float=False), rgba[..., :3])
-    pytest.importorskip("png")  # grey + alpha at 16 bits is decoded by pypng
     la = rng.integers(0, 65536, (6, 5, 2), dtype=np.uint16)
     write_png(tmp_path / "la.png", la)
     np.testing.assert_array_equal(read_image(tmp_path / "la.png", as_float=False), la[..., 0])
@@ -151,7 +150,7 @@ def test_missing_and_bad_image_files(tmp_path):
     with pytest.raises(DataError, match="bad.png"):
         read_image(tmp_path / "bad.png")
     (tmp_path / "bad.exr").write_bytes(b"not an exr")
-    with pytest.raises(DataError, match="(?s)bad.exr.*EXR needs"):
+    with pytest.raises(DataError, match="bad.exr: the file is truncated or corrupt"):
         read_image(tmp_path / "bad.exr")
 
 
@@ -460,7 +459,7 @@ def test_folder_bad_light_file(tmp_path, cfg, error):
 def test_folder_nan_and_non_unit(tmp_path):
     import tifffile
 
-    a = np.full((6, 7), 0.5, np.float32)
+    a = np.linspace(0.2, 0.8, 42, dtype=np.float32).reshape(6, 7)  # shading: a flat stack is refused
     tifffile.imwrite(tmp_path / "0.tif", a)
     b = a.copy()
     b[2, 3] = np.nan

@@ -22,6 +22,7 @@ import dataclasses
 from collections.abc import Callable
 
 from ..config import Config
+from ..memory import available_bytes, check_fits_in_memory, fit_peak_bytes, gib
 from ..model.render import SceneParams
 from ..scene import Scene
 from .depth_prior import attach_depth_prior
@@ -30,7 +31,25 @@ from .metrics import metrics
 from .selection import select_model
 from .start import truth_start
 
-__all__ = ["FitResult", "fit_scene"]
+__all__ = ["FitResult", "fit_scene", "check_fit_memory"]
+
+
+def check_fit_memory(scene: Scene, log: Callable | None = None) -> float:
+    """The fit's estimated peak memory (:func:`sfs_jax.memory.fit_peak_bytes` over the mask's
+    bounding box), said through ``log``; refused with one line, naming the ``data.downsample``
+    that would fit, when it exceeds the memory available."""
+    pixels = int(scene.mask.any(1).sum()) * int(scene.mask.any(0).sum())
+    k = scene.num_images
+    channels = int(scene.images.shape[3]) if scene.images.ndim == 4 else 1
+    need, have = fit_peak_bytes(pixels, k, channels), available_bytes()
+    if log is not None:
+        log(
+            f"estimated peak memory {gib(need)} of {gib(have)} available ({pixels} pixels x {k} images x {channels} channels)"
+        )
+    fits = [f for f in range(2, 65) if fit_peak_bytes(pixels / f**2, k, channels) <= 0.9 * have]
+    advice = f"downsample the images (data.downsample: {fits[0]}) or fit fewer images" if fits else "fit fewer images"
+    check_fits_in_memory(need, f"the fit of {pixels} pixels x {k} images", advice, have)
+    return need
 
 
 def fit_scene(
@@ -51,6 +70,7 @@ def fit_scene(
     ``fit.coarse_to_fine: L`` fits the scene at 1/2^L, …, 1/2 resolution first, each level
     started from the one below (:func:`pyramid`, :func:`upsample_field`).  ``init_params``
     (whole-grid parameters, e.g. an earlier fit's) replaces the configured start."""
+    check_fit_memory(scene, log)
     scene = attach_depth_prior(scene, cfg)
     truth_inputs = list(scene.meta.get("truth_inputs", []))
     if (scene.meta.get("depth_prior") or {}).get("truth_derived"):

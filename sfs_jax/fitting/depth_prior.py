@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import Config
+from ..io._common import read_npy
 from ..preprocess import downsample_known_depth
 from ..scene import DataError, Scene
 
@@ -16,16 +17,8 @@ __all__ = ["attach_depth_prior", "depth_prior_report"]
 
 
 def _read_prior_map(path, key: str) -> np.ndarray:
+    a = read_npy(path, f"depth_prior.{key}")
     p = Path(path)
-    if not p.is_file():
-        raise DataError(f"depth_prior.{key} {str(p)!r} not found: give the path of an (H, W) .npy file")
-    try:
-        a = np.load(p, allow_pickle=False)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is the same error for the user
-        raise DataError(
-            f"depth_prior.{key} {p}: not a readable .npy array ({type(e).__name__}: "
-            f"{str(e).splitlines()[0] if str(e) else ''}); save it with numpy.save"
-        ) from None
     if a.ndim == 3 and a.shape[-1] == 1:
         a = a[..., 0]
     if a.ndim != 2 or not np.issubdtype(a.dtype, np.number):

@@ -278,7 +278,7 @@ def _solve_scipy(free0, problem, cfg: Config, max_steps):
     return scipy_least_squares(free0, problem, max_steps, cfg.fit.rtol)
 
 
-def _run_solver(kind, free0, problem, cfg, max_steps, verbose):
+def _run_solver(kind, free0, problem, cfg, max_steps, verbose, log=None, name=""):
     t0 = time.perf_counter()
     if kind in ("jaxopt_lm", "scipy_trf"):
         fn = _solve_jaxopt if kind == "jaxopt_lm" else _solve_scipy
@@ -286,7 +286,14 @@ def _run_solver(kind, free0, problem, cfg, max_steps, verbose):
         dt = time.perf_counter() - t0
         return value, steps, res, dt, 0.0
     solver = _make_optx_solver(kind, free0.keys(), problem, cfg, verbose)
-    compiled = compiled_solve(solver, free0, problem, max_steps)
+    h, w = problem.mask.shape
+    announce = None
+    if log is not None:
+        announce = lambda: log(  # noqa: E731
+            f"  compiling stage {name} ({kind}, {h}x{w}; the first run for this shape compiles, later ones "
+            "reuse the cache)"
+        )
+    compiled = compiled_solve(solver, free0, problem, max_steps, announce)
     compile_s = time.perf_counter() - t0
     t2 = time.perf_counter()
     value, steps, res = jax.block_until_ready(compiled(solver, free0, problem, max_steps))
@@ -335,7 +342,7 @@ def run_stage(
         else:
             gkind = "lm_globals" if (kind == "lm" and not any(_is_pixel_field(n, problem) for n in g)) else kind
         problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
-        value, s, res, dt, ct = _run_solver(gkind, {n: raw[n] for n in g}, problem, cfg, max_steps, vb)
+        value, s, res, dt, ct = _run_solver(gkind, {n: raw[n] for n in g}, problem, cfg, max_steps, vb, log, stage.name)
         raw = {**raw, **value}
         steps, total_t, comp_t = steps + s, total_t + dt, comp_t + ct
     problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))

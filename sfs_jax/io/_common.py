@@ -27,6 +27,23 @@ def require_file(path, what: str) -> Path:
     return path
 
 
+def read_npy(path, what: str, fix: str = "save it with numpy.save") -> np.ndarray:
+    """A ``.npy`` (or the first array of a ``.npz``) file, or a one-line DataError naming it."""
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(f"{what} {str(path)!r} not found: give the path of a .npy file")
+    try:
+        a = np.load(path, allow_pickle=False)
+        if hasattr(a, "files"):  # .npz: its first array
+            a = a[a.files[0]]
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same error for the user
+        first = str(e).splitlines()[0] if str(e) else ""
+        raise DataError(f"{what} {path}: not a readable .npy array ({type(e).__name__}: {first}); {fix}") from None
+    if not np.issubdtype(a.dtype, np.number) and a.dtype != bool:
+        raise DataError(f"{what} {path}: expected an array of numbers, got dtype {a.dtype}; {fix}")
+    return a
+
+
 def read_matrix(path, columns: int, what: str, skiprows: int = 0) -> np.ndarray:
     """A whitespace-separated numeric table (N, columns) from a text file."""
     path = require_file(path, what)

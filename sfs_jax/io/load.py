@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
+from ..memory import check_fits_in_memory, synthetic_peak_bytes
 from ..model.camera import OrthographicCamera, PinholeCamera
 from ..preprocess import downsample
 from ..scene import DataError, Scene
@@ -13,6 +15,8 @@ from .folder import load_folder
 from .images import read_response_table
 from .mitsuba import load_mitsuba
 from .uw_psm import load_uw_psm
+
+log = logging.getLogger("sfs_jax")
 
 __all__ = ["load_scene", "camera_from_config"]
 
@@ -53,11 +57,21 @@ def load_scene(cfg) -> Scene:
     d = cfg.data
     if d.format == "synthetic":
         camera = camera_from_config(cfg.camera, d.size, default_camera(d.size))
+        check_fits_in_memory(
+            synthetic_peak_bytes(d.size, d.size, d.num_lights, d.channels or 1),
+            f"rendering a synthetic {d.size}x{d.size} scene with {d.num_lights} lights",
+            "lower data.size or data.num_lights",
+        )
         scene = make_scene(**d.scene_options(), camera=camera)
     else:
         scene = _load(d)
     if d.downsample > 1:
         scene = downsample(scene, d.downsample)
+    if d.format != "synthetic" and scene.mask.all() and not str(scene.meta.get("mask", "")).startswith("none"):
+        log.warning(
+            f"the mask covers all {scene.mask.size} pixels, so the background is fitted as surface; give a "
+            "mask (a mask image, or data.mask: auto for folder captures)"
+        )
     return scene.validate()
 
 
@@ -85,5 +99,5 @@ def _load(d) -> Scene:
     if d.format == "uw_psm":
         return load_uw_psm(path, object=d.object, **cam_response)
     if d.format == "folder":
-        return load_folder(path, response_source=response_path, **cam_response)
+        return load_folder(path, response_source=response_path, mask=d.mask, intrinsics=d.intrinsics, **cam_response)
     raise DataError(f"unknown data.format {d.format!r}")  # pragma: no cover - the config schema forbids it

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
 from ..model import lights as L
 from ..model.camera import PinholeCamera
 from ..model.lights import BeamFalloff, PointLight, stack
@@ -185,7 +186,7 @@ def load_mitsuba(
     file exists.
     """
     if channels not in CHANNELS:
-        raise ValueError(f"channels must be one of {CHANNELS}, got {channels!r}")
+        raise InputError(f"channels must be one of {CHANNELS}, got {channels!r}")
     folder = Path(path)
     if not folder.is_dir():
         raise DataError(

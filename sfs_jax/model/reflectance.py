@@ -10,6 +10,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from ..errors import InputError
 from ._math import dot, safe_normalize, safe_pow
 
 __all__ = ["Material", "blinn_phong_lobe", "phong_lobe", "shade_pixel", "LOBES"]
@@ -47,7 +48,7 @@ class Material(eqx.Module):
 
     def __init__(self, albedo, specular=0.0, shininess=1.0, ambient=0.0, emission=0.0, lobe="none"):
         if lobe not in LOBES:
-            raise ValueError(f"reflectance lobe must be one of {LOBES}, got {lobe!r}")
+            raise InputError(f"reflectance lobe must be one of {LOBES}, got {lobe!r}")
         self.albedo, self.specular, self.shininess = _f(albedo), _f(specular), _f(shininess)
         self.ambient, self.emission, self.lobe = _f(ambient), _f(emission), lobe
 

@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ..errors import InputError
 from .camera import backproject, view_directions
 from .geometry import normals_from_depth
 from .lights import Light
@@ -91,7 +92,7 @@ def _rig_size(lights) -> int:
     leaves = [x for x in jax.tree.leaves(lights) if hasattr(x, "shape")]
     sizes = {x.shape[0] if x.ndim > 0 else None for x in leaves}
     if not leaves or len(sizes) != 1 or None in sizes:
-        raise ValueError(
+        raise InputError(
             "params.lights must be a rig of K lights stacked along a leading axis (leading sizes "
             f"{sorted(str(k) for k in sizes)} found); build it with sfs_jax.lights.stack([...])"
         )
@@ -103,7 +104,7 @@ def _check_map(name, x, hw):
     shape = tuple(np.shape(x))
     if len(shape) <= 1 or (len(shape) in (2, 3) and shape[:2] == hw):
         return
-    raise ValueError(
+    raise InputError(
         f"params.material.{name} has shape {shape}, which does not match the depth map {hw}: "
         f"give a scalar, a per-channel (C,) vector, an (H, W) = {hw} map or an (H, W, C) map"
     )
@@ -119,36 +120,36 @@ def validate_params(params: SceneParams, camera, mask=None, visibility=None) -> 
     """
     depth = params.depth
     if np.ndim(depth) != 2:
-        raise ValueError(
+        raise InputError(
             f"params.depth must be one (H, W) depth map, got shape {tuple(np.shape(depth))}; "
             "to render a batch of depth maps, jax.vmap over render"
         )
     hw = tuple(np.shape(depth))
     if mask is not None and tuple(np.shape(mask)) != hw:
-        raise ValueError(
+        raise InputError(
             f"mask has shape {tuple(np.shape(mask))} but params.depth is {hw}; give a mask of the depth map's size"
         )
     mat = params.material
     albedo_shape = tuple(np.shape(mat.albedo))
     if not (albedo_shape == () or (len(albedo_shape) in (2, 3) and albedo_shape[:2] == hw)):
-        raise ValueError(
+        raise InputError(
             f"params.material.albedo has shape {albedo_shape} but params.depth is {hw}: give a "
             f"scalar, an (H, W) = {hw} grey map or an (H, W, C) colour map"
         )
     for name in ("specular", "ambient", "emission"):
         _check_map(name, getattr(mat, name), hw)
     if np.ndim(mat.shininess) != 0:
-        raise ValueError(
+        raise InputError(
             f"params.material.shininess must be a scalar exponent, got shape {tuple(np.shape(mat.shininess))}"
         )
     k = _rig_size(params.lights)
     gain_shape = tuple(np.shape(params.gain))
     if gain_shape != (k,):
-        raise ValueError(
+        raise InputError(
             f"params.gain has shape {gain_shape} but there are {k} lights: give one gain per image, shape ({k},)"
         )
     if visibility is not None and tuple(np.shape(visibility)) != (k,) + hw:
-        raise ValueError(f"visibility has shape {tuple(np.shape(visibility))}, expected (K, H, W) = {(k,) + hw}")
+        raise InputError(f"visibility has shape {tuple(np.shape(visibility))}, expected (K, H, W) = {(k,) + hw}")
 
     # values: only where concrete
     for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
@@ -161,16 +162,16 @@ def validate_params(params: SceneParams, camera, mask=None, visibility=None) -> 
                 if path[0].name == "depth"
                 else ""
             )
-            raise ValueError(f"params{jax.tree_util.keystr(path)} contains {bad} non-finite value(s) (NaN/Inf){where}")
+            raise InputError(f"params{jax.tree_util.keystr(path)} contains {bad} non-finite value(s) (NaN/Inf){where}")
     if not _is_traced(mat.shininess) and float(np.asarray(mat.shininess)) < 0:
-        raise ValueError(
+        raise InputError(
             f"params.material.shininess must be >= 0 (got {float(np.asarray(mat.shininess))}); it is the lobe's exponent α"
         )
     if not camera.orthographic and not _is_traced(depth):
         inside = np.ones(hw, bool) if mask is None or _is_traced(mask) else np.asarray(mask, bool)
         behind = int((np.asarray(depth)[inside] <= 0).sum())
         if behind:
-            raise ValueError(
+            raise InputError(
                 f"params.depth has {behind} pixel(s) with z <= 0 inside the mask: a perspective camera "
                 "sees only points in front of it (z > 0); check the depth units or the mask"
             )

@@ -162,14 +162,17 @@ def program_key(args) -> tuple | None:
     return key
 
 
-def compiled_solve(solver, free0: dict, problem: Problem, max_steps: int):
+def compiled_solve(solver, free0: dict, problem: Problem, max_steps: int, announce: Callable | None = None):
     """The compiled :func:`solve_least_squares` for arguments of this structure: from the cache
     when one was compiled before (whatever the arrays' values, whichever solver object of
-    equal hyperparameters), else compiled now (and kept, unless :func:`program_key` is None).
-    Call it with the same arguments: ``compiled(solver, free0, problem, max_steps)``."""
+    equal hyperparameters), else compiled now (and kept, unless :func:`program_key` is None;
+    ``announce()`` is called first: a compile may take a minute, or come from JAX's persistent
+    cache).  Call it with the same arguments: ``compiled(solver, free0, problem, max_steps)``."""
     key = program_key((solver, free0, problem, max_steps))
     compiled = _COMPILED.get(key) if key is not None else None
     if compiled is None:
+        if announce is not None:
+            announce()
         compiled = solve_least_squares.lower(solver, free0, problem, max_steps).compile()
         if key is not None:
             _COMPILED[key] = compiled

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import InputError
 from ..model.reflectance import Material
 from ..model.render import SceneParams, render
 from ..scene import Scene, Truth
@@ -58,17 +59,17 @@ def make_scene(
     ``dtype`` is the dtype of the returned arrays.
     """
     if scene not in GEOMETRIES:
-        raise ValueError(f"scene must be one of {tuple(GEOMETRIES)}, got {scene!r}")
+        raise InputError(f"scene must be one of {tuple(GEOMETRIES)}, got {scene!r}")
     if albedo not in ALBEDOS:
-        raise ValueError(f"albedo must be one of {tuple(ALBEDOS)}, got {albedo!r}")
+        raise InputError(f"albedo must be one of {tuple(ALBEDOS)}, got {albedo!r}")
     if reflectance not in REFLECTANCES:
-        raise ValueError(f"reflectance must be one of {tuple(REFLECTANCES)}, got {reflectance!r}")
+        raise InputError(f"reflectance must be one of {tuple(REFLECTANCES)}, got {reflectance!r}")
     if noise_kind not in NOISE_KINDS:
-        raise ValueError(f"noise_kind must be one of {NOISE_KINDS}, got {noise_kind!r}")
+        raise InputError(f"noise_kind must be one of {NOISE_KINDS}, got {noise_kind!r}")
     if size < 4:
-        raise ValueError(f"size must be >= 4 pixels, got {size}")
+        raise InputError(f"size must be >= 4 pixels, got {size}")
     if channels is not None and channels < 1:
-        raise ValueError(f"channels must be None (grey) or >= 1, got {channels}")
+        raise InputError(f"channels must be None (grey) or >= 1, got {channels}")
     seeds = np.random.SeedSequence(seed).spawn(3)
     camera = default_camera(size) if camera is None else camera
     h = w = size
@@ -76,7 +77,7 @@ def make_scene(
     geo = {"seed": int(seeds[0].generate_state(1)[0])} if scene == "heightfield" else {}
     surf = GEOMETRIES[scene](camera, h, w, **geo)
     if not surf.mask.any():
-        raise ValueError(f"the {scene!r} object is not in view of the camera; use the default camera or move it")
+        raise InputError(f"the {scene!r} object is not in view of the camera; use the default camera or move it")
     a_map = ALBEDOS[albedo](h, w, channels=channels, rng=np.random.default_rng(seeds[1]))
     lobe = REFLECTANCES[reflectance]
     material = Material(a_map, specular if lobe != "none" else 0.0, shininess, ambient=ambient, lobe=lobe)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import InputError
+
 __all__ = ["NOISE_KINDS", "add_noise"]
 
 NOISE_KINDS = ("gaussian", "shot")
@@ -15,9 +17,9 @@ def add_noise(images, sigma: float, kind: str = "gaussian", rng=None):
     I + σ·sqrt(M·I)·N(0, 1), whose standard deviation is σ·M at the brightest pixel.
     Values are not clipped (the noise stays zero-mean)."""
     if kind not in NOISE_KINDS:
-        raise ValueError(f"noise_kind must be one of {NOISE_KINDS}, got {kind!r}")
+        raise InputError(f"noise_kind must be one of {NOISE_KINDS}, got {kind!r}")
     if sigma < 0:
-        raise ValueError(f"noise must be >= 0 (a fraction of the image maximum), got {sigma}")
+        raise InputError(f"noise must be >= 0 (a fraction of the image maximum), got {sigma}")
     images = np.asarray(images, np.float64)
     if sigma == 0:
         return images

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import InputError
 from ..model.lights import DirectionalLight, DiscLight, PointLight, PowerFalloff, SphereLight, stack
 from .surfaces import OBJECT_DEPTH
 
@@ -52,11 +53,11 @@ def ring_rig(
     directional lights.
     """
     if kind not in LIGHT_KINDS:
-        raise ValueError(f"light kind must be one of {LIGHT_KINDS}, got {kind!r}")
+        raise InputError(f"light kind must be one of {LIGHT_KINDS}, got {kind!r}")
     if num_lights < 1:
-        raise ValueError(f"num_lights must be >= 1, got {num_lights}")
+        raise InputError(f"num_lights must be >= 1, got {num_lights}")
     if kind in ("sphere", "disc") and not radius > 0:
-        raise ValueError(f"light_radius must be > 0 for {kind!r} lights (got {radius}); use kind='point' for R = 0")
+        raise InputError(f"light_radius must be > 0 for {kind!r} lights (got {radius}); use kind='point' for R = 0")
     pos = ring_positions(num_lights, distance, polar_deg, target, azimuth0_deg)
     tgt = np.asarray(target, np.float64)
     axes = _unit(tgt - pos) if axis is None else np.broadcast_to(_unit(np.asarray(axis, np.float64)), pos.shape)
