@@ -6,6 +6,7 @@ stage (:func:`fit_level`)."""
 from __future__ import annotations
 
 import dataclasses
+import logging
 import time
 from collections.abc import Callable
 
@@ -37,6 +38,8 @@ from ..solvers import (
     solve_least_squares,
 )
 from .problem import build_problem, check_free, free_names, image_scale
+
+notices = logging.getLogger("sfs_jax")
 
 __all__ = [
     "FitError",
@@ -278,7 +281,7 @@ def _solve_scipy(free0, problem, cfg: Config, max_steps):
     return scipy_least_squares(free0, problem, max_steps, cfg.fit.rtol)
 
 
-def _run_solver(kind, free0, problem, cfg, max_steps, verbose, log=None, name=""):
+def _run_solver(kind, free0, problem, cfg, max_steps, verbose, name=""):
     t0 = time.perf_counter()
     if kind in ("jaxopt_lm", "scipy_trf"):
         fn = _solve_jaxopt if kind == "jaxopt_lm" else _solve_scipy
@@ -287,12 +290,11 @@ def _run_solver(kind, free0, problem, cfg, max_steps, verbose, log=None, name=""
         return value, steps, res, dt, 0.0
     solver = _make_optx_solver(kind, free0.keys(), problem, cfg, verbose)
     h, w = problem.mask.shape
-    announce = None
-    if log is not None:
-        announce = lambda: log(  # noqa: E731
-            f"  compiling stage {name} ({kind}, {h}x{w}; the first run for this shape compiles, later ones "
-            "reuse the cache)"
-        )
+    # through the package logger, not ``log``: the working-distance trials run silent stages,
+    # and their compile is the first (sfs-jax prints the logger's info lines)
+    announce = lambda: notices.info(  # noqa: E731
+        f"  compiling stage {name} ({kind}, {h}x{w}; the first run for this shape compiles, later ones reuse the cache)"
+    )
     compiled = compiled_solve(solver, free0, problem, max_steps, announce)
     compile_s = time.perf_counter() - t0
     t2 = time.perf_counter()
@@ -342,7 +344,7 @@ def run_stage(
         else:
             gkind = "lm_globals" if (kind == "lm" and not any(_is_pixel_field(n, problem) for n in g)) else kind
         problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
-        value, s, res, dt, ct = _run_solver(gkind, {n: raw[n] for n in g}, problem, cfg, max_steps, vb, log, stage.name)
+        value, s, res, dt, ct = _run_solver(gkind, {n: raw[n] for n in g}, problem, cfg, max_steps, vb, stage.name)
         raw = {**raw, **value}
         steps, total_t, comp_t = steps + s, total_t + dt, comp_t + ct
     problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
