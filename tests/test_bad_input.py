@@ -357,3 +357,16 @@ def test_report_lists_every_stage(tmp_path):
     assert main([*argv, "--set", "fit.max_steps=1", "--set", "fit.multigrid=0", "-q"]) == 0
     term = json.loads((out / "report.json").read_text())["termination"]
     assert term["per_stage"] and not term["converged"]
+
+
+def test_a_whole_image_mask_runs_with_one_warning(good, tmp_path, caplog):
+    """An all-true mask may run: the load warns once that the background is fitted too."""
+    from sfs_jax.config import load_config
+    from sfs_jax.io.load import load_scene
+
+    cap = copy_capture(good, tmp_path)
+    iio.imwrite(cap / "mask.png", np.full((16, 16), 255, np.uint8))
+    with caplog.at_level("WARNING", logger="sfs_jax"):
+        scene = load_scene(load_config(folder_config(tmp_path, cap)))
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert scene.mask.all() and len(warned) == 1 and "background is fitted as surface" in warned[0]

@@ -81,14 +81,18 @@ _LIGHT_KEYS = {"image", "direction", "position", "intensity", "attenuation", "ax
 def read_light_file(path) -> dict:
     """Parse a YAML or JSON light file into a dict (see the module docstring for the schema)."""
     path = require_file(path, "light file")
-    text = path.read_text()
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise DataError(f"light file {path} is not UTF-8 text: give it as YAML or JSON text") from None
     try:
         if path.suffix.lower() == ".json":
             cfg = json.loads(text)
         else:
             cfg = yaml.safe_load(text)
     except Exception as e:  # yaml and json raise their own error types
-        raise DataError(f"cannot parse light file {path}: {e}; fix its syntax") from e
+        first = " ".join(str(e).split())  # their messages span lines: one line, with the position
+        raise DataError(f"cannot parse light file {path}: {first}; fix its syntax") from None
     if not isinstance(cfg, dict) or "lights" not in cfg:
         raise DataError(f"light file {path} must be a mapping with a 'lights' list (see sfs_jax.io.folder)")
     if not isinstance(cfg["lights"], list) or not cfg["lights"]:
