@@ -125,3 +125,32 @@ def test_integrate_round_trip(tmp_path):
     depth_range = float(np.ptp(s.depth[s.mask]))
     assert rep["mean_abs_depth_error"] < 0.01 * depth_range
     assert (out / "mesh.ply").is_file() and (out / "depth.png").is_file()
+
+
+def test_every_argument_has_help_and_version_answers(capsys):
+    import argparse
+
+    from sfs_jax import __version__
+    from sfs_jax.apps.cli import build_parser
+
+    def actions(parser):
+        for a in parser._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                for sub in a.choices.values():
+                    yield from actions(sub)
+            else:
+                yield a
+
+    missing = [a.dest for a in actions(build_parser()) if not a.help]
+    assert missing == []
+    with pytest.raises(SystemExit) as e:
+        main(["--version"])
+    assert e.value.code == 0 and capsys.readouterr().out.strip() == f"sfs-jax {__version__}"
+
+
+def test_python_dash_m_runs_the_command_line():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "sfs_jax", "--version"], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.startswith("sfs-jax ")
