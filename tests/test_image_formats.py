@@ -247,15 +247,31 @@ WRITERS = {
 
 
 @pytest.mark.parametrize("name", WRITERS)
-def test_truncated_file_is_one_data_error_line_naming_it(tmp_path, name):
+def test_truncated_file_is_one_data_error_line_naming_it(tmp_path, name, capfd):
     path = tmp_path / name
     WRITERS[name](path)
     read_image(path)  # whole: reads
     cut = tmp_path / f"cut_{name}"
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    capfd.readouterr()
     with pytest.raises(DataError, match=f"{cut.name}: the file is truncated or corrupt") as e:
         read_image(cut)
     assert "\n" not in str(e.value)
+    assert capfd.readouterr().err == ""  # the C libraries' own messages are held: one line is all
+
+
+def test_a_decode_that_succeeds_passes_the_librarys_messages_on(capfd):
+    import os
+
+    from sfs_jax.io.formats import native_stderr_held
+
+    with native_stderr_held():
+        os.write(2, b"libfoo: a warning\n")
+    assert capfd.readouterr().err == "libfoo: a warning\n"
+    with pytest.raises(RuntimeError), native_stderr_held():
+        os.write(2, b"libfoo: cannot decode\n")
+        raise RuntimeError("corrupt")
+    assert capfd.readouterr().err == ""
 
 
 def test_cli_names_a_truncated_image_in_one_line(tmp_path, capsys):

@@ -16,6 +16,10 @@ DataError naming the extra to install.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
+import tempfile
 from pathlib import Path
 
 import imagecodecs
@@ -34,6 +38,7 @@ __all__ = [
     "decode_exr",
     "exr_channels_to_array",
     "decode_raw",
+    "native_stderr_held",
     "decode_other",
     "missing_extra",
     "RAW_SUFFIXES",
@@ -93,13 +98,35 @@ def exr_channels_to_array(channels: dict, path) -> np.ndarray:
     raise DataError(f"EXR {path} has channels {sorted(channels)}: give R, G, B or a single (Y) channel")
 
 
+@contextlib.contextmanager
+def native_stderr_held():
+    """Hold what C libraries (OpenEXR, LibRaw) write to file descriptor 2 while they decode: a
+    corrupt file then gets one line (the DataError), and a decode that succeeds passes their
+    messages on."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        ok = False
+        try:
+            yield
+            ok = True
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            if ok:
+                held.seek(0)
+                if text := held.read():
+                    os.write(2, text)
+
+
 def decode_exr(path: Path) -> np.ndarray:
     """An OpenEXR image's R, G, B (or Y) channels as float32 linear radiance."""
     try:
         import OpenEXR  # optional extra [exr]: imported only when an EXR file is read
     except ImportError:
         raise missing_extra(path, "exr", "openexr") from None
-    with OpenEXR.File(str(path), separate_channels=True) as f:
+    with native_stderr_held(), OpenEXR.File(str(path), separate_channels=True) as f:
         channels = {name: ch.pixels for name, ch in f.channels().items()}
     return exr_channels_to_array(channels, path)
 
@@ -118,7 +145,7 @@ def decode_raw(path: Path) -> np.ndarray:
         import rawpy  # optional extra [raw]: imported only when a RAW file is read
     except ImportError:
         raise missing_extra(path, "raw", "rawpy") from None
-    with rawpy.imread(str(path)) as raw:
+    with native_stderr_held(), rawpy.imread(str(path)) as raw:
         return raw.postprocess(
             gamma=(1, 1),
             no_auto_bright=True,
