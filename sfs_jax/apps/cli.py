@@ -33,9 +33,8 @@ from pathlib import Path
 from .. import __version__
 from ..config import DEMO_CONFIG, ConfigError, load_config
 from ..errors import InputError
-from ..outputs.folder import check_output_dir
+from ..outputs.folder import check_output_dir, remove_partial_outputs
 from .rig.schema import load_rig
-from .signals import remove_partial_outputs
 
 __all__ = ["main", "build_parser", "setup_logging", "BUG_REPORT"]
 
@@ -57,12 +56,6 @@ def _load(args):
     if getattr(args, "overwrite", False):
         cfg.output.overwrite = True
     return cfg
-
-
-def _check_out(out: Path, overwrite: bool):
-    """``--out`` can become the output folder (before any data is loaded): see
-    :func:`sfs_jax.outputs.check_output_dir`."""
-    check_output_dir(out, overwrite)
 
 
 def _fail(command: str, e: BaseException) -> int:
@@ -92,27 +85,27 @@ def cmd_fit(args) -> int:
         args.out = args.out or "runs/demo"
     cfg = _load(args)
     out = Path(cfg.output.dir)
-    _check_out(out, cfg.output.overwrite)
+    check_output_dir(out, cfg.output.overwrite)
     return _run("fit", args, cfg, out)
 
 
 def cmd_render(args) -> int:
     cfg = _load(args)
     out = Path(cfg.output.dir)
-    _check_out(out, cfg.output.overwrite)
+    check_output_dir(out, cfg.output.overwrite)
     return _run("render_images", args, cfg, out)
 
 
 def cmd_integrate(args) -> int:
     out = Path(args.out)
-    _check_out(out, args.overwrite)
+    check_output_dir(out, args.overwrite)
     return _run("integrate", args, out)
 
 
 def cmd_rig(args) -> int:
     rig = load_rig(args.config)
     out = Path(args.out)
-    _check_out(out, args.overwrite)
+    check_output_dir(out, args.overwrite)
     return _run("rig", args, rig, out)
 
 
@@ -120,7 +113,7 @@ def cmd_calibrate_response(args) -> int:
     """The response exponent g (``data.gamma``) from the config's images of a matte sphere."""
     cfg = _load(args)
     out = Path(args.out)
-    _check_out(out, args.overwrite)
+    check_output_dir(out, args.overwrite)
     return _run("calibrate_response", args, cfg, out)
 
 

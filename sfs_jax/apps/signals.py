@@ -2,8 +2,8 @@
 the partly written output folder is removed and the process exits 130 or 143 (128 + the
 signal's number, the shell's convention).
 
-This module imports nothing of the package but through ``sys.modules``, so that the console
-script can install the handlers before anything heavy is imported.
+This module imports only the output folder's bookkeeping (:mod:`sfs_jax.outputs.folder`,
+standard library), so that the console script installs the handlers before anything heavy.
 """
 
 from __future__ import annotations
@@ -14,17 +14,12 @@ import socket
 import sys
 import threading
 
-__all__ = ["SIGNAL_STATUS", "exit_on_signals", "remove_partial_outputs"]
+from ..outputs.folder import remove_partial_outputs
+
+__all__ = ["SIGNAL_STATUS", "exit_on_signals"]
 
 #: the exit status of each handled signal
 SIGNAL_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
-
-
-def remove_partial_outputs() -> None:
-    """Remove the temporary folder of an output being written, where one is."""
-    outputs = sys.modules.get("sfs_jax.outputs")  # only a run that imported it can have one
-    if outputs is not None:
-        outputs.remove_partial_outputs()
 
 
 def _exit_now(signum: int) -> None:

@@ -28,6 +28,7 @@ from ..scene import Scene
 from .depth_prior import attach_depth_prior
 from .driver import FitResult, fit_inputs
 from .metrics import metrics
+from .pyramid import mask_box
 from .selection import select_model
 from .start import truth_start
 
@@ -35,10 +36,11 @@ __all__ = ["FitResult", "fit_scene", "check_fit_memory"]
 
 
 def check_fit_memory(scene: Scene, log: Callable | None = None) -> float:
-    """The fit's estimated peak memory (:func:`sfs_jax.memory.fit_peak_bytes` over the mask's
-    bounding box), said through ``log``; refused with one line, naming the ``data.downsample``
-    that would fit, when it exceeds the memory available."""
-    pixels = int(scene.mask.any(1).sum()) * int(scene.mask.any(0).sum())
+    """The fit's estimated peak memory (:func:`sfs_jax.memory.fit_peak_bytes` over the grid it
+    runs on, the mask's box of :func:`crop_to_mask`), said through ``log``; refused with one
+    line, naming the ``data.downsample`` that would fit, when it exceeds the memory available."""
+    rows, cols = mask_box(scene.mask)
+    pixels = (rows.stop - rows.start) * (cols.stop - cols.start)
     k = scene.num_images
     channels = int(scene.images.shape[3]) if scene.images.ndim == 4 else 1
     need, have = fit_peak_bytes(pixels, k, channels), available_bytes()

@@ -14,10 +14,19 @@ from ..model.render import SceneParams
 from ..preprocess import downsample
 from ..scene import DataError, Scene
 
-__all__ = ["crop_params", "crop_to_mask", "prolong_params", "pyramid", "uncrop", "uncrop_params", "upsample_field"]
+__all__ = [
+    "mask_box",
+    "crop_params",
+    "crop_to_mask",
+    "prolong_params",
+    "pyramid",
+    "uncrop",
+    "uncrop_params",
+    "upsample_field",
+]
 
 
-def _mask_box(mask, margin: int = 2) -> tuple[slice, slice]:
+def mask_box(mask, margin: int = 2) -> tuple[slice, slice]:
     """Rows and columns of the mask's bounding box grown by ``margin`` pixels (clipped)."""
     v, u = np.nonzero(mask)
     h, w = mask.shape
@@ -32,7 +41,7 @@ def crop_to_mask(scene: Scene, margin: int = 2) -> tuple[Scene, tuple[slice, sli
     cut so every pixel keeps its ray: X(u', v') of the cut is X(u' + u0, v' + v0) of the whole.
     The fit's arrays span the whole grid, so background around a small object costs time only
     (DiLiGenT's ball fills 5% of its images)."""
-    rows, cols = _mask_box(scene.mask, margin)
+    rows, cols = mask_box(scene.mask, margin)
     cut = lambda a, lead=0: None if a is None else np.asarray(a)[(slice(None),) * lead + (rows, cols)]
     cam = scene.camera
     cam = eqx.tree_at(lambda c: (c.cx, c.cy), cam, (cam.cx - cols.start, cam.cy - rows.start))
