@@ -11,6 +11,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 __all__ = [
+    "divisor_floor",
     "dot",
     "safe_norm",
     "safe_normalize",
@@ -28,6 +29,13 @@ __all__ = [
 def eps_for(x) -> float:
     """A small length below which a vector counts as zero, for the dtype of ``x``."""
     return 1e-12 if jnp.asarray(x).dtype == jnp.float64 else 1e-20
+
+
+def divisor_floor(x) -> float:
+    """The smallest magnitude a divisor is let reach, for the dtype of ``x``: 1e-12 in float64,
+    1e-15 in float32, where the derivative of y/d (−y/d², up to 1e30·y) still fits the range
+    (float32's zero length 1e-20 gives 1e40: inf, then 0·inf = NaN)."""
+    return 1e-12 if jnp.asarray(x).dtype == jnp.float64 else 1e-15
 
 
 def dot(a, b, keepdims: bool = False):

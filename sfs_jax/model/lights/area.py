@@ -9,7 +9,7 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from ...errors import InputError
-from .._math import dot, safe_norm, safe_normalize, safe_sqrt
+from .._math import divisor_floor, dot, safe_norm, safe_normalize, safe_sqrt
 from .base import Light, as_float, attenuation, concrete, require, to_light
 from .falloff import PowerFalloff
 from .point import PointLight
@@ -160,7 +160,7 @@ def lambert_polygon(vertices, points, normals):
     cross = exits | enters
     # a crossing's |d0 - d1| = |d0| + |d1| is floored at 1e-15 (float32; 1e-12 in float64): with
     # both ends on the horizon it was as small as 1e-34, and t's derivative d0/(d0 - d1)² 0/0
-    floor = 1e-12 if jnp.result_type(d0) == jnp.float64 else 1e-15
+    floor = divisor_floor(d0)
     gap = jnp.where(jnp.abs(d0 - d1) > floor, d0 - d1, jnp.where(in0, floor, -floor))
     t = d0 / jnp.where(cross, gap, 1.0)
     t = jnp.where(cross, t, 0.0)

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ...errors import InputError
-from .._math import safe_norm, safe_normalize
+from .._math import divisor_floor, safe_norm, safe_normalize
 
 
 def as_float(x):
@@ -45,7 +45,7 @@ def attenuation(r, coeffs):
     so the floored branch passes no gradient (``maximum``'s derivative multiplies by 0)."""
     a, b, c = coeffs[..., 0], coeffs[..., 1], coeffs[..., 2]
     att = a + b * r + c * r * r
-    floor = 1e-12 if jnp.asarray(r).dtype == jnp.float64 else 1e-15
+    floor = divisor_floor(r)
     return jnp.where(att > floor, att, floor)
 
 
