@@ -1,5 +1,6 @@
-"""The fit's grids: the crop to the mask's bounding box and back, and the coarse-to-fine
-pyramid with the prolongation of a coarse level's parameters to the next finer one."""
+"""The fit's grids: the crop to the mask's bounding box (padded to a bucket size, so captures
+of nearby sizes share one compiled program) and back, and the coarse-to-fine pyramid with the
+prolongation of a coarse level's parameters to the next finer one."""
 
 from __future__ import annotations
 
@@ -15,9 +16,12 @@ from ..preprocess import downsample
 from ..scene import DataError, Scene
 
 __all__ = [
+    "bucket_shape",
+    "bucket_size",
     "mask_box",
     "crop_params",
     "crop_to_mask",
+    "pad_params",
     "prolong_params",
     "pyramid",
     "uncrop",
@@ -36,13 +40,56 @@ def mask_box(mask, margin: int = 2) -> tuple[slice, slice]:
     )
 
 
-def crop_to_mask(scene: Scene, margin: int = 2) -> tuple[Scene, tuple[slice, slice]]:
+#: the bucket sides of one octave, in eighths of its power of two: steps of 1.25, 1.3 and
+#: 1.23 (…, 64, 80, 104, 128, 160, 208, 256, …), so no crop is padded by more than 30 % per
+#: side, and the boundaries miss the crops of the commonest sizes (a 112² and a 120² synthetic
+#: scene crop to 94 and 102 pixels: one bucket, 104)
+BUCKET_EIGHTHS = (8, 10, 13)
+
+
+def bucket_size(n: int) -> int:
+    """The bucket a grid side of ``n`` pixels is padded to: the smallest 2^k·e/8 ≥ n, e in
+    :data:`BUCKET_EIGHTHS` (16 at least)."""
+    k = 4
+    while True:
+        for e in BUCKET_EIGHTHS:
+            b = (2**k * e) // 8
+            if b >= n:
+                return b
+        k += 1
+
+
+def bucket_shape(shape) -> tuple[int, int]:
+    """(bucket_size(h), bucket_size(w))."""
+    return bucket_size(shape[0]), bucket_size(shape[1])
+
+
+def _pad_grid(a, shape, lead: int = 0, fill=0):
+    """``a`` (lead axes, h, w, ...) padded with ``fill`` at the bottom and right to ``shape``
+    (the origin stays: pixel coordinates, the camera and the multigrid's coarse nodes with it)."""
+    if a is None:
+        return None
+    a = np.asarray(a)
+    h, w = a.shape[lead : lead + 2]
+    pad = [(0, 0)] * lead + [(0, shape[0] - h), (0, shape[1] - w)] + [(0, 0)] * (a.ndim - lead - 2)
+    return np.pad(a, pad, constant_values=fill)
+
+
+def crop_to_mask(scene: Scene, margin: int = 2, bucket: bool = False) -> tuple[Scene, tuple[slice, slice]]:
     """The scene cut to the mask's bounding box (+ ``margin``), the principal point moved by the
     cut so every pixel keeps its ray: X(u', v') of the cut is X(u' + u0, v' + v0) of the whole.
     The fit's arrays span the whole grid, so background around a small object costs time only
-    (DiLiGenT's ball fills 5% of its images)."""
+    (DiLiGenT's ball fills 5% of its images).  ``bucket``: the cut padded at the bottom and right
+    to :func:`bucket_shape` (no mask, no valid pixel, zero images there), so captures of nearby
+    sizes share one compiled program; ``box`` is the cut itself either way (:func:`uncrop` takes
+    the padded arrays)."""
     rows, cols = mask_box(scene.mask, margin)
-    cut = lambda a, lead=0: None if a is None else np.asarray(a)[(slice(None),) * lead + (rows, cols)]
+    shape = (rows.stop - rows.start, cols.stop - cols.start)
+    shape = bucket_shape(shape) if bucket else shape
+
+    def cut(a, lead=0):
+        return _pad_grid(None if a is None else np.asarray(a)[(slice(None),) * lead + (rows, cols)], shape, lead)
+
     cam = scene.camera
     cam = eqx.tree_at(lambda c: (c.cx, c.cy), cam, (cam.cx - cols.start, cam.cy - rows.start))
     truth = None if scene.truth is None else scene.truth.map(cut, lambda a: cut(a, 1))
@@ -58,11 +105,18 @@ def crop_to_mask(scene: Scene, margin: int = 2) -> tuple[Scene, tuple[slice, sli
     ), (rows, cols)
 
 
+def _trim(a, box, lead: int = 0):
+    """A cut array (lead axes, h, w, ...) without the bucket padding past ``box``."""
+    h, w = box[0].stop - box[0].start, box[1].stop - box[1].start
+    return a[(slice(None),) * lead + (slice(0, h), slice(0, w))]
+
+
 def uncrop(a, box, shape, lead: int = 0, fill=0.0):
-    """A cut array (lead axes, h, w, ...) pasted into a ``fill``-valued one of the whole ``shape``."""
+    """A cut array (lead axes, h, w, ...; padded past ``box`` or not) pasted into a
+    ``fill``-valued one of the whole ``shape``."""
     if a is None:
         return None
-    a = np.asarray(a)
+    a = _trim(np.asarray(a), box, lead)
     out = np.full(a.shape[:lead] + tuple(shape) + a.shape[lead + 2 :], fill, a.dtype)
     out[(slice(None),) * lead + box] = a
     return out
@@ -71,10 +125,10 @@ def uncrop(a, box, shape, lead: int = 0, fill=0.0):
 def uncrop_params(params: SceneParams, box, shape) -> SceneParams:
     """Fitted parameters on the whole grid: depth (the median outside the box), per-pixel
     albedo and specular maps (0 outside)."""
-    z = np.asarray(params.depth)
+    cut_shape = tuple(np.shape(params.depth))
+    z = _trim(np.asarray(params.depth), box)
     depth = jnp.asarray(uncrop(z, box, shape, fill=float(np.median(z))))
     mat = params.material
-    cut_shape = z.shape
     for name in ("albedo", "specular"):
         a = getattr(mat, name)
         if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == cut_shape:
@@ -82,16 +136,35 @@ def uncrop_params(params: SceneParams, box, shape) -> SceneParams:
     return eqx.tree_at(lambda p: (p.depth, p.material), params, (depth, mat))
 
 
-def crop_params(params: SceneParams, box) -> SceneParams:
-    """Whole-grid parameters cut to ``box`` (the inverse of :func:`uncrop_params`)."""
+def crop_params(params: SceneParams, box, shape=None) -> SceneParams:
+    """Whole-grid parameters cut to ``box`` (the inverse of :func:`uncrop_params`), padded to
+    ``shape`` (a bucket, :func:`pad_params`) when given."""
     z = params.depth
-    shape = tuple(jnp.shape(z))
+    whole = tuple(jnp.shape(z))
     mat = params.material
     for name in ("albedo", "specular"):
         a = getattr(mat, name)
-        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == shape:
+        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == whole:
             mat = eqx.tree_at(lambda m: getattr(m, name), mat, jnp.asarray(a)[box])
-    return eqx.tree_at(lambda p: (p.depth, p.material), params, (jnp.asarray(z)[box], mat))
+    cut = eqx.tree_at(lambda p: (p.depth, p.material), params, (jnp.asarray(z)[box], mat))
+    return cut if shape is None else pad_params(cut, shape)
+
+
+def pad_params(params: SceneParams, shape) -> SceneParams:
+    """Parameters of a cut padded at the bottom and right to ``shape``: depth with its edge
+    values, per-pixel material maps with 0 (outside the mask, no residual reads them)."""
+    z = np.asarray(params.depth)
+    cut_shape = z.shape
+    if cut_shape == tuple(shape):
+        return params
+    pad = [(0, shape[0] - cut_shape[0]), (0, shape[1] - cut_shape[1])]
+    depth = jnp.asarray(np.pad(z, pad, mode="edge"), params.depth.dtype)
+    mat = params.material
+    for name in ("albedo", "specular"):
+        a = getattr(mat, name)
+        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == cut_shape:
+            mat = eqx.tree_at(lambda m: getattr(m, name), mat, jnp.asarray(_pad_grid(a, shape), jnp.asarray(a).dtype))
+    return eqx.tree_at(lambda p: (p.depth, p.material), params, (depth, mat))
 
 
 def _fill_outside(a, mask):
