@@ -20,7 +20,10 @@ The gradient field (p, q) = (∂/∂u, ∂/∂v) is then integrated by least squ
   1988), on the even (mirror) extension so the field is periodic;
 * :func:`masked_poisson` — the same forward-difference problem restricted to the pixel pairs
   inside a (non-rectangular) mask: a sparse solve (SciPy) or matrix-free conjugate gradients
-  (JAX, jit-able and differentiable).
+  (JAX, jit-able and differentiable);
+* :func:`bilateral_integrate_normals` — one-sided differences reweighted where the two
+  one-sided slopes disagree, so depth steps stay steps (Cao et al. 2022;
+  :mod:`sfs_jax.integration_bilateral`); it returns the weights with the depth.
 
 ``poisson_dct``, ``frankot_chellappa`` and ``masked_poisson(solver="cg")`` are pure JAX;
 ``masked_poisson(solver="spsolve")`` runs in NumPy/SciPy (float64).
@@ -37,6 +40,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .errors import InputError
+from .integration_bilateral import BilateralWeights, bilateral_solve
 from .model.camera import pixel_grid
 from .model.geometry import shift
 
@@ -46,11 +50,13 @@ __all__ = [
     "poisson_dct",
     "masked_poisson",
     "integrate_normals",
+    "bilateral_integrate_normals",
+    "slope_scales",
     "depth_error_after_scale",
     "depth_error_after_shift",
 ]
 
-METHODS = ("poisson", "fft", "masked_poisson")
+METHODS = ("poisson", "fft", "masked_poisson", "bilateral")
 
 
 # --------------------------------------------------------------------------- gradients
@@ -76,6 +82,21 @@ def gradients_from_normals(normals, camera, eps: float = 1e-3):
     x, y = (u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy
     den = _toward_camera(nx * x + ny * y + nz, eps)
     return -nx / (camera.fx * den), -ny / (camera.fy * den)
+
+
+def slope_scales(normals, camera, eps: float = 1e-3):
+    """(c_u, c_v) > 0 with c·(p, q) = -(n_x, n_y): |n_z| / pixel size (orthographic) or
+    f·|n·d| (pinhole), the same clamped denominator as :func:`gradients_from_normals`
+    (docs/model.md, Baselines: bilateral normal integration)."""
+    n = jnp.asarray(normals)
+    nx, ny, nz = n[..., 0], n[..., 1], n[..., 2]
+    if camera.orthographic:
+        c = -_toward_camera(nz, eps) / camera.scale
+        return c, c
+    u, v = pixel_grid(n.shape[0], n.shape[1], n.dtype)
+    x, y = (u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy
+    c = -_toward_camera(nx * x + ny * y + nz, eps)
+    return camera.fx * c, camera.fy * c
 
 
 # --------------------------------------------------------------------------- rectangle solvers
@@ -241,6 +262,43 @@ def _masked_median(x, mask):
     return jnp.nanmedian(jnp.where(mask, x, jnp.nan))
 
 
+def _checked_inputs(normals, mask):
+    normals = jnp.asarray(normals)
+    if normals.ndim != 3 or normals.shape[-1] != 3:
+        raise InputError(f"normals must be (H, W, 3), got shape {normals.shape}")
+    mask = jnp.asarray(mask, bool) if mask is not None else jnp.ones(normals.shape[:2], bool)
+    if mask.shape != normals.shape[:2]:
+        raise InputError(f"mask shape {mask.shape} differs from the normal map's {normals.shape[:2]}")
+    return normals, mask
+
+
+def _depth_from_solution(s, mask, camera, median_depth):
+    """z from the integrated field s: z = s (orthographic) or exp(s) (pinhole), its median over
+    the mask set to ``median_depth``; pixels outside the mask get that median."""
+    if camera.orthographic:
+        z = s - _masked_median(s, mask) + (0.0 if median_depth is None else median_depth)
+    else:
+        z = jnp.exp(s - jnp.max(jnp.where(mask, s, -jnp.inf)))  # ≤ 1: no overflow
+        z = z * ((1.0 if median_depth is None else median_depth) / _masked_median(z, mask))
+    fill = _masked_median(z, mask)
+    return jnp.where(mask, z, fill)
+
+
+def bilateral_integrate_normals(
+    normals, mask, camera, median_depth=None, k: float = 2.0, max_iter: int = 150, tol: float = 1e-4, eps: float = 1e-3
+) -> tuple[jnp.ndarray, BilateralWeights]:
+    """Depth (H, W) and the bilateral weights from unit normals (H, W, 3) facing the camera:
+    :func:`sfs_jax.integration_bilateral.bilateral_solve` on the slopes of
+    :func:`gradients_from_normals` scaled by :func:`slope_scales` (docs/model.md, Baselines:
+    bilateral normal integration).  Depth as in :func:`integrate_normals`; ``k`` the weights'
+    sharpness, ``max_iter`` and ``tol`` the reweighting's limit and relative energy change."""
+    normals, mask = _checked_inputs(normals, mask)
+    p, q = gradients_from_normals(normals, camera, eps)
+    cu, cv = slope_scales(normals, camera, eps)
+    s, weights = bilateral_solve(p, q, cu, cv, np.asarray(mask), k=k, max_iter=max_iter, tol=tol)
+    return _depth_from_solution(jnp.asarray(s, normals.dtype), mask, camera, median_depth), weights
+
+
 def integrate_normals(
     normals, mask, camera, method: str = "poisson", median_depth=None, solver: str = "spsolve", eps: float = 1e-3
 ):
@@ -250,18 +308,16 @@ def integrate_normals(
     mask is set to ``median_depth`` (default 0).  Pinhole cameras: log z is integrated (up to a
     shift, i.e. depth up to a scale); the median depth over the mask is set to ``median_depth``
     (default 1).  ``method``: ``"poisson"`` (:func:`poisson_dct`, full rectangle),
-    ``"fft"`` (:func:`frankot_chellappa`) or ``"masked_poisson"`` (:func:`masked_poisson` with
-    ``solver``).  Gradients outside the mask are set to 0 before the rectangle solvers; pixels
-    outside the mask get the median value.
+    ``"fft"`` (:func:`frankot_chellappa`), ``"masked_poisson"`` (:func:`masked_poisson` with
+    ``solver``) or ``"bilateral"`` (:func:`bilateral_integrate_normals`, its weights dropped).
+    Gradients outside the mask are set to 0 before the rectangle solvers; pixels outside the
+    mask get the median value.
     """
-    normals = jnp.asarray(normals)
-    if normals.ndim != 3 or normals.shape[-1] != 3:
-        raise InputError(f"normals must be (H, W, 3), got shape {normals.shape}")
-    mask = jnp.asarray(mask, bool) if mask is not None else jnp.ones(normals.shape[:2], bool)
-    if mask.shape != normals.shape[:2]:
-        raise InputError(f"mask shape {mask.shape} differs from the normal map's {normals.shape[:2]}")
+    normals, mask = _checked_inputs(normals, mask)
     if method not in METHODS:
         raise InputError(f"integration method must be one of {METHODS}, got {method!r}")
+    if method == "bilateral":
+        return bilateral_integrate_normals(normals, mask, camera, median_depth, eps=eps)[0]
     p, q = gradients_from_normals(normals, camera, eps)
     p, q = jnp.where(mask, p, 0.0), jnp.where(mask, q, 0.0)
     if method == "poisson":
@@ -270,13 +326,7 @@ def integrate_normals(
         s = frankot_chellappa(p, q)
     else:
         s = jnp.asarray(masked_poisson(p, q, mask, solver=solver), normals.dtype)
-    if camera.orthographic:
-        z = s - _masked_median(s, mask) + (0.0 if median_depth is None else median_depth)
-    else:
-        z = jnp.exp(s - jnp.max(jnp.where(mask, s, -jnp.inf)))  # ≤ 1: no overflow
-        z = z * ((1.0 if median_depth is None else median_depth) / _masked_median(z, mask))
-    fill = _masked_median(z, mask)
-    return jnp.where(mask, z, fill)
+    return _depth_from_solution(s, mask, camera, median_depth)
 
 
 # --------------------------------------------------------------------------- errors

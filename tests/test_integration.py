@@ -1,5 +1,6 @@
 """Normal integration: gradient formulas, round trips on analytic surfaces, masks, real data."""
 
+import json
 import time
 
 import imageio.v3 as iio
@@ -10,8 +11,11 @@ import pytest
 from conftest import shared_data_dir
 from jax.test_util import check_grads
 
+from sfs_jax.apps.cli import main
+from sfs_jax.errors import InputError
 from sfs_jax.integration import (
     METHODS,
+    bilateral_integrate_normals,
     depth_error_after_scale,
     depth_error_after_shift,
     frankot_chellappa,
@@ -20,6 +24,7 @@ from sfs_jax.integration import (
     masked_poisson,
     poisson_dct,
 )
+from sfs_jax.integration_bilateral import bilateral_solve, discontinuity_strength
 from sfs_jax.model.camera import OrthographicCamera, PinholeCamera, backproject
 from sfs_jax.model.geometry import normals_from_depth, normals_from_gradients
 
@@ -242,6 +247,75 @@ def test_bad_input_raises():
         depth_error_after_shift(n[..., 2], n[..., 2], FULL, metric="max")
 
 
+# --------------------------------------------------------------------------- depth steps
+
+
+def flap_scene():
+    """A depth step that ends inside the image: the far plane z = 0, and in its top-right part
+    a flap z = -c (v1 - v) that rises towards the camera from the fold at row v1.  The normals are
+    exact on both planes; the step along column u0 (height c (v1 - v)) is in no normal, only in
+    the field's failure to integrate around the step's end.  Orthographic, pixel size 1."""
+    u0, v1, c = 24, 28, 0.5
+    flap = (U >= u0) & (V < v1)
+    z = np.where(flap, -c * (v1 - V), 0.0)
+    n = np.stack([np.zeros((H, W)), np.where(flap, c, 0.0), -np.ones((H, W))], -1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True), z, u0, OrthographicCamera(1.0, 23.5, 19.5)
+
+
+def test_bilateral_keeps_a_depth_step_that_masked_poisson_smooths():
+    """Row 8: a 10-unit step.  Masked Poisson spreads it (measured jump 0.14, mean error 2.5);
+    the bilateral weights cut the stencil there (jump 8.6, mean error 0.54) and nowhere on the
+    fold's continuous side (row 35)."""
+    n, z, u0, cam = flap_scene()
+    true_jump = z[8, u0] - z[8, u0 - 1]
+    zp = np.asarray(integrate_normals(n, FULL, cam, method="masked_poisson"))
+    zb, weights = bilateral_integrate_normals(n, FULL, cam)
+    zb = np.asarray(zb)
+    zp, zb = zp - np.median(zp - z), zb - np.median(zb - z)
+    assert abs(zp[8, u0] - zp[8, u0 - 1]) < 0.1 * abs(true_jump)
+    assert abs(zb[8, u0] - zb[8, u0 - 1] - true_jump) < 0.2 * abs(true_jump)
+    assert np.abs(zb - z).mean() < np.abs(zp - z).mean() / 3
+    strength = discontinuity_strength(weights, FULL)
+    assert strength[8, u0 - 1] > 0.9 and strength[8, u0] > 0.9
+    assert strength[35].max() < 0.1 and strength[:, : u0 - 2].max() < 0.1
+    assert weights.u.shape == (H, W) and weights.iterations > 1
+
+
+def test_integrate_command_writes_the_discontinuities(tmp_path):
+    """``sfs-jax integrate --method bilateral``: discontinuities.png is white on the flap's step
+    and black on the continuous fold; report.json counts the cut pixels."""
+    n, z, u0, _ = flap_scene()
+    np.save(tmp_path / "n.npy", n)
+    out = tmp_path / "out"
+    args = ["integrate", str(tmp_path / "n.npy"), "--frame", "opencv", "--method", "bilateral", "--out", str(out)]
+    assert main(args) == 0
+    cuts = iio.imread(out / "discontinuities.png")
+    assert cuts.shape == (H, W) and cuts.dtype == np.uint8
+    assert cuts[8, u0] > 230 and cuts[35].max() < 25
+    report = json.loads((out / "report.json").read_text())
+    assert 0.0 < report["discontinuous_fraction"] < 0.1 and report["method"] == "bilateral"
+
+
+def test_bilateral_with_uniform_weights_is_masked_poisson():
+    """With every weight ½ (k → 0) and a constant slope scale, the one-sided problem is the
+    masked Poisson problem (docs/model.md, Baselines: bilateral normal integration)."""
+    rng = np.random.default_rng(4)
+    p, q = rng.normal(size=(2, H, W)) * 0.1
+    ones = np.ones((H, W))
+    zp = masked_poisson(p, q, ELLIPSE)
+    z0, _ = bilateral_solve(p, q, ones, ones, ELLIPSE, k=1e-12, max_iter=1)
+    a, b = zp[ELLIPSE], z0[ELLIPSE]
+    np.testing.assert_allclose(b - b.mean(), a - a.mean(), atol=1e-9)
+
+
+def test_bilateral_bad_input_raises():
+    ones = np.ones((H, W))
+    with pytest.raises(InputError, match="sharpness"):
+        bilateral_solve(ones, ones, ones, ones, FULL, k=0.0)
+    with pytest.raises(InputError, match="max_iter"):
+        bilateral_solve(ones, ones, ones, ones, FULL, max_iter=0)
+
+
 # --------------------------------------------------------------------------- real data
 
 
@@ -280,3 +354,21 @@ def test_perspective_integration_on_diligent_normals(name):
     print(f"{name}: masked Poisson {err:.3f} mm ({elapsed:.2f} s), rectangle DCT {rect:.3f} mm")
     assert err < REAL_BOUNDS_MM[name]
     assert err < rect
+
+
+# Bilateral integration, same evaluation (benchmarks/integration.py): cat 0.102 mm (masked
+# Poisson 3.58; BiNI's own code 0.074, whose figure owes to its inexact conjugate-gradient
+# solves: the exact solve with BiNI's final weights gives 0.098).  Bound: the measurement + 25 %.
+BILATERAL_CAT_BOUND_MM = 0.13
+
+
+@pytest.mark.slow
+def test_bilateral_integration_on_diligent_cat():
+    folder = shared_data_dir("normal_integration", "cat")
+    n, mask, depth, cam = load_normal_integration_object(folder)
+    z, weights = bilateral_integrate_normals(n, mask, cam, median_depth=np.median(depth[mask]))
+    err = depth_error_after_scale(z, depth, mask)
+    strength = discontinuity_strength(weights, mask)
+    print(f"cat: bilateral {err:.3f} mm in {weights.iterations} steps, {np.mean(strength[mask] > 0.5):.3%} cut")
+    assert err < BILATERAL_CAT_BOUND_MM
+    assert 0.0 < np.mean(strength[mask] > 0.5) < 0.1

@@ -141,11 +141,20 @@ def write_images_npy(images, out_dir, overwrite: bool = False) -> Path:
 
 
 def write_depth_outputs(
-    depth, mask, camera, out_dir, overwrite: bool = False, report: dict | None = None, mesh_frame: str = "opengl"
+    depth,
+    mask,
+    camera,
+    out_dir,
+    overwrite: bool = False,
+    report: dict | None = None,
+    mesh_frame: str = "opengl",
+    discontinuities=None,
 ) -> Path:
     """Outputs of ``sfs-jax integrate``, atomically: ``depth.npy``, ``depth.tiff`` [``depth.exr``]
     (NaN outside the mask), ``mask.png``, ``depth.png``, ``mesh.ply`` (in ``mesh_frame``) and
-    ``report.json``.  Returns ``out_dir``."""
+    ``report.json``; with ``discontinuities`` (H, W in [0, 1], the bilateral method's cut
+    strength) also ``discontinuities.png`` (8-bit grey, white where the stencil was cut).
+    Returns ``out_dir``."""
     out_dir = Path(out_dir)
     mask = np.asarray(mask, bool)
     depth = np.asarray(depth, np.float32)
@@ -154,6 +163,8 @@ def write_depth_outputs(
         save_depth_float(d, depth, mask)
         save_png(d / "mask.png", mask_image(mask))
         save_png(d / "depth.png", colormap_rgba(masked(depth, mask)))
+        if discontinuities is not None:
+            save_png(d / "discontinuities.png", to_uint8(np.where(mask, discontinuities, 0.0)))
         z = np.where(mask, depth, np.nanmedian(depth[mask]))
         normals = np.asarray(normals_from_depth(camera, jnp.asarray(z), jnp.asarray(mask)))
         _write_mesh(d / "mesh.ply", camera, z, normals, mask, mesh_frame, what="integrated")
