@@ -1,0 +1,202 @@
+"""Beyond one fit on one device: the throughput of fit_batch against one fit after another, one fit
+over 1, 2 and 4 forced CPU devices, and a capture fitted in tiles.  Every point runs in a fresh
+process (its own compile, its own peak RSS; forced devices need XLA_FLAGS before JAX starts).
+
+    python benchmarks/scale.py                 # batches 1/4/16 at 128²; devices 1/2/4 at 512², 1024²
+    python benchmarks/scale.py --quick         # batches 1/4 at 64²; devices 1/4 at 128²
+    python benchmarks/scale.py --tiles 4096    # also: a 4096², 8-light capture through fit.tiles: auto,
+                                               # and 2x2 tiles of a 512² capture against its untiled fit
+
+What forced CPU devices can and cannot show: ``--xla_force_host_platform_device_count=N`` makes N
+XLA devices of one CPU; they share its cores (2 here) and its memory.  So the figures show that
+the sharded program is correct (its depth against the one-device fit) and what the partitioning
+costs (collectives, halo exchange, padding of uneven rows): they cannot show a speed-up, which
+needs devices with their own compute and memory (GPUs, or hosts).  Peak RSS is the one process's,
+all devices together.  Writes ``benchmarks/results/scale.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import RESULTS, machine, now, write_json  # noqa: E402
+
+#: each point's process: prints one JSON line
+POINT = r"""
+import json, resource, sys, time
+import numpy as np
+from benchmarks_common_setup import setup
+jax = setup()
+from sfs_jax.config import config_from_dict
+from sfs_jax.fitting import fit_scene
+from sfs_jax.fitting.batch import fit_batch
+from sfs_jax.synthetic import make_scene
+
+spec = json.loads(sys.argv[1])
+kind, size = spec["kind"], spec["size"]
+def cfg(**fit):
+    return config_from_dict({"data": {"size": size}, "fit": {"max_steps": 30, **fit}, "loss": {"data": "l2"}})
+def scene(seed=0, lights=8):
+    return make_scene(scene="heightfield", size=size, num_lights=lights, albedo="blobs", seed=seed, noise=0.005)
+out = {}
+if kind == "batch":
+    n = spec["members"]
+    scenes = [scene(s) for s in range(n)]
+    t = time.perf_counter(); fit_batch(scenes, cfg(), log=None); out["first_s"] = time.perf_counter() - t
+    t = time.perf_counter(); res = fit_batch(scenes, cfg(), log=None); out["batch_s"] = time.perf_counter() - t
+    fit_scene(scenes[0], cfg(), log=None)  # compiled once, as the batch's second run
+    t = time.perf_counter()
+    for s in scenes:
+        fit_scene(s, cfg(), log=None)
+    out["sequential_s"] = time.perf_counter() - t
+    out["mean_angular_error_deg"] = float(np.mean([r.metrics["mean_angular_error_deg"] for r in res]))
+elif kind == "devices":
+    s = scene()
+    t = time.perf_counter(); r = fit_scene(s, cfg(devices=spec["devices"]), log=None); out["wall_s"] = time.perf_counter() - t
+    out.update(fit_s=r.timing["fit_s"], compile_s=r.timing["compile_s"], steps=sum(x.steps for x in r.stages))
+    np.save(spec["depth_out"], r.depth)
+elif kind == "tiles":
+    s = scene(lights=spec.get("lights", 8))
+    t = time.perf_counter()
+    r = fit_scene(s, cfg(tiles=spec["tiles"], tile_overlap=spec.get("overlap", 16)), log=print)
+    out["wall_s"] = time.perf_counter() - t
+    out["tiles"] = {k: v for k, v in r.init.get("tiles", {}).items() if k != "offsets"}
+    out["mean_angular_error_deg"] = r.metrics.get("mean_angular_error_deg")
+    out["depth_rel_rmse"] = r.metrics.get("depth_rel_rmse")
+    if spec.get("reference"):
+        from sfs_jax.fitting.tiles import seam_figures, tile_boxes
+        whole = fit_scene(s, cfg(), log=None)
+        cores = [c for c, _ in tile_boxes(s.shape, r.init["tiles"]["per_side"], r.init["tiles"]["overlap"])]
+        out["seams_vs_untiled"] = seam_figures(r.depth, r.normals, s.mask, cores, whole.depth, whole.normals)
+        out["untiled_mean_angular_error_deg"] = whole.metrics.get("mean_angular_error_deg")
+out["peak_rss_mib"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+print(json.dumps(out))
+"""
+
+#: where ``--log`` copies each point's output (None: nowhere)
+LOG = None
+
+SETUP = """
+def setup():
+    import jax
+    import sfs_jax  # noqa: F401
+    from sfs_jax.apps.commands import setup_jax_cache
+    setup_jax_cache()
+    return jax
+"""
+
+
+def run_point(spec: dict, devices: int = 1, timeout: float = 7200) -> dict:
+    """One point in a fresh process (``devices`` forced CPU devices); its JSON line and the spec."""
+    with tempfile.TemporaryDirectory() as d:
+        Path(d, "benchmarks_common_setup.py").write_text(SETUP)
+        env = {**os.environ, "PYTHONPATH": d + os.pathsep + os.environ.get("PYTHONPATH", "")}
+        if devices > 1:
+            env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        t = time.perf_counter()
+        log = Path(d, "stdout.txt")
+        with open(log, "w") as f:  # the point's progress lines: ``tail -f`` it with --log
+            done = subprocess.run(
+                [sys.executable, "-c", POINT, json.dumps(spec)],
+                env=env,
+                stdout=f,
+                stderr=subprocess.PIPE,
+                text=True,
+                timeout=timeout,
+            )
+        out = log.read_text()
+        if LOG is not None:
+            with open(LOG, "a") as f:
+                f.write(out)
+        row = {**{k: v for k, v in spec.items() if k != "depth_out"}, "process_s": time.perf_counter() - t}
+        if done.returncode != 0:
+            row["error"] = (done.stderr.strip().splitlines() or ["?"])[-1]
+            return row
+        row.update(json.loads(out.strip().splitlines()[-1]))
+        return row
+
+
+def batch_rows(size: int, members: list[int]) -> list[dict]:
+    rows = []
+    for n in members:
+        r = run_point({"kind": "batch", "size": size, "members": n})
+        if "batch_s" in r:
+            r["scenes_per_min_batch"] = 60.0 * n / r["batch_s"]
+            r["scenes_per_min_sequential"] = 60.0 * n / r["sequential_s"]
+        rows.append(r)
+        print(json.dumps(r), flush=True)
+    return rows
+
+
+def device_rows(size: int, counts: list[int]) -> list[dict]:
+    import numpy as np
+
+    rows, ref = [], None
+    with tempfile.TemporaryDirectory() as d:
+        for n in counts:
+            path = str(Path(d, f"depth_{n}.npy"))
+            r = run_point({"kind": "devices", "size": size, "devices": n, "depth_out": path}, devices=n)
+            if "error" not in r:
+                z = np.load(path)
+                if ref is None:
+                    ref = z
+                r["max_rel_depth_vs_1_device"] = float(np.max(np.abs(z - ref) / np.abs(ref)))
+            rows.append(r)
+            print(json.dumps(r), flush=True)
+    return rows
+
+
+NOTE = (
+    "CPU figures on a shared 2-core machine (other work running; load average in the machine line). "
+    "Forced CPU devices (XLA_FLAGS=--xla_force_host_platform_device_count=N) share the same 2 cores and "
+    "memory: they show that the row-sharded fit is correct (max_rel_depth_vs_1_device) and what the "
+    "partitioning costs; they cannot show a speed-up, which needs devices with their own compute (GPUs, hosts)."
+)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="batches 1/4 at 64², devices 1/4 at 128²")
+    ap.add_argument("--tiles", type=int, default=0, help="also fit a SIZE² 8-light capture through fit.tiles: auto")
+    ap.add_argument("--skip-devices", action="store_true", help="batches only")
+    ap.add_argument("--only-tiles", action="store_true", help="the tiled fits alone (with --tiles)")
+    ap.add_argument("--log", help="append each point's output to this file")
+    args = ap.parse_args(argv)
+    global LOG
+    LOG = args.log
+    t0 = time.perf_counter()
+    doc = {"benchmark": "scale", "preset": "quick" if args.quick else "full", "machine": machine(), "started": now()}
+    doc["note"] = NOTE
+    rows = []
+    if not args.only_tiles:
+        rows += batch_rows(64, [1, 4]) if args.quick else batch_rows(128, [1, 4, 16])
+    if not (args.skip_devices or args.only_tiles):
+        sizes = [(128, [1, 4])] if args.quick else [(128, [1, 4]), (512, [1, 2, 4]), (1024, [1, 2, 4])]
+        for size, counts in sizes:
+            rows += device_rows(size, counts)
+    if args.tiles:
+        for spec in (
+            {"kind": "tiles", "size": args.tiles, "tiles": "auto", "lights": 8},
+            {"kind": "tiles", "size": 512, "tiles": 2, "reference": True},
+        ):
+            r = run_point(spec)
+            print(json.dumps(r), flush=True)
+            rows.append(r)
+    doc["rows"] = rows
+    doc["wall_s"] = time.perf_counter() - t0
+    path = RESULTS / ("scale_tiles.json" if args.only_tiles else "scale.json")
+    write_json(path, doc)
+    print(f"wrote {path}; {NOTE}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
