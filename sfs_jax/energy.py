@@ -83,6 +83,8 @@ class LossWeights(eqx.Module):
     eta_specular: Array | None
     lambda_depth: Array
     depth_prior_weight: Array
+    #: the weight of the albedo bound's residual (0: no bound; see :func:`albedo_bound_residuals`)
+    albedo_bound_weight: Array
     terms: tuple = eqx.field(static=True)
 
     def __init__(
@@ -94,6 +96,7 @@ class LossWeights(eqx.Module):
         eta_specular=None,
         lambda_depth=0.0,
         depth_prior_weight=1.0,
+        albedo_bound_weight=0.0,
         dtype=None,
     ):
         # host arrays: a device array per weight cost a dispatch each, most of a rung's scoring
@@ -107,6 +110,7 @@ class LossWeights(eqx.Module):
             ("lambda_specular", lambda_specular),
             ("lambda_depth", lambda_depth),
             ("depth_prior_weight", depth_prior_weight),
+            ("albedo_bound_weight", albedo_bound_weight),
         ):
             if not val >= 0:
                 raise InputError(f"loss.{name} must be >= 0, got {val}")
@@ -114,8 +118,16 @@ class LossWeights(eqx.Module):
         self.eta_albedo, self.eta_specular = f(eta_albedo), f(eta_specular)
         self.lambda_albedo, self.lambda_specular = f(lambda_albedo), f(lambda_specular)
         self.lambda_depth, self.depth_prior_weight = f(lambda_depth), f(depth_prior_weight)
+        self.albedo_bound_weight = f(albedo_bound_weight)
         self.terms = tuple(
-            n for n, v in (("albedo", lambda_albedo), ("specular", lambda_specular), ("depth", lambda_depth)) if v > 0
+            n
+            for n, v in (
+                ("albedo", lambda_albedo),
+                ("specular", lambda_specular),
+                ("depth", lambda_depth),
+                ("albedo_bound", albedo_bound_weight),
+            )
+            if v > 0
         )
 
     def data_residual(self, x):
@@ -152,6 +164,9 @@ class Problem(eqx.Module):
     gauge_depth: bool = eqx.field(static=True, default=False)
     anchors: tuple = eqx.field(static=True, default=())
     depth_ref: tuple | None = None
+    #: log of the largest albedo the bound lets pass without a penalty, () or (C,): the start's
+    #: median albedo times ``loss.albedo_bound``; None: unbounded
+    log_albedo_cap: Array | None = None
 
 
 # --------------------------------------------------------------------------- raw <-> physical
@@ -357,12 +372,25 @@ def prior_terms(params: SceneParams, problem: Problem, free_names):
     if problem.known_depth is not None and "depth" in free_names:
         w = jnp.sqrt(lw.depth_prior_weight * problem.known_weight)
         out.append(("pixel", jnp.where(problem.mask, w * (params.depth - problem.known_depth), 0.0)))
+    if "albedo_bound" in lw.terms and "albedo" in free_names and problem.albedo_per_pixel:
+        if problem.log_albedo_cap is not None:
+            out.append(("pixel", albedo_bound_residuals(params.material.albedo, problem, lw.albedo_bound_weight)))
     if problem.gauge_depth and "depth" in free_names:
         m = problem.mask
         mean0 = jnp.sum(jnp.where(m, problem.template.depth, 0.0)) / jnp.sum(m)
         mean = jnp.sum(jnp.where(m, params.depth, 0.0)) / jnp.sum(m)
         out.append(("global", jnp.reshape(1e-2 * (mean - mean0), (1,))))
     return tuple(out)
+
+
+def albedo_bound_residuals(albedo, problem: Problem, weight):
+    """w · max(0, log a − log a_cap) per pixel (and channel), 0 outside the mask: a one-sided
+    bound on the albedo (docs/model.md, Energy).  Below the cap it costs nothing; above it each
+    factor e of excess costs w² per pixel, which a bounded robust data term cannot outbid."""
+    tiny = jnp.finfo(albedo.dtype).tiny
+    excess = jnp.maximum(jnp.log(jnp.maximum(albedo, tiny)) - problem.log_albedo_cap, 0.0)
+    m = problem.mask if albedo.ndim == 2 else problem.mask[..., None]
+    return jnp.where(m, weight * excess, 0.0)
 
 
 def prior_residuals(params: SceneParams, problem: Problem, free_names):

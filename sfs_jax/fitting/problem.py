@@ -137,7 +137,19 @@ def build_problem(scene: Scene, cfg: Config, template: SceneParams, names) -> Pr
         gauge_depth=ortho_directional and known_depth is None,
         anchors=gauge_anchors(names),
         depth_ref=depth_ref,
+        log_albedo_cap=log_albedo_cap(template.material.albedo, scene.mask, cfg.loss.albedo_bound, dtype),
     )
+
+
+def log_albedo_cap(albedo, mask, bound: float | None, dtype):
+    """log(bound · the median albedo over the mask), per channel: the cap of the albedo bound
+    (``loss.albedo_bound``), from the start's albedo; None without a bound or a per-pixel albedo."""
+    a = np.asarray(albedo, np.float64)
+    if bound is None or a.ndim < 2:
+        return None
+    vals = a[np.asarray(mask, bool)]
+    med = np.median(vals, axis=0) if vals.size else np.ones(a.shape[2:])
+    return jnp.asarray(np.log(bound * np.maximum(med, 1e-6)), dtype)
 
 
 def relative_depth(cfg: Config) -> bool:

@@ -182,10 +182,11 @@ def gnc_stages(
 def with_stage_loss(problem: Problem, stage: StageConfig, cfg: Config, scale: float) -> Problem:
     """``problem`` with ``stage``'s loss weights, in the problem's dtype (float64 weights would
     promote a float32 fit's residuals when x64 is on)."""
-    return eqx.tree_at(lambda p: p.loss, problem, _loss_weights(stage, cfg, scale, problem.images.dtype))
+    lw = _loss_weights(stage, cfg, scale, problem.images.dtype, problem.images.shape[0])
+    return eqx.tree_at(lambda p: p.loss, problem, lw)
 
 
-def _loss_weights(stage: StageConfig, cfg: Config, scale: float, dtype) -> LossWeights:
+def _loss_weights(stage: StageConfig, cfg: Config, scale: float, dtype, num_images: int) -> LossWeights:
     lc = cfg.loss
     rel = scale if lc.relative_eta else 1.0
     eta = None
@@ -202,6 +203,9 @@ def _loss_weights(stage: StageConfig, cfg: Config, scale: float, dtype) -> LossW
         eta_specular=lc.eta_specular,
         lambda_depth=lc.lambda_depth,
         depth_prior_weight=prior_w,
+        # an excess of a factor e costs what K images of residual scale (the median
+        # intensity) cost a pixel: more than a bounded robust data term can pay
+        albedo_bound_weight=0.0 if lc.albedo_bound is None else scale * num_images**0.5,
         dtype=dtype,
     )
 
@@ -224,14 +228,14 @@ class StageReport:
     outliers: float | None = None
 
 
-def _result_name(res) -> str:
+def result_name(res) -> str:
     for name in ("successful", "max_steps_reached", "nonlinear_divergence", "nonlinear_max_steps_reached"):
-        if hasattr(optx.RESULTS, name) and res == getattr(optx.RESULTS, name):
+        if hasattr(optx.RESULTS, name) and bool(res == getattr(optx.RESULTS, name)):
             return name
     return str(res)
 
 
-def _is_pixel_field(name: str, problem) -> bool:
+def is_pixel_field(name: str, problem) -> bool:
     """Whether a variable lives on the pixel grid: a global specular strength and a uniform
     albedo are one value."""
     if name == "albedo":
@@ -239,10 +243,10 @@ def _is_pixel_field(name: str, problem) -> bool:
     return name in PIXEL_FIELDS and (name != "specular" or problem.specular_per_pixel)
 
 
-def _make_optx_solver(kind, names, problem, cfg: Config, verbose):
+def make_optx_solver(kind, names, problem, cfg: Config, verbose):
     f = cfg.fit
     if kind == "lm":
-        pix = tuple(n for n in PIXEL_FIELDS if n in names and _is_pixel_field(n, problem))
+        pix = tuple(n for n in PIXEL_FIELDS if n in names and is_pixel_field(n, problem))
         ch = 1
         if "albedo" in pix:
             a = problem.template.material.albedo
@@ -288,7 +292,7 @@ def _run_solver(kind, free0, problem, cfg, max_steps, verbose, name=""):
         value, steps, res = fn(free0, problem, cfg, max_steps)
         dt = time.perf_counter() - t0
         return value, steps, res, dt, 0.0
-    solver = _make_optx_solver(kind, free0.keys(), problem, cfg, verbose)
+    solver = make_optx_solver(kind, free0.keys(), problem, cfg, verbose)
     h, w = problem.mask.shape
     # through the package logger, not ``log``: the working-distance trials run silent stages,
     # and their compile is the first (sfs-jax prints the logger's info lines)
@@ -300,7 +304,7 @@ def _run_solver(kind, free0, problem, cfg, max_steps, verbose, name=""):
     t2 = time.perf_counter()
     value, steps, res = jax.block_until_ready(compiled(solver, free0, problem, max_steps))
     dt = time.perf_counter() - t2
-    return value, int(steps), _result_name(res), dt, compile_s
+    return value, int(steps), result_name(res), dt, compile_s
 
 
 #: the most scalars shared by all pixels (lights, global material, gains) that the structured
@@ -324,8 +328,8 @@ def run_stage(
     problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
     kind = stage.solver or cfg.fit.solver
     max_steps = stage.max_steps or cfg.fit.max_steps
-    pix = [n for n in names if _is_pixel_field(n, problem)]
-    glob = [n for n in names if not _is_pixel_field(n, problem)]
+    pix = [n for n in names if is_pixel_field(n, problem)]
+    glob = [n for n in names if not is_pixel_field(n, problem)]
     vb = StepPrinter(stage.name) if verbose else None
     groups = [names]
     shared = sum(int(np.size(raw[n])) for n in glob)
@@ -342,7 +346,7 @@ def run_stage(
         if g is None:  # the joint pass of an alternation, on the generic path
             gkind, g = "lm_generic", names
         else:
-            gkind = "lm_globals" if (kind == "lm" and not any(_is_pixel_field(n, problem) for n in g)) else kind
+            gkind = "lm_globals" if (kind == "lm" and not any(is_pixel_field(n, problem) for n in g)) else kind
         problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
         value, s, res, dt, ct = _run_solver(gkind, {n: raw[n] for n in g}, problem, cfg, max_steps, vb, stage.name)
         raw = {**raw, **value}
