@@ -94,6 +94,18 @@ KNOWN = {
         "optimum, which is why the fit holds the depth as u = log(z/z₀) from its start, z₀'s differences "
         "taken in float64 (with log z, float32 fits stopped at 2.4e-4 and 3.9e-4).",
     ),
+    "scale": (
+        "Batches, devices and tiles (`benchmarks/scale.py`)",
+        "fit_batch against one fit after another (scenes per minute, compiled programs reused), one fit over "
+        "1, 2 and 4 forced CPU devices (they share the 2 cores: correctness and partitioning cost, not "
+        "speed-up), and fits through fit.tiles with their seam figures; each point a fresh process.",
+    ),
+    "compile": (
+        "Compile time (`benchmarks/compile.py`)",
+        "Left: XLA compile seconds of each piece of the structured LM compiled alone, on the demo's problem. "
+        "Right: the whole fit's compile seconds against size per configuration, with an empty compile cache "
+        "(cold) and the cache it left (warm); stars: a 112² fit after a 120² one (one shape bucket).",
+    ),
     "forward": ("Forward model", "Forward and forward+VJP render time (benchmarks/forward.py)."),
     "real_data": ("Real data", "Least squares against the fit on the shared real captures (benchmarks/real_data.py)."),
 }
@@ -110,6 +122,21 @@ def _model_str(m) -> str:
 
 
 COLUMNS = {
+    "scale": [
+        ("kind", "kind", "s"),
+        ("size", "size", "d"),
+        ("members", "members", "d"),
+        ("devices", "devices", "d"),
+        ("tiles", "tiles", "s"),
+        ("batch scenes/min", "scenes_per_min_batch", ".3g"),
+        ("one by one scenes/min", "scenes_per_min_sequential", ".3g"),
+        ("wall s", "wall_s", ".3g"),
+        ("fit s", "fit_s", ".3g"),
+        ("compile s", "compile_s", ".3g"),
+        ("peak RSS MiB", "peak_rss_mib", ".0f"),
+        ("max rel depth vs 1 device", "max_rel_depth_vs_1_device", ".2g"),
+        ("mean ang. err °", "mean_angular_error_deg", ".3g"),
+    ],
     "quick": [
         ("script", "script", "s"),
         ("wall s", "wall_s", ".0f"),
@@ -431,6 +458,22 @@ def summary(name, doc) -> list:
             f"{f(m.get('median_time_vs_oracle'), '.2f')}, auto ÷ richest {f(m.get('median_time_vs_richest'), '.2f')}; "
             f"worst error given up against the richest fit {f(m.get('max_error_given_up_vs_richest_deg'), '.3f')}°."
         )
+    if name == "compile":
+        by = {r.get("component"): r for r in rows if r.get("part") == "components" and r.get("size") == 64}
+        if "whole solve" in by:
+            w = by["whole solve"]
+            out.append(
+                f"The demo's solve program: lowering {w['lower_s']:.1f} s, XLA compile {w['compile_s']:.1f} s, "
+                f"{w['hlo_lines']} lines of optimised HLO."
+            )
+        for r in rows:
+            if r.get("part") in ("demo_cli", "bucket") and (r.get("process_wall_s") or r.get("compile_s")) is not None:
+                what = (
+                    f"wall {r['process_wall_s']:.1f} s"
+                    if r["part"] == "demo_cli"
+                    else f"grid {r.get('grid')}, compile {r.get('compile_s') or 0:.2f} s"
+                )
+                out.append(f"{r.get('label')}: {what}.")
     if name == "quick" and doc.get("total_s") is not None:
         ok = all(r.get("rc") == 0 for r in rows)
         out.append(

@@ -20,6 +20,7 @@ _EXPORTS = {
     "fit": "api",
     "as_lights": "api",
     "fit_scene": "fitting",
+    "fit_batch": "fitting.batch",
     "FitResult": "fitting.driver",
     "load_scene": "io.load",
     "load_config": "config",

@@ -2,6 +2,7 @@
 
     sfs-jax fit CONFIG.yaml [--set key.sub=value ...] [--out DIR] [--overwrite] [--verbose] [--quiet]
     sfs-jax fit --demo [--out DIR]          (the packaged demo: a generated scene)
+    sfs-jax fit-batch CONFIG.yaml... --out DIR [--set ...] [--overwrite]   (one folder per config)
     sfs-jax render CONFIG.yaml --out DIR [--set ...] [--overwrite]
     sfs-jax integrate NORMALS [--mask MASK] [--K K.txt] --out DIR [--method ...] [--overwrite]
     sfs-jax rig RIG.yaml [--out DIR] [--overwrite]
@@ -89,6 +90,20 @@ def cmd_fit(args) -> int:
     return _run("fit", args, cfg, out)
 
 
+def cmd_fit_batch(args) -> int:
+    """Several configs fitted as a batch: one sub-folder of ``--out`` per config file stem."""
+    stems = [Path(c).stem for c in args.configs]
+    twice = sorted({s for s in stems if stems.count(s) > 1})
+    if twice:
+        raise ConfigError(f"fit-batch: configs named {', '.join(twice)} twice (their folders would clash): rename one")
+    cfgs = [load_config(c, args.set) for c in args.configs]
+    for c in cfgs:
+        c.output.overwrite = args.overwrite
+    out = Path(args.out)
+    check_output_dir(out, args.overwrite)
+    return _run("fit_batch_configs", args, cfgs, out)
+
+
 def cmd_render(args) -> int:
     cfg = _load(args)
     out = Path(cfg.output.dir)
@@ -149,6 +164,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--verbose", action="store_true", help="print every LM step")
     f.set_defaults(fn=cmd_fit)
 
+    b = sub.add_parser("fit-batch", help="fit several configs as a batch: one folder each and a summary table")
+    b.add_argument("configs", nargs="+", metavar="CONFIG", help="YAML configs (one capture each)")
+    _common(b)
+    b.set_defaults(fn=cmd_fit_batch)
+
     r = sub.add_parser("render", help="render a config's scene to DIR/images.npy")
     r.add_argument("config", help="YAML config whose data and model are rendered")
     _common(r)
@@ -165,8 +185,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--method",
         default="masked_poisson",
-        choices=["masked_poisson", "poisson", "fft"],
-        help="integrator (default: masked_poisson)",
+        choices=["masked_poisson", "poisson", "fft", "bilateral"],
+        help="integrator (default: masked_poisson; bilateral keeps depth steps and writes discontinuities.png)",
     )
     g.add_argument(
         "--frame",

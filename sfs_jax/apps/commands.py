@@ -10,6 +10,7 @@ line turns both into one line and exit status 2.
 
 from __future__ import annotations
 
+import csv
 import logging
 import os
 import time
@@ -22,11 +23,18 @@ import numpy as np
 from ..calibration import response_exponent_from_reference
 from ..errors import InputError
 from ..fitting import fit_scene
+from ..fitting.batch import batch_summary, fit_batch
 from ..fitting.light_model import model_lights
 from ..fitting.problem import material_from_config
 from ..fitting.selection import ladder_table
 from ..fitting.stages import FitError, termination
-from ..integration import depth_error_after_scale, depth_error_after_shift, integrate_normals
+from ..integration import (
+    bilateral_integrate_normals,
+    depth_error_after_scale,
+    depth_error_after_shift,
+    integrate_normals,
+)
+from ..integration_bilateral import discontinuity_strength
 from ..io._common import read_mask, read_npy
 from ..io.formats import decode
 from ..io.images import to_unit_float
@@ -46,6 +54,7 @@ __all__ = [
     "FitError",
     "setup_jax_cache",
     "fit",
+    "fit_batch_configs",
     "render_images",
     "read_normals",
     "integrate",
@@ -104,6 +113,49 @@ def fit(args, cfg, out: Path) -> int:
         else f"not converged: stage(s) {', '.join(term['stages'])} ended with {term['result']}"
     )
     log.info(f"{state}; outputs in {path}")
+    return 0
+
+
+def summary_markdown(rows: list[dict]) -> str:
+    """A Markdown table of ``rows`` (one dict per member, the first's keys as columns)."""
+    cols = list(rows[0])
+    cell = lambda v: f"{v:.4g}" if isinstance(v, float) else str(v)  # noqa: E731
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(cell(r.get(c, "")) for c in cols) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(rows: list[dict], d: Path) -> None:
+    """``summary.csv`` and ``summary.md`` of a batch's members in folder ``d``."""
+    cols = list(dict.fromkeys(k for r in rows for k in r))
+    with open(d / "summary.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        w.writerows(rows)
+    (d / "summary.md").write_text(summary_markdown([{c: r.get(c, "") for c in cols} for r in rows]))
+
+
+def fit_batch_configs(args, cfgs: list, out: Path) -> int:
+    """``sfs-jax fit-batch``: load every config's scene, fit them as a batch
+    (:func:`sfs_jax.fitting.batch.fit_batch`), write one sub-folder per config (named after its
+    file's stem, as ``sfs-jax fit`` writes it) and ``summary.csv`` / ``summary.md``."""
+    t0 = time.perf_counter()
+    scenes = [load_scene(c) for c in cfgs]
+    load_s = (time.perf_counter() - t0) / len(cfgs)
+    names = [Path(c).stem for c in args.configs]
+    log.info(
+        f"sfs-jax fit-batch: {len(scenes)} captures ({', '.join(names)}), loaded in {time.perf_counter() - t0:.2f} s"
+    )
+    results = fit_batch(scenes, cfgs, log=log.info)
+    rows = batch_summary(names, results)
+    with atomic_output_dir(out, overwrite=cfgs[0].output.overwrite) as d:
+        for name, res, scene, c in zip(names, results, scenes, cfgs):
+            write_outputs(res, scene, c, d / name, extra_report={"load_s": load_s})
+        write_summary(rows, d)
+    log.info(summary_markdown(rows))
+    log.info(
+        f"done in {time.perf_counter() - t0:.2f} s; outputs in {out} (one folder per config, summary.csv, summary.md)"
+    )
     return 0
 
 
@@ -180,9 +232,16 @@ def integrate(args, out: Path) -> int:
         camera = OrthographicCamera(1.0, (w - 1) / 2, (h - 1) / 2)
         scale = args.depth if args.depth else 0.0
     t0 = time.perf_counter()
-    depth = np.asarray(
-        integrate_normals(jnp.asarray(normals), jnp.asarray(mask), camera, method=args.method, median_depth=scale)
-    )
+    cuts = None
+    if args.method == "bilateral":  # the weights too: the detected discontinuities
+        depth, weights = bilateral_integrate_normals(
+            jnp.asarray(normals), jnp.asarray(mask), camera, median_depth=scale
+        )
+        depth, cuts = np.asarray(depth), discontinuity_strength(weights, mask)
+    else:
+        depth = np.asarray(
+            integrate_normals(jnp.asarray(normals), jnp.asarray(mask), camera, method=args.method, median_depth=scale)
+        )
     dt = time.perf_counter() - t0
     report = {
         "normals": str(args.normals),
@@ -197,7 +256,10 @@ def integrate(args, out: Path) -> int:
             raise DataError(f"--depth-gt {args.depth_gt}: shape {gt.shape}, expected the normal map's ({h}, {w})")
         fn = depth_error_after_scale if args.K else depth_error_after_shift
         report["mean_abs_depth_error"] = float(fn(jnp.asarray(depth), jnp.asarray(gt), jnp.asarray(mask & (gt > 0))))
-    path = write_depth_outputs(depth, mask, camera, out, overwrite=args.overwrite, report=report)
+    if cuts is not None:
+        report["discontinuous_fraction"] = float(np.mean(cuts[mask] > 0.5))
+        report["bilateral_iterations"] = weights.iterations
+    path = write_depth_outputs(depth, mask, camera, out, overwrite=args.overwrite, report=report, discontinuities=cuts)
     line = f"integrated {h}x{w} normals ({args.method}, {report['camera']}) in {dt:.2f} s"
     if "mean_abs_depth_error" in report:
         line += f"; mean absolute depth error {report['mean_abs_depth_error']:.4g}"

@@ -60,6 +60,16 @@ class ModelConfig(StrictModel):
     #: (grey ⊂ RGB).  Grey images have one channel either way
     albedo_colour: Literal["rgb", "grey", "auto"] = "rgb"
     specular: Literal["global", "per_pixel"] = "global"
+    #: one_bounce: alternate the fit with the interreflection of its depth and albedo (predict
+    #: the global light, subtract it from the images, refit; docs/model.md, Rendering:
+    #: interreflection); none: direct light only
+    interreflection: Literal["none", "one_bounce"] = "none"
+    #: one_bounce: the window (pixels) within which patches exchange light
+    interreflection_radius: int = Field(64, ge=1)
+    #: one_bounce: bounces of the term (each lit by the last)
+    interreflection_bounces: int = Field(2, ge=1)
+    #: one_bounce: predict-subtract-refit rounds after the first fit
+    interreflection_rounds: int = Field(2, ge=1)
     light_radius_init: float = Field(0.1, gt=0.0)
     shininess_init: float = Field(20.0, gt=0.0)
     specular_init: float = Field(0.1, ge=0.0)
@@ -119,7 +129,8 @@ class FitConfig(StrictModel):
     # LM stops when a step changes the variables by < atol + rtol·|y| (rms) and the cost by
     # < atol + rtol·cost.  rtol 1e-4 / atol 1e-5 end a noise-free 128² fit after ~7 steps at the
     # error 30 more steps reach, but stop a 16² fit early along the depth-scale valley (depth
-    # RMSE 2e-3 instead of 1e-5), so the defaults stay strict (benchmarks/fit_speed.py uses both)
+    # RMSE 2e-3 instead of 1e-5), so the defaults stay strict (benchmarks/fit_speed.py uses both;
+    # benchmarks/tolerance.py measures the error against the tolerance on noisy scenes)
     rtol: float = Field(1e-5, gt=0)
     atol: float = Field(1e-6, gt=0)
     cg_steps: int = Field(20, ge=1)
@@ -131,6 +142,22 @@ class FitConfig(StrictModel):
     shadow_threshold: float | None = Field(None, ge=0)
     #: coarser pyramid levels fitted first (each half the resolution of the next; 0: off)
     coarse_to_fine: int = Field(0, ge=0, le=6)
+    #: devices one fit is laid out over, by image rows (``jax.sharding``; docs/scale.md): a
+    #: number, or auto (every local device)
+    devices: int | Literal["auto"] = 1
+    #: overlapping tiles fitted as a batch, their depth offsets reconciled (docs/scale.md): a
+    #: number of tiles per side, auto (tiles only where the whole image would not fit in memory),
+    #: or none
+    tiles: int | Literal["auto", "none"] = "none"
+    #: tiles: the pixels each tile reaches into its neighbours on every side
+    tile_overlap: int = Field(16, ge=2)
+
+    @field_validator("devices", "tiles", mode="before")
+    @classmethod
+    def _positive_count(cls, v, info):
+        if isinstance(v, bool) or (isinstance(v, int) and v < 1):
+            raise ValueError(f"fit.{info.field_name} must be a whole number >= 1 or one of the words allowed, got {v}")
+        return v
 
 
 class LossConfig(StrictModel):
@@ -141,6 +168,11 @@ class LossConfig(StrictModel):
     lambda_specular: float = Field(0.0, ge=0)
     eta_specular: float | None = Field(None, gt=0)
     lambda_depth: float = Field(0.0, ge=0)
+    #: each albedo is held below this multiple of the start's median albedo (per channel) by a
+    #: one-sided penalty on log albedo above it; null: unbounded.  Without it a pixel whose every
+    #: observation is an outlier of the bounded Geman–McClure loss can trade a grazing normal for
+    #: an albedo of 1e25 (a physical albedo is at most 1, a capture's median one ~0.1–0.5)
+    albedo_bound: float | None = Field(20.0, gt=1)
     anneal_eta: list[float] | None = None
     #: graduated smoothness: λ_albedo of the generated stages, large to small (replaces
     #: lambda_albedo there; a specular prior, lambda_specular > 0, is annealed by the same factors)

@@ -22,6 +22,7 @@ import dataclasses
 from collections.abc import Callable
 
 from ..config import Config
+from ..errors import InputError
 from ..memory import available_bytes, check_fits_in_memory, fit_peak_bytes, gib
 from ..model.render import SceneParams
 from ..scene import Scene
@@ -31,8 +32,9 @@ from .metrics import metrics
 from .pyramid import mask_box
 from .selection import select_model
 from .start import truth_start
+from .tiles import fit_tiled, tiles_per_side
 
-__all__ = ["FitResult", "fit_scene", "check_fit_memory"]
+__all__ = ["FitResult", "fit_scene", "check_fit_memory", "selects_model", "truth_opt_ins", "with_truth_metrics"]
 
 
 def check_fit_memory(scene: Scene, log: Callable | None = None) -> float:
@@ -49,7 +51,9 @@ def check_fit_memory(scene: Scene, log: Callable | None = None) -> float:
             f"estimated peak memory {gib(need)} of {gib(have)} available ({pixels} pixels x {k} images x {channels} channels)"
         )
     fits = [f for f in range(2, 65) if fit_peak_bytes(pixels / f**2, k, channels) <= 0.9 * have]
-    advice = f"downsample the images (data.downsample: {fits[0]}) or fit fewer images" if fits else "fit fewer images"
+    advice = "fit in tiles (fit.tiles: auto), " + (
+        f"downsample the images (data.downsample: {fits[0]}) or fit fewer images" if fits else "or fit fewer images"
+    )
     check_fits_in_memory(need, f"the fit of {pixels} pixels x {k} images", advice, have)
     return need
 
@@ -72,7 +76,31 @@ def fit_scene(
     ``fit.coarse_to_fine: L`` fits the scene at 1/2^L, …, 1/2 resolution first, each level
     started from the one below (:func:`pyramid`, :func:`upsample_field`).  ``init_params``
     (whole-grid parameters, e.g. an earlier fit's) replaces the configured start."""
-    check_fit_memory(scene, log)
+    tiles = tiles_per_side(scene, cfg)
+    if tiles == 1:
+        check_fit_memory(scene, log)
+    scene, inputs, init_params, truth_inputs = truth_opt_ins(scene, cfg, init_params)
+    if tiles > 1:
+        if selects_model(cfg) or init_params is not None:
+            raise InputError(
+                "fit.tiles fits a stated model from its own start: give the model keys (not auto) and fit.init baseline or plane"
+            )
+        result = fit_tiled(inputs, cfg, tiles, log)
+    elif init_params is None and selects_model(cfg):
+        result = select_model(inputs, cfg, log=log)
+    else:
+        result = fit_inputs(inputs, cfg, log, verbose, init_params)
+    return with_truth_metrics(result, scene, cfg, truth_inputs)
+
+
+def selects_model(cfg: Config) -> bool:
+    """Whether a model key says ``auto`` (the fit climbs the model ladder)."""
+    return "auto" in (cfg.model.light, cfg.model.reflectance, cfg.model.albedo, cfg.model.albedo_colour)
+
+
+def truth_opt_ins(scene: Scene, cfg: Config, init_params: SceneParams | None = None):
+    """(the scene with its partial-depth prior, its inputs alone, the start, the truth opt-ins
+    used): the truth-derived inputs the config names, built before the fit sees the inputs."""
     scene = attach_depth_prior(scene, cfg)
     truth_inputs = list(scene.meta.get("truth_inputs", []))
     if (scene.meta.get("depth_prior") or {}).get("truth_derived"):
@@ -80,16 +108,11 @@ def fit_scene(
     if init_params is None and cfg.fit.init == "truth":
         init_params = truth_start(scene, cfg)
         truth_inputs.append("fit.init: truth")
-    inputs = scene.inputs()
-    if init_params is None and "auto" in (
-        cfg.model.light,
-        cfg.model.reflectance,
-        cfg.model.albedo,
-        cfg.model.albedo_colour,
-    ):
-        result = select_model(inputs, cfg, log=log)
-    else:
-        result = fit_inputs(inputs, cfg, log, verbose, init_params)
+    return scene, scene.inputs(), init_params, truth_inputs
+
+
+def with_truth_metrics(result: FitResult, scene: Scene, cfg: Config, truth_inputs: list) -> FitResult:
+    """``result`` with the truth's metrics and the opt-ins named in its ``init``."""
     init = dict(result.init)
     if cfg.fit.init == "truth":
         init["init"] = "truth"

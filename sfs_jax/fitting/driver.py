@@ -25,14 +25,17 @@ from ..model.geometry import normals_from_depth
 from ..model.render import SceneParams, as_channels, render
 from ..scene import Scene
 from .depth_prior import depth_prior_report
+from .global_light import predicted_global_light, without_global_light
 from .light_model import light_model_name, model_lights
+from .members import fit_level_sharded
 from .metrics import metrics
 from .problem import as_dtype
 from .pyramid import crop_params, crop_to_mask, prolong_params, pyramid, uncrop, uncrop_params
+from .sharding import device_count, row_mesh
 from .stages import check_finite_stages, default_stages, fit_level
 from .start import initial_params
 
-__all__ = ["FitResult", "fit_inputs"]
+__all__ = ["FitResult", "FitStart", "finish_fit", "fit_inputs", "level_tag", "level_template", "start_fit"]
 
 
 @dataclasses.dataclass
@@ -52,29 +55,41 @@ class FitResult:
     depth_prior: dict | None = None
 
 
-def fit_inputs(
-    scene: Scene,
-    cfg: Config,
-    log: Callable | None = print,
-    verbose: bool = False,
-    init_params: SceneParams | None = None,
-) -> FitResult:
-    """Fit a scene without ground truth (:meth:`Scene.inputs`) with the model ``cfg`` states (no
-    ``auto``): crop to the mask, start (:func:`initial_params`, or ``init_params`` on the whole
-    grid), run the stages level by level (:func:`fit_level`), and uncrop.  Its metrics are the
-    image RMSE only; :func:`sfs_jax.fitting.fit_scene` adds the truth's."""
+@dataclasses.dataclass
+class FitStart:
+    """What a fit's stages start from (:func:`start_fit`): the cropped scene and its box, the
+    pyramid levels, the start's parameters on the first level and facts about them."""
+
+    scene: Scene
+    box: tuple
+    full_shape: tuple
+    dtype: object
+    stage_cfgs: list
+    levels: list
+    template: SceneParams
+    init: dict
+    start_depth: np.ndarray | None
+    ps_normals: object
+    start_median: float | None
+    t_start: float
+
+
+def start_fit(
+    scene: Scene, cfg: Config, log: Callable | None = print, init_params: SceneParams | None = None
+) -> FitStart:
+    """A fit up to its first stage: crop to the mask, the pyramid, the light model and the
+    start (:func:`initial_params`, or ``init_params`` on the whole grid)."""
     full_shape = scene.shape
-    scene, box = crop_to_mask(scene)
+    scene, box = crop_to_mask(scene, bucket=True)  # padded to a bucket size: nearby sizes share programs
     t_start = time.perf_counter()
     dtype = jnp.float64 if cfg.fit.dtype == "float64" else jnp.float32
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         jax.config.update("jax_enable_x64", True)
     stage_cfgs = cfg.fit.stages or default_stages(cfg)
-    reports = []
     t0 = time.perf_counter()
     levels = [scene] if (not cfg.fit.refine or init_params is not None) else pyramid(scene, cfg.fit.coarse_to_fine)
     if init_params is not None:
-        template = as_dtype(crop_params(init_params, box), dtype)
+        template = as_dtype(crop_params(init_params, box, scene.shape), dtype)
         init = {"init": "given"}
     else:
         lights = as_dtype(model_lights(scene.lights, cfg.model.light, cfg.model.light_radius_init), dtype)
@@ -84,36 +99,109 @@ def fit_inputs(
     init["levels"] = [list(s.shape) for s in levels]
     start_depth = np.asarray(template.depth) if len(levels) == 1 else None
     ps_normals = init.pop("normals", None)
-    if not cfg.fit.refine:
-        params = template
-    else:
+    start_median = None
+    if cfg.fit.refine:
         start_median = float(np.median(np.asarray(template.depth)[np.asarray(levels[0].mask, bool)]))
-        for i, lv in enumerate(levels):
-            if i > 0:
-                template = prolong_params(params, levels[i - 1], lv)
-                # the coarse level's shape, at the starting depth scale: the overall scale is
-                # the least observed direction (near lights see it only through 1/r² and the
-                # light directions), and a coarse level's block-averaged images bias it
-                # (known depths of a partial-depth prior observe the scale themselves: kept)
-                m = np.asarray(lv.mask, bool)
-                z = np.asarray(template.depth)
-                if lv.known_depth is None:
-                    template = eqx.tree_at(
-                        lambda p: p.depth,
-                        template,
-                        jnp.asarray(z * (start_median / np.median(z[m])), template.depth.dtype),
-                    )
-            tag = "" if i == len(levels) - 1 else f"@1/{2 ** (len(levels) - 1 - i)}"
-            params, reps = fit_level(lv, cfg, template, stage_cfgs, log, verbose, tag)
+    return FitStart(
+        scene,
+        box,
+        full_shape,
+        dtype,
+        stage_cfgs,
+        levels,
+        template,
+        init,
+        start_depth,
+        ps_normals,
+        start_median,
+        t_start,
+    )
+
+
+def level_template(params: SceneParams, start: FitStart, i: int) -> SceneParams:
+    """The start of pyramid level ``i`` > 0: level i − 1's fit prolonged, at the starting depth
+    scale.  The overall scale is the least observed direction (near lights see it only through
+    1/r² and the light directions), and a coarse level's block-averaged images bias it (known
+    depths of a partial-depth prior observe the scale themselves: kept)."""
+    lv = start.levels[i]
+    template = prolong_params(params, start.levels[i - 1], lv)
+    if lv.known_depth is not None:
+        return template
+    m = np.asarray(lv.mask, bool)
+    z = np.asarray(template.depth)
+    return eqx.tree_at(
+        lambda p: p.depth, template, jnp.asarray(z * (start.start_median / np.median(z[m])), template.depth.dtype)
+    )
+
+
+def level_tag(i: int, num_levels: int) -> str:
+    """The suffix of level ``i``'s stage names: ``@1/4`` for a level at a quarter resolution."""
+    return "" if i == num_levels - 1 else f"@1/{2 ** (num_levels - 1 - i)}"
+
+
+def fit_inputs(
+    scene: Scene,
+    cfg: Config,
+    log: Callable | None = print,
+    verbose: bool = False,
+    init_params: SceneParams | None = None,
+) -> FitResult:
+    """Fit a scene without ground truth (:meth:`Scene.inputs`) with the model ``cfg`` states (no
+    ``auto``): crop to the mask, start (:func:`initial_params`, or ``init_params`` on the whole
+    grid), run the stages level by level (:func:`fit_level`; over ``fit.devices`` devices,
+    :func:`sfs_jax.fitting.members.fit_level_sharded`), and uncrop.  Its metrics are the image
+    RMSE only; :func:`sfs_jax.fitting.fit_scene` adds the truth's."""
+    start = start_fit(scene, cfg, log, init_params)
+    params, reports = start.template, []
+    mesh = row_mesh(device_count(cfg))
+    if cfg.fit.refine:
+        for i, lv in enumerate(start.levels):
+            template = start.template if i == 0 else level_template(params, start, i)
+            tag = level_tag(i, len(start.levels))
+            if mesh is None:
+                params, reps = fit_level(lv, cfg, template, start.stage_cfgs, log, verbose, tag)
+            else:
+                params, reps = fit_level_sharded(lv, cfg, template, start.stage_cfgs, log, mesh, tag)
             reports += reps
+    result = finish_fit(start, cfg, params, reports, log)
+    if cfg.model.interreflection == "one_bounce" and cfg.fit.refine:
+        result = refit_without_global_light(scene, cfg, result, log, verbose)
+    return result
+
+
+def refit_without_global_light(scene: Scene, cfg: Config, result: FitResult, log, verbose) -> FitResult:
+    """``model.interreflection: one_bounce``: rounds of predicting the global light of the
+    current fit (:func:`predicted_global_light`), subtracting it from the observed images and
+    refitting from the current parameters.  ``init['interreflection']`` records each round."""
+    m = cfg.model
+    direct_only = cfg.model_copy(update={"model": m.model_copy(update={"interreflection": "none"})})
+    rounds = []
+    for r in range(m.interreflection_rounds):
+        glob = predicted_global_light(
+            scene, result.depth, result.albedo, result.images, m.interreflection_radius, m.interreflection_bounces
+        )
+        share = float(np.linalg.norm(glob) / max(np.linalg.norm(np.asarray(scene.images)), 1e-30))
+        if log:
+            log(f"  interreflection round {r + 1}: global light {share:.1%} of the images, refitting")
+        result = fit_inputs(without_global_light(scene, glob), direct_only, log, verbose, init_params=result.params)
+        rounds.append({"round": r + 1, "global_share": share, "timing": result.timing})
+    result.init["interreflection"] = {"rounds": rounds, "radius": m.interreflection_radius}
+    return result
+
+
+def finish_fit(start: FitStart, cfg: Config, params: SceneParams, reports: list, log: Callable | None) -> FitResult:
+    """The :class:`FitResult` of a fit's last level's ``params`` and its stage ``reports``:
+    the rendering, normals, maps, timing and model, uncropped to the whole grid."""
+    scene, box, full_shape, dtype, init = start.scene, start.box, start.full_shape, start.dtype, start.init
+    stage_cfgs = start.stage_cfgs
     check_finite_stages(reports)
     mask = jnp.asarray(scene.mask)
     pred = np.asarray(as_channels(render(params, as_dtype(scene.camera, dtype), mask), scene.images))
     depth = np.asarray(params.depth, np.float32)
     normals = np.asarray(normals_from_depth(as_dtype(scene.camera, dtype), params.depth, mask), np.float32)
-    if not cfg.fit.refine and ps_normals is not None:
+    if not cfg.fit.refine and start.ps_normals is not None:
         # plain least squares: its normals as solved, not re-derived from the integrated depth
-        normals = np.where(scene.mask[..., None], np.asarray(ps_normals, np.float32), normals)
+        normals = np.where(scene.mask[..., None], np.asarray(start.ps_normals, np.float32), normals)
     albedo = np.asarray(
         jnp.broadcast_to(params.material.albedo, scene.shape + params.material.albedo.shape[2:]), np.float32
     )
@@ -129,7 +217,7 @@ def fit_inputs(
         "init_s": init["seconds"] - trial_s,
         "fit_s": fit_s,
         "compile_s": comp_s,
-        "total_s": time.perf_counter() - t_start,
+        "total_s": time.perf_counter() - start.t_start,
     }
     model = {
         "light": light_model_name(params.lights),
@@ -142,7 +230,7 @@ def fit_inputs(
     if any("ambient" in st.free for st in stage_cfgs):  # an ambient offset was fitted
         model["ambient"] = float(params.material.ambient)
     scores = metrics(scene, depth, normals, albedo, pred)
-    prior = depth_prior_report(scene, depth, start_depth)
+    prior = depth_prior_report(scene, depth, start.start_depth)
     if prior is not None and log:
         log(
             f"  depth prior: {prior['known_depths']} known depths, RMSE {prior['rmse']:.4g} against them"
