@@ -21,6 +21,7 @@ __all__ = [
     "mask_box",
     "crop_params",
     "crop_to_mask",
+    "cut_to_box",
     "pad_params",
     "prolong_params",
     "pyramid",
@@ -85,7 +86,14 @@ def crop_to_mask(scene: Scene, margin: int = 2, bucket: bool = False) -> tuple[S
     the padded arrays)."""
     rows, cols = mask_box(scene.mask, margin)
     shape = (rows.stop - rows.start, cols.stop - cols.start)
-    shape = bucket_shape(shape) if bucket else shape
+    return cut_to_box(scene, (rows, cols), bucket_shape(shape) if bucket else shape), (rows, cols)
+
+
+def cut_to_box(scene: Scene, box: tuple[slice, slice], shape: tuple | None = None) -> Scene:
+    """``scene`` inside ``box``, its truth too, padded at the bottom and right to ``shape``
+    (default: the box's own), the principal point moved by the cut so every pixel keeps its ray."""
+    rows, cols = box
+    shape = (rows.stop - rows.start, cols.stop - cols.start) if shape is None else shape
 
     def cut(a, lead=0):
         return _pad_grid(None if a is None else np.asarray(a)[(slice(None),) * lead + (rows, cols)], shape, lead)
@@ -102,7 +110,7 @@ def crop_to_mask(scene: Scene, margin: int = 2, bucket: bool = False) -> tuple[S
         truth=truth,
         known_depth=cut(scene.known_depth),
         known_weight=cut(scene.known_weight),
-    ), (rows, cols)
+    )
 
 
 def _trim(a, box, lead: int = 0):

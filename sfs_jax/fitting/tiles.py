@@ -25,7 +25,7 @@ from ..scene import Scene
 from .driver import FitResult, start_fit
 from .groups import batch_groups, fit_group, memory_chunks
 from .metrics import metrics
-from .pyramid import mask_box
+from .pyramid import cut_to_box, mask_box
 
 __all__ = [
     "blend",
@@ -89,23 +89,8 @@ def tile_boxes(shape: tuple, n: int, overlap: int) -> list[tuple[tuple[slice, sl
 
 
 def cut_scene(scene: Scene, box: tuple[slice, slice], name: str) -> Scene:
-    """The inputs of ``scene`` inside ``box`` (no truth), the principal point moved so every
-    pixel keeps its ray."""
-    rows, cols = box
-    cut = lambda a, lead=0: None if a is None else np.asarray(a)[(slice(None),) * lead + (rows, cols)]  # noqa: E731
-    cam = scene.camera
-    cam = eqx.tree_at(lambda c: (c.cx, c.cy), cam, (cam.cx - cols.start, cam.cy - rows.start))
-    return dataclasses.replace(
-        scene,
-        images=cut(scene.images, 1),
-        mask=cut(scene.mask),
-        camera=cam,
-        valid=cut(scene.valid, 1),
-        known_depth=cut(scene.known_depth),
-        known_weight=cut(scene.known_weight),
-        truth=None,
-        name=name,
-    )
+    """The inputs of ``scene`` inside ``box`` (no truth), named ``name``."""
+    return dataclasses.replace(cut_to_box(scene.inputs(), box), name=name)
 
 
 def feather(core: tuple[slice, slice], tile: tuple[slice, slice], shape: tuple) -> np.ndarray:
