@@ -106,6 +106,20 @@ KNOWN = {
         "Right: the whole fit's compile seconds against size per configuration, with an empty compile cache "
         "(cold) and the cache it left (warm); stars: a 112² fit after a 120² one (one shape bucket).",
     ),
+    "tolerance": (
+        "Accuracy against the stopping tolerance (`benchmarks/tolerance.py`)",
+        "Default stages and settings (the working distance estimated) at each LM (rtol, atol), noisy synthetic "
+        "scenes: the LM steps of every stage, the fit time and the mean angular error against the true normals.",
+    ),
+    "integration": (
+        "Normal integration against BiNI (`benchmarks/integration.py`)",
+        "Mean absolute depth error (mm, after the median scale fit) of masked Poisson and bilateral integration "
+        "on the normal-integration objects, with BiNI's own figure beside each.",
+    ),
+    "signals": (
+        "Ctrl-C at random moments (`benchmarks/signals.py`)",
+        "SIGINT and SIGTERM sent at a random time during small fits: the exit status and what was left behind.",
+    ),
     "forward": ("Forward model", "Forward and forward+VJP render time (benchmarks/forward.py)."),
     "real_data": ("Real data", "Least squares against the fit on the shared real captures (benchmarks/real_data.py)."),
 }
@@ -122,6 +136,35 @@ def _model_str(m) -> str:
 
 
 COLUMNS = {
+    "tolerance": [
+        ("scene", "label", "s"),
+        ("size", "size", "d"),
+        ("rtol", "rtol", ".0e"),
+        ("atol", "atol", ".0e"),
+        ("steps", "steps", "d"),
+        ("stages", lambda r: " ".join(r.get("stages") or []), "s"),
+        ("fit s", "fit_s", ".3g"),
+        ("mean ang. err °", "mean_angular_error_deg", ".4f"),
+        ("depth rel RMSE", "depth_rel_rmse", ".2e"),
+    ],
+    "integration": [
+        ("object", "object", "s"),
+        ("method", "method", "s"),
+        ("pixels", "pixels", "d"),
+        ("mean abs. error mm", "mae_mm", ".3f"),
+        ("BiNI mm", "bini_mm", ".3f"),
+        ("beats BiNI", "beats_bini", "s"),
+        ("seconds", "seconds", ".3g"),
+    ],
+    "signals": [
+        ("signal", "signal", "s"),
+        ("sent after s", "delay_s", ".3g"),
+        ("sent", "sent", "s"),
+        ("exit", "exit", "d"),
+        ("expected", "expected", "d"),
+        ("left behind", lambda r: ", ".join(r.get("left_behind") or []) or "nothing", "s"),
+        ("ok", "ok", "s"),
+    ],
     "scale": [
         ("kind", "kind", "s"),
         ("size", "size", "d"),

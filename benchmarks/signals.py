@@ -81,7 +81,9 @@ def main(argv=None) -> int:
     sent = sum(r["sent"] for r in rows)
     print(f"{len(rows)} runs, {sent} interrupted, {len(rows) - sent} finished first, {len(failed)} failed")
     (HERE / "results").mkdir(exist_ok=True)
-    (HERE / "results" / "signals.json").write_text(json.dumps({"runs": rows, "failed": len(failed)}, indent=1))
+    (HERE / "results" / "signals.json").write_text(
+        json.dumps({"benchmark": "signals", "rows": rows, "failed": len(failed)}, indent=1)
+    )
     return 1 if failed else 0
 
 
