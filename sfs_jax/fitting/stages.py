@@ -26,6 +26,7 @@ from ..energy import (
     to_physical,
 )
 from ..model.render import SceneParams
+from ..progress import with_progress
 from ..scene import Scene
 from ..solvers import (
     PixelLayout,
@@ -299,10 +300,15 @@ def _run_solver(kind, free0, problem, cfg, max_steps, verbose, name=""):
     announce = lambda: notices.info(  # noqa: E731
         f"  compiling stage {name} ({kind}, {h}x{w}; the first run for this shape compiles, later ones reuse the cache)"
     )
-    compiled = compiled_solve(solver, free0, problem, max_steps, announce)
+    compiled = with_progress(
+        lambda: compiled_solve(solver, free0, problem, max_steps, announce), f"compiling stage {name}"
+    )
     compile_s = time.perf_counter() - t0
     t2 = time.perf_counter()
-    value, steps, res = jax.block_until_ready(compiled(solver, free0, problem, max_steps))
+    value, steps, res = with_progress(
+        lambda: jax.block_until_ready(compiled(solver, free0, problem, max_steps)),
+        f"stage {name} running (at most {max_steps} LM steps)",
+    )
     dt = time.perf_counter() - t2
     return value, int(steps), result_name(res), dt, compile_s
 
