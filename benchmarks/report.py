@@ -108,7 +108,7 @@ KNOWN = {
     ),
     "tolerance": (
         "Accuracy against the stopping tolerance (`benchmarks/tolerance.py`)",
-        "Default stages and settings (the working distance estimated) at each LM (rtol, atol), noisy synthetic "
+        "Default stages and settings (the working distance estimated) at each LM (rtol, atol, ftol), synthetic "
         "scenes: the LM steps of every stage, the fit time and the mean angular error against the true normals.",
     ),
     "integration": (
@@ -141,6 +141,7 @@ COLUMNS = {
         ("size", "size", "d"),
         ("rtol", "rtol", ".0e"),
         ("atol", "atol", ".0e"),
+        ("ftol", lambda r: r.get("ftol", 0.0), ".0e"),
         ("steps", "steps", "d"),
         ("stages", lambda r: " ".join(r.get("stages") or []), "s"),
         ("fit s", "fit_s", ".3g"),

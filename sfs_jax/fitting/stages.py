@@ -256,6 +256,7 @@ def make_optx_solver(kind, names, problem, cfg: Config, verbose):
             PixelLayout(pix, ch),
             rtol=f.rtol,
             atol=f.atol,
+            ftol=f.ftol,
             lambda0=f.lambda0,
             cg_steps=f.cg_steps,
             cg_rtol=f.cg_rtol,

@@ -23,7 +23,12 @@ from ...energy import Problem
 from .descent import StructuredDescent
 from .layout import PixelLayout
 
-__all__ = ["StructuredLevenbergMarquardt", "quiet"]
+__all__ = ["StructuredLevenbergMarquardt", "cost_of", "quiet"]
+
+
+def cost_of(f_info) -> jax.Array:
+    """½ Σ r² of an optimistix ``FunctionInfo.ResidualJac`` (the residuals at its point)."""
+    return 0.5 * sum(jnp.sum(r * r) for r in jax.tree.leaves(f_info.residual))
 
 
 def quiet(**kwargs):
@@ -34,12 +39,13 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
     """optimistix's Gauss–Newton loop with the structured damped step and a trust-region
     search that lowers λ quickly after good steps.
 
-    ``layout`` the free pixel fields; ``rtol``, ``atol`` the termination; ``lambda0``,
+    ``layout`` the free pixel fields; ``rtol``, ``atol``, ``ftol`` the termination; ``lambda0``,
     ``cg_steps``, ``cg_rtol``, ``multigrid`` the step's (:class:`StructuredDescent`).  Its
     ``init`` and ``step`` bind the solve's ``args`` (the problem) to the descent."""
 
     rtol: float
     atol: float
+    ftol: float
     norm: Callable
     descent: StructuredDescent
     search: optx.ClassicalTrustRegion
@@ -56,8 +62,9 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
         multigrid=6,
         verbose=None,
         norm=optx.rms_norm,
+        ftol=0.0,
     ):
-        self.rtol, self.atol, self.norm = rtol, atol, norm
+        self.rtol, self.atol, self.ftol, self.norm = rtol, atol, ftol, norm
         self.descent = StructuredDescent(layout, lambda0, cg_steps, cg_rtol, multigrid)
         self.search = optx.ClassicalTrustRegion(high_cutoff=0.5, low_cutoff=0.01, high_constant=4.0, low_constant=0.25)
         self.verbose = verbose if verbose is not None else quiet
@@ -87,7 +94,11 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
                 self._step_scale(y_new, args),
             )
         )
-        small = accepted & ~state.first_step & (moved < 1)  # the first step only evaluates y
+        # ... or once an accepted step lowers the cost by less than ftol·cost (scipy's ftol): at
+        # a noisy fit's floor the cost falls by a fraction of a per cent a step for dozens of
+        # steps that change no figure (benchmarks/tolerance.py)
+        stalled = cost_of(state.f_info) - cost_of(new_state.f_info) <= self.ftol * cost_of(state.f_info)
+        small = accepted & ~state.first_step & ((moved < 1) | stalled)  # the first step only evaluates y
         new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | small)
         return y_new, new_state, aux
 
