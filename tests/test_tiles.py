@@ -9,7 +9,7 @@ import pytest
 from sfs_jax.config import config_from_dict
 from sfs_jax.errors import InputError
 from sfs_jax.fitting import check_fit_memory
-from sfs_jax.fitting.pyramid import mask_box
+from sfs_jax.fitting.pyramid import bucket_shape, fit_grid_shape, mask_box
 from sfs_jax.fitting.tiles import blend, feather, seam_figures, tile_boxes, tile_offsets, tiles_per_side
 from sfs_jax.memory import fit_peak_bytes
 from sfs_jax.synthetic import make_scene
@@ -65,9 +65,15 @@ def test_seam_figures_see_a_step_at_a_border_and_none_on_a_smooth_field():
 
 
 def _tile_peak(scene, n, overlap):
+    """The estimated peak of an untiled fit (n = 1) or of one tile's: on the grid it is fitted
+    on, padded to its bucket."""
+    if n == 1:
+        h, w = fit_grid_shape(scene.mask)
+        return fit_peak_bytes(h * w, scene.num_images)
     rows, cols = mask_box(scene.mask)
     _, (tr, tc) = tile_boxes((rows.stop - rows.start, cols.stop - cols.start), n, overlap)[0]
-    return fit_peak_bytes((tr.stop - tr.start) * (tc.stop - tc.start), scene.num_images)
+    h, w = bucket_shape((tr.stop - tr.start, tc.stop - tc.start))
+    return fit_peak_bytes(h * w, scene.num_images)
 
 
 def test_auto_tiles_only_what_does_not_fit_and_the_refusal_names_tiles():

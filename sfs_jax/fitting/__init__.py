@@ -29,7 +29,7 @@ from ..scene import Scene
 from .depth_prior import attach_depth_prior
 from .driver import FitResult, fit_inputs
 from .metrics import metrics
-from .pyramid import mask_box
+from .pyramid import fit_grid_shape
 from .selection import select_model
 from .start import truth_start
 from .tiles import fit_tiled, tiles_per_side
@@ -39,10 +39,11 @@ __all__ = ["FitResult", "fit_scene", "check_fit_memory", "selects_model", "truth
 
 def check_fit_memory(scene: Scene, log: Callable | None = None) -> float:
     """The fit's estimated peak memory (:func:`sfs_jax.memory.fit_peak_bytes` over the grid it
-    runs on, the mask's box of :func:`crop_to_mask`), said through ``log``; refused with one
-    line, naming the ``data.downsample`` that would fit, when it exceeds the memory available."""
-    rows, cols = mask_box(scene.mask)
-    pixels = (rows.stop - rows.start) * (cols.stop - cols.start)
+    runs on, the mask's box padded to its bucket: :func:`fit_grid_shape`), said through ``log``;
+    refused with one line, naming the ``data.downsample`` that would fit, when it exceeds the
+    memory available."""
+    h, w = fit_grid_shape(scene.mask)
+    pixels = h * w
     k = scene.num_images
     channels = int(scene.images.shape[3]) if scene.images.ndim == 4 else 1
     need, have = fit_peak_bytes(pixels, k, channels), available_bytes()

@@ -22,6 +22,7 @@ __all__ = [
     "crop_params",
     "crop_to_mask",
     "cut_to_box",
+    "fit_grid_shape",
     "pad_params",
     "prolong_params",
     "pyramid",
@@ -74,6 +75,14 @@ def _pad_grid(a, shape, lead: int = 0, fill=0):
     h, w = a.shape[lead : lead + 2]
     pad = [(0, 0)] * lead + [(0, shape[0] - h), (0, shape[1] - w)] + [(0, 0)] * (a.ndim - lead - 2)
     return np.pad(a, pad, constant_values=fill)
+
+
+def fit_grid_shape(mask, margin: int = 2, bucket: bool = True) -> tuple[int, int]:
+    """(h, w) of the grid a fit of ``mask`` runs on: the mask's box (:func:`mask_box`), padded to
+    its :func:`bucket_shape` as :func:`crop_to_mask` pads it for the fit."""
+    rows, cols = mask_box(mask, margin)
+    shape = (rows.stop - rows.start, cols.stop - cols.start)
+    return bucket_shape(shape) if bucket else shape
 
 
 def crop_to_mask(scene: Scene, margin: int = 2, bucket: bool = False) -> tuple[Scene, tuple[slice, slice]]:

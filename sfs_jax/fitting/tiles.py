@@ -25,7 +25,7 @@ from ..scene import Scene
 from .driver import FitResult, start_fit
 from .groups import batch_groups, fit_group, memory_chunks
 from .metrics import metrics
-from .pyramid import cut_to_box, mask_box
+from .pyramid import bucket_shape, cut_to_box, fit_grid_shape
 
 __all__ = [
     "blend",
@@ -43,8 +43,11 @@ MAX_TILES_PER_SIDE = 64
 
 
 def _tile_pixels(shape: tuple, n: int, overlap: int) -> int:
+    """Pixels of the grid one tile of an n × n tiling of ``shape`` is fitted on: the tile padded
+    to its bucket, as its fit pads it (:func:`~sfs_jax.fitting.pyramid.bucket_shape`)."""
     h, w = shape
-    return min(h, math.ceil(h / n) + 2 * overlap) * min(w, math.ceil(w / n) + 2 * overlap)
+    th, tw = bucket_shape((min(h, math.ceil(h / n) + 2 * overlap), min(w, math.ceil(w / n) + 2 * overlap)))
+    return th * tw
 
 
 def tiles_per_side(scene: Scene, cfg: Config, available: float | None = None) -> int:
@@ -56,11 +59,11 @@ def tiles_per_side(scene: Scene, cfg: Config, available: float | None = None) ->
         return 1
     if t != "auto":
         return int(t)
-    rows, cols = mask_box(scene.mask)
-    shape = (rows.stop - rows.start, cols.stop - cols.start)
+    shape = fit_grid_shape(scene.mask, bucket=False)  # the box the tiles partition
+    whole = fit_grid_shape(scene.mask)  # the grid an untiled fit runs on
     k, c = scene.num_images, (int(scene.images.shape[3]) if scene.images.ndim == 4 else 1)
     have = 0.9 * (available_bytes() if available is None else available)
-    if fit_peak_bytes(shape[0] * shape[1], k, c) <= have:
+    if fit_peak_bytes(whole[0] * whole[1], k, c) <= have:
         return 1
     for n in range(2, MAX_TILES_PER_SIDE + 1):
         if fit_peak_bytes(_tile_pixels(shape, n, cfg.fit.tile_overlap), k, c) <= have:
