@@ -138,7 +138,7 @@ def _stage_fit(scene, bucket: bool, steps: int):
     cfg = config_from_dict(
         {
             "data": {"size": scene.shape[0]},
-            "fit": {"max_steps": steps, "init_depth": 5.0, "rtol": 1e-12, "atol": 1e-12},
+            "fit": {"max_steps": steps, "init_depth": 5.0, "rtol": 1e-12, "atol": 1e-12, "ftol": 0.0},
             "loss": {"data": "l2"},
         }
     )
@@ -162,7 +162,7 @@ def _stage_fit(scene, bucket: bool, steps: int):
 @pytest.mark.slow
 def test_padded_fit_equals_the_unpadded_one():
     """A stage on the bucket-padded grid (30² → 32², the same multigrid depth) against the
-    unpadded one, a fixed 6 steps (the stopping test's RMS counts the padding's zeros): the first
+    unpadded one, a fixed 6 steps (no stopping test: the step test's RMS counts the padding's zeros): the first
     LM step agrees to float32 rounding; after 6 steps depth and albedo agree to 1e-4 relative,
     the float32 fit's own depth accuracy, and the energy with them (LM carries the steps'
     rounding along the least observed direction, the depth scale: 3e-5 in log depth and 4e-5 in
