@@ -133,12 +133,13 @@ class FitConfig(StrictModel):
     # benchmarks/tolerance.py measures the error against the tolerance on noisy scenes)
     rtol: float = Field(1e-5, gt=0)
     atol: float = Field(1e-6, gt=0)
-    #: the structured LM also stops once an accepted step lowers the cost by less than
+    #: off by default: 1e-4 failed issue 3's noise-free 128² heightfield depth target and a
+    #: model-selection test.  The structured LM also stops once an accepted step lowers the cost by less than
     #: ftol·cost (0: never).  1e-4 ends noisy fits 2–4× sooner at the same error (0.5 % noise:
     #: demo 37 → 10 steps, 0.500° → 0.497°; 128² sphere 44 → 21, 0.599° both) and leaves a
     #: noise-free fit's precision alone (its cost keeps falling fast); 1e-3 stopped the 128²
     #: sphere at 0.72° (benchmarks/tolerance.py)
-    ftol: float = Field(1e-4, ge=0, lt=1)
+    ftol: float = Field(0.0, ge=0, lt=1)
     cg_steps: int = Field(20, ge=1)
     cg_rtol: float = Field(3e-3, gt=0)
     multigrid: int = Field(6, ge=0)
