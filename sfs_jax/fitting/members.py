@@ -25,18 +25,18 @@ import numpy as np
 from ..config import Config, StageConfig
 from ..energy import Problem, to_physical
 from ..scene import Scene
-from ..solvers import program_key, solve_least_squares
+from ..solvers import compile_cached, program_key, solve_least_squares
 from .problem import build_problem, check_free, free_names, image_scale
 from .sharding import constrain_rows
 from .stages import (
-    GNC_ETA_FACTORS,
-    GNC_OUTLIER_ETAS,
     MAX_SHARED,
     StageReport,
     energy_and_outliers,
     gnc_stages,
     is_pixel_field,
+    log_gnc,
     make_optx_solver,
+    outlier_threshold,
     result_name,
     run_stage,
     with_stage_loss,
@@ -135,15 +135,8 @@ def compiled_member_solve(solver, free0, problem, max_steps: int, mesh=None, ann
         args, fn = (solver, free0, problem, max_steps, mesh, grid), _sharded_jit
     key = program_key(args[:4])
     key = None if key is None else (key, "batch" if mesh is None else (tuple(mesh.devices.shape), args[5]))
-    compiled = _MEMBER_COMPILED.get(key) if key is not None else None
-    if compiled is None:
-        if announce is not None:
-            announce()
-        lowered = fn.lower(*args).compile()
-        compiled = lowered if mesh is None else (lambda *a, _c=lowered: _c(*a, mesh, grid))
-        if key is not None:
-            _MEMBER_COMPILED[key] = compiled
-    return compiled
+    compiled = compile_cached(_MEMBER_COMPILED, key, fn, args, announce)
+    return compiled if mesh is None else (lambda *a: compiled(*a, mesh, grid))
 
 
 def num_member_compiled() -> int:
@@ -224,8 +217,8 @@ def run_stage_members(
     for i in range(n):
         raw = {**raws[i], **values[i]}
         prob = eqx.tree_at(lambda p: p.init_raw, probs[i], dict(raw))
-        eta = GNC_OUTLIER_ETAS * cfg.loss.eta * (scales[i] if cfg.loss.relative_eta else 1.0)
-        cost, outliers = energy_and_outliers({k: raw[k] for k in names}, prob, eta)
+        threshold = outlier_threshold(cfg.loss.eta, cfg, scales[i])
+        cost, outliers = energy_and_outliers({k: raw[k] for k in names}, prob, threshold)
         rep = StageReport(
             stage.name,
             list(names),
@@ -286,9 +279,7 @@ def fit_level_batch(
             log(f"  stage {st.name}: the captures' schedules differ (graduated non-convexity): {len(groups)} groups")
         for idx in groups.values():
             run, frac = runs[idx[0]]
-            if len(run) > 1 and log:
-                why = "gnc: on" if frac is None else f"{100 * frac:.1f} % of the residuals exceed {GNC_OUTLIER_ETAS:g}η"
-                log(f"  stage {st.name}: {why}: η annealed from " + ", ".join(f"{f:g}η" for f in GNC_ETA_FACTORS))
+            log_gnc(st.name, run, frac, log)
             for s in run:
                 new, reps = run_stage_members(
                     s, [raws[i] for i in idx], [problems[i] for i in idx], cfg, [scales[i] for i in idx], log, mesh

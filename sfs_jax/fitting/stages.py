@@ -143,8 +143,16 @@ def energy_and_outliers(free: dict, problem: Problem, threshold):
     return sum(jnp.sum(x * x) for x in res), jnp.sum(big) / jnp.maximum(jnp.sum(w > 0), 1)
 
 
-def _outlier_threshold(eta: float, cfg: Config, scale: float) -> float:
+def outlier_threshold(eta: float, cfg: Config, scale: float) -> float:
+    """The image residual above which an observation counts as an outlier of η (GNC's check)."""
     return GNC_OUTLIER_ETAS * eta * (scale if cfg.loss.relative_eta else 1.0)
+
+
+def log_gnc(stage_name: str, run: list, frac: float | None, log: Callable | None) -> None:
+    """Say, through ``log``, why ``run`` (:func:`gnc_stages`) anneals η, when it does."""
+    if len(run) > 1 and log:
+        why = "gnc: on" if frac is None else f"{100 * frac:.1f} % of the residuals exceed {GNC_OUTLIER_ETAS:g}η"
+        log(f"  stage {stage_name}: {why}: η annealed from " + ", ".join(f"{f:g}η" for f in GNC_ETA_FACTORS))
 
 
 def gnc_stages(
@@ -169,7 +177,7 @@ def gnc_stages(
         else:
             prob = eqx.tree_at(lambda p: p.init_raw, problem, raw)
             frac = float(
-                energy_and_outliers({n: raw[n] for n in stage.free}, prob, _outlier_threshold(eta, cfg, scale))[1]
+                energy_and_outliers({n: raw[n] for n in stage.free}, prob, outlier_threshold(eta, cfg, scale))[1]
             )
         if frac <= GNC_OUTLIER_FRACTION:
             return [stage], frac
@@ -360,7 +368,7 @@ def run_stage(
         steps, total_t, comp_t = steps + s, total_t + dt, comp_t + ct
     problem = eqx.tree_at(lambda p: p.init_raw, problem, dict(raw))
     cost, outliers = energy_and_outliers(
-        {n: raw[n] for n in names}, problem, _outlier_threshold(cfg.loss.eta, cfg, scale)
+        {n: raw[n] for n in names}, problem, outlier_threshold(cfg.loss.eta, cfg, scale)
     )
     rep = StageReport(stage.name, list(names), kind, steps, res, float(cost), total_t, comp_t, float(outliers))
     if log:
@@ -393,9 +401,7 @@ def fit_level(scene: Scene, cfg: Config, template: SceneParams, stage_cfgs, log,
         if tag:
             st = st.model_copy(update={"name": f"{st.name}{tag}"})
         run, frac = gnc_stages(st, raw, problem, cfg, scale, reports[-1] if reports else None)
-        if len(run) > 1 and log:
-            why = "gnc: on" if frac is None else f"{100 * frac:.1f} % of the residuals exceed {GNC_OUTLIER_ETAS:g}η"
-            log(f"  stage {st.name}: {why}: η annealed from " + ", ".join(f"{f:g}η" for f in GNC_ETA_FACTORS))
+        log_gnc(st.name, run, frac, log)
         for s in run:
             raw, rep = run_stage(s, raw, problem, cfg, scale, log=log, verbose=verbose)
             reports.append(rep)

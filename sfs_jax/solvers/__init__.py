@@ -21,6 +21,7 @@ optimistix's ``args``, so one solver serves every problem of one model and a vma
 from .backends import (
     StepPrinter,
     clear_compiled,
+    compile_cached,
     compiled_solve,
     flatten_residuals,
     jaxopt_least_squares,
@@ -40,6 +41,7 @@ __all__ = [
     "StructuredDescent",
     "StructuredLevenbergMarquardt",
     "clear_compiled",
+    "compile_cached",
     "compiled_solve",
     "dense_levenberg_marquardt",
     "flatten_residuals",

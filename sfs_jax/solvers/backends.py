@@ -28,6 +28,7 @@ from ..energy import Problem, residuals
 __all__ = [
     "StepPrinter",
     "clear_compiled",
+    "compile_cached",
     "compiled_solve",
     "flatten_residuals",
     "jaxopt_least_squares",
@@ -168,14 +169,25 @@ def compiled_solve(solver, free0: dict, problem: Problem, max_steps: int, announ
     equal hyperparameters), else compiled now (and kept, unless :func:`program_key` is None;
     ``announce()`` is called first: a compile may take a minute, or come from JAX's persistent
     cache).  Call it with the same arguments: ``compiled(solver, free0, problem, max_steps)``."""
-    key = program_key((solver, free0, problem, max_steps))
-    compiled = _COMPILED.get(key) if key is not None else None
+    return compile_cached(
+        _COMPILED,
+        program_key((solver, free0, problem, max_steps)),
+        solve_least_squares,
+        (solver, free0, problem, max_steps),
+        announce,
+    )
+
+
+def compile_cached(cache: dict, key, fn, args: tuple, announce: Callable | None = None):
+    """``fn.lower(*args).compile()``, kept in ``cache`` under ``key`` and taken from it when
+    there (``key`` None: compiled, not kept); ``announce()`` runs before a compile."""
+    compiled = cache.get(key) if key is not None else None
     if compiled is None:
         if announce is not None:
             announce()
-        compiled = solve_least_squares.lower(solver, free0, problem, max_steps).compile()
+        compiled = fn.lower(*args).compile()
         if key is not None:
-            _COMPILED[key] = compiled
+            cache[key] = compiled
     return compiled
 
 
