@@ -13,7 +13,7 @@ import yaml
 from sfs_jax.apps.cli import main
 from sfs_jax.config import config_from_dict
 from sfs_jax.fitting import fit_scene
-from sfs_jax.fitting.batch import batch_summary, fit_batch
+from sfs_jax.fitting.batch import batch_summary, fit_batch, fitted_alone
 from sfs_jax.fitting.groups import memory_chunks
 from sfs_jax.fitting.members import NotStackable, num_member_compiled, stack_trees, unstack_tree
 from sfs_jax.memory import BASE_BYTES
@@ -134,3 +134,14 @@ def test_fit_batch_command_refuses_two_configs_of_one_name(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "named c twice" in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "out").exists()
+
+
+def test_members_whose_fit_is_more_than_stages_are_fitted_alone():
+    """The model ladder, the interreflection rounds and tiles run fits of their own: such a
+    member is fitted by fit_scene, not with its group (the batch would skip their steps)."""
+    sc = make_scene("sphere", size=16, num_lights=4)
+    cfg = lambda **model_fit: config_from_dict({"data": {"size": 16}, **model_fit})  # noqa: E731
+    assert fitted_alone(sc, cfg()) is None
+    assert "model auto" in fitted_alone(sc, cfg(model={"light": "auto"}))
+    assert "interreflection" in fitted_alone(sc, cfg(model={"interreflection": "one_bounce"}))
+    assert "fit.tiles" in fitted_alone(sc, cfg(fit={"tiles": 2}))

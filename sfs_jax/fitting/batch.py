@@ -18,9 +18,10 @@ from ..errors import InputError
 from ..scene import Scene
 from . import check_fit_memory, fit_scene, selects_model, truth_opt_ins, with_truth_metrics
 from .driver import FitResult, start_fit
-from .groups import batch_groups, fit_group, memory_chunks
+from .groups import fit_in_groups
 from .sharding import device_count
 from .stages import termination
+from .tiles import tiles_per_side
 
 __all__ = ["batch_summary", "fit_batch"]
 
@@ -40,34 +41,41 @@ def fit_batch(scenes: list[Scene], cfg: Config | list[Config], log: Callable | N
     if log and any(device_count(c) > 1 for c in cfgs):
         log("fit.devices lays one fit over devices; a batch's groups run on one device")
     results: list = [None] * len(scenes)
-    needs = [check_fit_memory(s, None) for s in scenes]
-    batched, truths, starts = [], {}, {}
-    for i, (scene, c) in enumerate(zip(scenes, cfgs)):
-        if selects_model(c):
+    alone = [fitted_alone(s, c) for s, c in zip(scenes, cfgs)]
+    batched = [i for i, why in enumerate(alone) if why is None]
+    needs = [check_fit_memory(scenes[i], None) for i in batched]  # refused before any work
+    truths, starts = {}, []
+    for i, (scene, c, why) in enumerate(zip(scenes, cfgs, alone)):
+        if why is not None:
             if log:
-                log(f"member {i} ({scene.name}): model auto: the model ladder runs for it alone")
+                log(f"member {i} ({scene.name}): {why}: fitted alone")
             results[i] = fit_scene(scene, c, log=log)
             continue
         scene, inputs, init_params, truth_inputs = truth_opt_ins(scene, c)
         truths[i] = (scene, truth_inputs)
-        starts[i] = start_fit(inputs, c, log, init_params)
-        batched.append(i)
-    groups = [[batched[j] for j in g] for g in batch_groups([starts[i] for i in batched], [cfgs[i] for i in batched])]
+        starts.append(start_fit(inputs, c, log, init_params))
     if log:
-        sizes = ", ".join(f"{len(g)} x {tuple(starts[g[0]].scene.shape)}" for g in groups)
-        log(f"fit_batch: {len(scenes)} captures, {len(groups)} group(s) of one shape and schedule: {sizes}")
-    for gi, group in enumerate(groups):
-        for chunk in memory_chunks([needs[i] for i in group]):
-            members = [group[j] for j in chunk]
-            if log and len(chunk) < len(group):
-                log(f"group {gi}: {len(members)} of its {len(group)} members at once (memory)")
-            fitted = fit_group([starts[i] for i in members], cfgs[members[0]], log)
-            for i, res in zip(members, fitted):
-                scene, truth_inputs = truths[i]
-                res = with_truth_metrics(res, scene, cfgs[i], truth_inputs)
-                res.init["batch"] = {"group": gi, "members": len(members)}
-                results[i] = res
+        log(f"fit_batch: {len(scenes)} captures, {len(batched)} of them batched")
+    fitted = fit_in_groups(starts, [cfgs[i] for i in batched], needs, log)
+    for i, (res, gi, n) in zip(batched, fitted):
+        scene, truth_inputs = truths[i]
+        res = with_truth_metrics(res, scene, cfgs[i], truth_inputs)
+        res.init["batch"] = {"group": gi, "members": n}
+        results[i] = res
     return results
+
+
+def fitted_alone(scene: Scene, cfg: Config) -> str | None:
+    """Why a member is fitted by :func:`~sfs_jax.fitting.fit_scene` alone rather than with its
+    group (None: it is batched): the model ladder, the interreflection rounds and tiles each
+    run their own fits."""
+    if selects_model(cfg):
+        return "model auto: the model ladder runs for it"
+    if cfg.model.interreflection != "none":
+        return f"model.interreflection: {cfg.model.interreflection} refits it in rounds"
+    if tiles_per_side(scene, cfg) > 1:
+        return "fit.tiles: its tiles are a batch of their own"
+    return None
 
 
 def batch_summary(names: list[str], results: list[FitResult]) -> list[dict]:

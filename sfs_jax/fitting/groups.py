@@ -12,7 +12,7 @@ from ..memory import BASE_BYTES, available_bytes
 from .driver import FitResult, FitStart, finish_fit, level_tag, level_template
 from .members import fit_level_batch, structure_key
 
-__all__ = ["batch_groups", "fit_group", "group_key", "memory_chunks"]
+__all__ = ["batch_groups", "fit_group", "fit_in_groups", "group_key", "memory_chunks"]
 
 
 def memory_chunks(needs: list, available: float | None = None) -> list[list[int]]:
@@ -70,3 +70,22 @@ def batch_groups(starts: list, cfgs: list) -> list[list[int]]:
     for i, (st, c) in enumerate(zip(starts, cfgs)):
         groups.setdefault(group_key(st, c), []).append(i)
     return list(groups.values())
+
+
+def fit_in_groups(starts: list, cfgs: list, needs: list, log: Callable | None) -> list[tuple]:
+    """Every started member fitted with its group (:func:`batch_groups`), a group in chunks
+    that fit in memory (:func:`memory_chunks` of the members' estimated peaks ``needs``):
+    per member, in order, (its result, its group's index, the members fitted with it)."""
+    out: list = [None] * len(starts)
+    groups = batch_groups(starts, cfgs)
+    if log and starts:
+        sizes = ", ".join(f"{len(g)} x {tuple(starts[g[0]].scene.shape)}" for g in groups)
+        log(f"  {len(starts)} members, {len(groups)} group(s) of one shape and schedule: {sizes}")
+    for gi, group in enumerate(groups):
+        for chunk in memory_chunks([needs[i] for i in group]):
+            members = [group[j] for j in chunk]
+            if log and len(chunk) < len(group):
+                log(f"group {gi}: {len(members)} of its {len(group)} members at once (memory)")
+            for i, res in zip(members, fit_group([starts[i] for i in members], cfgs[members[0]], log)):
+                out[i] = (res, gi, len(members))
+    return out

@@ -23,7 +23,7 @@ from ..errors import InputError
 from ..memory import available_bytes, fit_peak_bytes
 from ..scene import Scene
 from .driver import FitResult, start_fit
-from .groups import batch_groups, fit_group, memory_chunks
+from .groups import fit_in_groups
 from .metrics import metrics
 from .pyramid import bucket_shape, cut_to_box, fit_grid_shape
 
@@ -177,13 +177,8 @@ def fit_tiled(scene: Scene, cfg: Config, n: int, log: Callable | None = print) -
     if log:
         log(f"fit.tiles: {len(tiles)} tiles of {th}x{tw} ({n} per side, overlap {ov}) fitted as a batch")
     starts = [start_fit(cut_scene(scene, t, f"{scene.name} tile {i}"), cfg, None) for i, t in enumerate(tiles)]
-    results: list = [None] * len(tiles)
-    for group in batch_groups(starts, [cfg] * len(starts)):
-        needs = [fit_peak_bytes(int(np.prod(starts[i].scene.shape)), k, c) for i in group]
-        for chunk in memory_chunks(needs):
-            members = [group[j] for j in chunk]
-            for i, r in zip(members, fit_group([starts[i] for i in members], cfg, log)):
-                results[i] = r
+    needs = [fit_peak_bytes(int(np.prod(st.scene.shape)), k, c) for st in starts]
+    results = [r for r, _, _ in fit_in_groups(starts, [cfg] * len(starts), needs, log)]
     masks = [np.asarray(scene.mask)[t] for t in tiles]
     offsets = tile_offsets([r.depth for r in results], masks, tiles)
     weights = [feather(core, t, shape) * m for (core, t), m in zip(boxes, masks)]
