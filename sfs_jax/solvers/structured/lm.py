@@ -97,8 +97,12 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
         # ... or once an accepted step lowers the cost by less than ftol·cost (scipy's ftol): at
         # a noisy fit's floor the cost falls by a fraction of a per cent a step for dozens of
         # steps that change no figure (benchmarks/tolerance.py)
-        stalled = cost_of(state.f_info) - cost_of(new_state.f_info) <= self.ftol * cost_of(state.f_info)
-        small = accepted & ~state.first_step & ((moved < 1) | stalled)  # the first step only evaluates y
+        # (ftol is static: at 0, the default, the program holds no cost test)
+        small = moved < 1
+        if self.ftol > 0:
+            before = cost_of(state.f_info)
+            small = small | (before - cost_of(new_state.f_info) <= self.ftol * before)
+        small = accepted & ~state.first_step & small  # the first step only evaluates y
         new_state = eqx.tree_at(lambda s: s.terminate, new_state, new_state.terminate | small)
         return y_new, new_state, aux
 
