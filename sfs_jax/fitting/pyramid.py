@@ -23,6 +23,7 @@ __all__ = [
     "crop_to_mask",
     "cut_to_box",
     "fit_grid_shape",
+    "map_pixel_maps",
     "pad_params",
     "prolong_params",
     "pyramid",
@@ -139,31 +140,33 @@ def uncrop(a, box, shape, lead: int = 0, fill=0.0):
     return out
 
 
+def map_pixel_maps(params: SceneParams, grid: tuple, fn) -> SceneParams:
+    """``params`` with ``fn`` applied to each per-pixel material map (albedo, specular) that
+    lies on the ``grid`` (H, W); a uniform albedo or a global specular strength is kept."""
+    mat = params.material
+    for name in ("albedo", "specular"):
+        a = getattr(mat, name)
+        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == tuple(grid):
+            mat = eqx.tree_at(lambda m: getattr(m, name), mat, fn(a))
+    return eqx.tree_at(lambda p: p.material, params, mat)
+
+
 def uncrop_params(params: SceneParams, box, shape) -> SceneParams:
     """Fitted parameters on the whole grid: depth (the median outside the box), per-pixel
     albedo and specular maps (0 outside)."""
     cut_shape = tuple(np.shape(params.depth))
     z = _trim(np.asarray(params.depth), box)
     depth = jnp.asarray(uncrop(z, box, shape, fill=float(np.median(z))))
-    mat = params.material
-    for name in ("albedo", "specular"):
-        a = getattr(mat, name)
-        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == cut_shape:
-            mat = eqx.tree_at(lambda m: getattr(m, name), mat, jnp.asarray(uncrop(a, box, shape)))
-    return eqx.tree_at(lambda p: (p.depth, p.material), params, (depth, mat))
+    params = map_pixel_maps(params, cut_shape, lambda a: jnp.asarray(uncrop(a, box, shape)))
+    return eqx.tree_at(lambda p: p.depth, params, depth)
 
 
 def crop_params(params: SceneParams, box, shape=None) -> SceneParams:
     """Whole-grid parameters cut to ``box`` (the inverse of :func:`uncrop_params`), padded to
     ``shape`` (a bucket, :func:`pad_params`) when given."""
     z = params.depth
-    whole = tuple(jnp.shape(z))
-    mat = params.material
-    for name in ("albedo", "specular"):
-        a = getattr(mat, name)
-        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == whole:
-            mat = eqx.tree_at(lambda m: getattr(m, name), mat, jnp.asarray(a)[box])
-    cut = eqx.tree_at(lambda p: (p.depth, p.material), params, (jnp.asarray(z)[box], mat))
+    cut = map_pixel_maps(params, jnp.shape(z), lambda a: jnp.asarray(a)[box])
+    cut = eqx.tree_at(lambda p: p.depth, cut, jnp.asarray(z)[box])
     return cut if shape is None else pad_params(cut, shape)
 
 
@@ -176,12 +179,8 @@ def pad_params(params: SceneParams, shape) -> SceneParams:
         return params
     pad = [(0, shape[0] - cut_shape[0]), (0, shape[1] - cut_shape[1])]
     depth = jnp.asarray(np.pad(z, pad, mode="edge"), params.depth.dtype)
-    mat = params.material
-    for name in ("albedo", "specular"):
-        a = getattr(mat, name)
-        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == cut_shape:
-            mat = eqx.tree_at(lambda m: getattr(m, name), mat, jnp.asarray(_pad_grid(a, shape), jnp.asarray(a).dtype))
-    return eqx.tree_at(lambda p: (p.depth, p.material), params, (depth, mat))
+    params = map_pixel_maps(params, cut_shape, lambda a: jnp.asarray(_pad_grid(a, shape), jnp.asarray(a).dtype))
+    return eqx.tree_at(lambda p: p.depth, params, depth)
 
 
 def _fill_outside(a, mask):
@@ -261,11 +260,9 @@ def prolong_params(params: SceneParams, coarse: Scene, fine: Scene) -> ScenePara
     per-pixel material maps upsampled, lights, gains and global material kept."""
     depth = upsample_field(params.depth, coarse.mask, fine.shape, extrapolate=True)
     depth = np.where(fine.mask, depth, float(np.median(depth[fine.mask])))
-    mat = params.material
-    for name in ("albedo", "specular"):
-        a = getattr(mat, name)
-        if jnp.ndim(a) >= 2 and tuple(jnp.shape(a)[:2]) == coarse.shape:
-            up = upsample_field(a, coarse.mask, fine.shape).astype(np.asarray(a).dtype)
-            mat = eqx.tree_at(lambda m: getattr(m, name), mat, jnp.asarray(up))
-    dtype = params.depth.dtype
-    return eqx.tree_at(lambda p: (p.depth, p.material), params, (jnp.asarray(depth, dtype), mat))
+    params = map_pixel_maps(
+        params,
+        coarse.shape,
+        lambda a: jnp.asarray(upsample_field(a, coarse.mask, fine.shape).astype(np.asarray(a).dtype)),
+    )
+    return eqx.tree_at(lambda p: p.depth, params, jnp.asarray(depth, params.depth.dtype))
