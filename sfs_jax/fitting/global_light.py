@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -13,6 +14,10 @@ from ..model.interreflection import interreflection_from_depth
 from ..scene import Scene
 
 __all__ = ["predicted_global_light", "without_global_light"]
+
+#: compiled once per grid and window (radius, bounces static): op by op, every channel of every
+#: round re-traced and re-compiled the window's scan
+global_light_jit = eqx.filter_jit(interreflection_from_depth)
 
 
 def predicted_global_light(scene: Scene, depth, albedo, direct, radius: int, bounces: int) -> np.ndarray:
@@ -24,9 +29,7 @@ def predicted_global_light(scene: Scene, depth, albedo, direct, radius: int, bou
     albedo = np.asarray(albedo)
 
     def one(a, light):
-        return np.asarray(
-            interreflection_from_depth(scene.camera, z, mask, jnp.asarray(a), jnp.asarray(light), radius, bounces)
-        )
+        return np.asarray(global_light_jit(scene.camera, z, mask, jnp.asarray(a), jnp.asarray(light), radius, bounces))
 
     if direct.ndim == 3:
         return one(albedo if albedo.ndim == 2 else albedo.mean(-1), direct)

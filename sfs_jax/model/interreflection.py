@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..errors import InputError
 from .camera import backproject
@@ -47,11 +48,11 @@ def window_offsets(radius: int):
     """Pixel offsets (du, dv) with 0 < du² + dv² ≤ radius²: the patches one patch exchanges light with."""
     if radius < 1:
         raise InputError(f"interreflection window radius must be ≥ 1 pixel, got {radius}")
-    r = jnp.arange(-radius, radius + 1)
-    du, dv = jnp.meshgrid(r, r)
+    r = np.arange(-radius, radius + 1)
+    du, dv = np.meshgrid(r, r)
     du, dv = du.ravel(), dv.ravel()
     keep = (du**2 + dv**2 <= radius**2) & ((du != 0) | (dv != 0))
-    return jnp.stack([du[keep], dv[keep]], -1)
+    return np.stack([du[keep], dv[keep]], -1)  # static geometry (numpy): concrete under jit
 
 
 def _take(padded, radius, du, dv, h, w):
@@ -106,7 +107,7 @@ def one_bounce(points, normals, areas, albedo, radiance, mask, radius: int = 8, 
         return G + kernel[..., None] * Lj, None
 
     G0 = jnp.zeros((h, w, radiance.shape[0]), dtype)
-    G, _ = jax.lax.scan(contribution, G0, window_offsets(radius))
+    G, _ = jax.lax.scan(contribution, G0, jnp.asarray(window_offsets(radius), dtype=int))
     alb = jnp.asarray(albedo, dtype)
     alb = alb[..., None] if alb.ndim == 2 else alb
     return jnp.moveaxis(G * alb * maskf[..., None], -1, 0)
