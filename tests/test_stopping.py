@@ -37,3 +37,33 @@ def test_a_huge_ftol_stops_at_the_first_accepted_step():
     sc = make_scene("sphere", size=16, num_lights=4, noise=0.01)
     res, n = _fit(sc, 0.9, data="l2")
     assert all(s.steps <= 3 for s in res.stages), [(s.name, s.steps) for s in res.stages]
+
+
+def test_the_termination_norm_is_blind_to_pixels_outside_the_mask():
+    """FittedRMS: zero-padding a grid (the bucket) or growing the crop around the mask changes
+    neither the norm the step and residual tests take nor its value at the mask's pixels."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from sfs_jax.solvers.structured.lm import FittedRMS
+
+    rng = np.random.default_rng(0)
+    mask = np.zeros((12, 10), bool)
+    mask[2:9, 3:8] = True
+    depth = np.where(mask, rng.normal(size=mask.shape), 0.0)
+    albedo = np.where(mask[..., None], rng.normal(size=(*mask.shape, 3)), 0.0)
+    light = rng.normal(size=(4, 3))
+    residual = np.where(mask, rng.normal(size=(5, *mask.shape)), 0.0)
+    tree = {"depth": depth, "albedo": albedo, "light": light, "r": residual}
+    pad = {
+        "depth": np.pad(depth, ((0, 20), (0, 14))),
+        "albedo": np.pad(albedo, ((0, 20), (0, 14), (0, 0))),
+        "light": light,
+        "r": np.pad(residual, ((0, 0), (0, 20), (0, 14))),
+    }
+    a = float(FittedRMS(jnp.asarray(mask))(tree))
+    b = float(FittedRMS(jnp.asarray(np.pad(mask, ((0, 20), (0, 14)))))(pad))
+    squares = sum(np.sum(np.square(x)) for x in tree.values())
+    count = mask.sum() * (1 + 3 + 5) + light.size
+    assert a == pytest.approx(np.sqrt(squares / count), rel=1e-6)
+    assert b == pytest.approx(a, rel=1e-6)

@@ -23,12 +23,36 @@ from ...energy import Problem
 from .descent import StructuredDescent
 from .layout import PixelLayout
 
-__all__ = ["StructuredLevenbergMarquardt", "cost_of", "quiet"]
+__all__ = ["FittedRMS", "StructuredLevenbergMarquardt", "cost_of", "quiet"]
 
 
 def cost_of(f_info) -> jax.Array:
     """½ Σ r² of an optimistix ``FunctionInfo.ResidualJac`` (the residuals at its point)."""
     return 0.5 * sum(jnp.sum(r * r) for r in jax.tree.leaves(f_info.residual))
+
+
+class FittedRMS(eqx.Module):
+    """The root mean square of a pytree over the fitted pixels: sqrt(Σ x² / n), where a leaf
+    laid out on the grid (the mask's (H, W) as two consecutive axes) counts only its elements
+    at mask pixels in n, and any other leaf (a light, a gain) counts all of its elements.
+
+    The termination tests' norm.  optimistix's ``rms_norm`` counts every element, so pixels
+    outside the mask (the crop's corners, the bucket's padding), whose steps and residuals are
+    zero, diluted it, and padding a 107² crop to its 128² bucket stopped a noise-free fit
+    after 6 steps at 50× the depth error of the unpadded one."""
+
+    mask: jax.Array
+
+    def __call__(self, tree) -> jax.Array:
+        grid = self.mask.shape
+        share = jnp.mean(self.mask.astype(jnp.float32))
+        total, count = 0.0, 0.0
+        for x in jax.tree.leaves(tree):
+            x = jnp.asarray(x)
+            on_grid = any(x.shape[i : i + 2] == grid for i in range(x.ndim - 1))
+            total = total + jnp.sum(jnp.square(x))
+            count = count + x.size * (share if on_grid else 1.0)
+        return jnp.sqrt(total / jnp.maximum(count, 1.0))
 
 
 def quiet(**kwargs):
@@ -70,8 +94,12 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
         self.verbose = verbose if verbose is not None else quiet
 
     def bind(self, args: Problem) -> StructuredLevenbergMarquardt:
-        """This solver with its descent bound to the problem ``args`` of one solve."""
-        return eqx.tree_at(lambda s: s.descent, self, self.descent.bind(args))
+        """This solver with its descent bound to the problem ``args`` of one solve, and its
+        termination norm (at its default, the RMS) taken over the problem's fitted pixels."""
+        bound = eqx.tree_at(lambda s: s.descent, self, self.descent.bind(args))
+        if self.norm is optx.rms_norm:
+            bound = eqx.tree_at(lambda s: s.norm, bound, FittedRMS(args.mask))
+        return bound
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         return optx.AbstractGaussNewton.init(self.bind(args), fn, y, args, options, f_struct, aux_struct, tags)
@@ -84,9 +112,10 @@ class StructuredLevenbergMarquardt(optx.AbstractGaussNewton):
         is absolute per residual: once a fit reaches the floor of its residuals (discretisation,
         float32 rounding) they keep moving by ~atol per step while the cost creeps down 2–4 %
         per step, and a 512² depth fit whose error was final by step 10 ran 34 steps."""
-        y_new, new_state, aux = optx.AbstractGaussNewton.step(self.bind(args), fn, y, args, options, state, tags)
+        solver = self.bind(args)
+        y_new, new_state, aux = optx.AbstractGaussNewton.step(solver, fn, y, args, options, state, tags)
         accepted = new_state.num_accepted_steps > state.num_accepted_steps
-        moved = self.norm(
+        moved = solver.norm(
             jax.tree.map(
                 lambda a, b, r: jnp.abs(a - b) / (self.atol + self.rtol * jnp.abs(r)),
                 y_new,
