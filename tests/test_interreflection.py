@@ -68,15 +68,32 @@ def test_a_groove_lights_itself_linearly_in_light_and_albedo():
     assert np.all(G_2 >= G) and G_2.sum() > G.sum()
 
 
-def test_check_grads_through_depth_albedo_and_light():
-    """On a smooth dent (the groove's coplanar pairs sit on the kink of max(n·ω, 0))."""
-    z0 = jnp.asarray(dent_depth())
+def _masked_corners():
+    mask = FULL.copy()
+    mask[0, :3] = False
+    mask[6:, 7:] = False
+    return mask
+
+
+@pytest.mark.parametrize("surface", ["dent", "groove", "steep groove", "dent beside depth-0 pixels"])
+def test_check_grads_through_depth_albedo_and_light(surface):
+    """On a smooth dent, on a groove (its coplanar pairs sit on the kinks of max(n·ω, 0) with
+    both cosines 0, so the product's derivative is 0 from either side, and pairs across the
+    fold), two bounces, and next to masked-out pixels whose depth is 0 (their points at the
+    camera centre)."""
+    mask = _masked_corners() if "depth-0" in surface else FULL
+    z0 = {"dent": dent_depth(), "groove": groove_depth(), "steep groove": groove_depth(1.0)}.get(
+        surface, np.where(mask, dent_depth(), 0.0)
+    )
     alb = jnp.full((H, W), 0.7)
     L = radiance()
 
     def f(z, a, light):
-        return jnp.sum(interreflection_from_depth(CAM, z, FULL, a, light, radius=3, samples=2) ** 2)
+        G = interreflection_from_depth(CAM, z, mask, a, light, radius=3, samples=2, bounces=2)
+        return jnp.sum(G**2)
 
+    z0 = jnp.asarray(z0)
+    assert np.all(np.isfinite(np.asarray(jax.grad(f)(z0, alb, L))))
     check_grads(f, (z0, alb, L), order=1, modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-4)
 
 
