@@ -1,6 +1,8 @@
 """One-bounce interreflection (sfs_jax.model.interreflection): derivatives, coincident patches,
 what a plane and a groove exchange, and the global light of a path-traced Mitsuba scene."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -149,6 +151,37 @@ def test_fit_with_one_bounce_runs_its_rounds():
     rounds = res.init["interreflection"]["rounds"]
     assert len(rounds) == 1 and 0.0 < rounds[0]["global_share"] < 0.5
     assert np.isfinite(res.metrics["mean_angular_error_deg"])
+
+
+@pytest.mark.slow
+def test_auto_refits_for_the_global_light_only_where_it_pays():
+    """model.interreflection: auto on a 24² heightfield (2.7 % predicted global light), rendered
+    with direct light only and with this term's global light of its true depth added: the
+    direct render keeps the direct fit (the refit's direct + global light misfits the images),
+    the lit one keeps the refit, and each says why."""
+    scene = make_scene(scene="heightfield", size=24, num_lights=4)
+    truth = scene.truth
+    G = interreflection_from_depth(
+        scene.camera, jnp.asarray(truth.depth), jnp.asarray(scene.mask), jnp.asarray(truth.albedo),
+        jnp.asarray(scene.images), radius=6, bounces=2,
+    )  # fmt: skip
+    lit = dataclasses.replace(scene, images=(np.asarray(scene.images) + np.asarray(G)).astype(np.float32))
+    cfg = config_from_dict(
+        {
+            "data": {"scene": "heightfield", "size": 24, "num_lights": 4},
+            "model": {"interreflection": "auto", "interreflection_radius": 6, "interreflection_rounds": 1},
+            "fit": {"max_steps": 10},
+        }
+    )
+    chosen = {}
+    for name, sc in (("direct", scene), ("lit", lit)):
+        res = fit_scene(sc, cfg, log=None)
+        info = res.init["interreflection"]
+        assert info["global_share"] > 0.01 and len(info["rounds"]) == 1
+        assert res.model["interreflection"] == info["chosen"] and "image RMSE" in info["note"]
+        chosen[name] = (info["chosen"], info["direct_rmse"], info["global_rmse"])
+    assert chosen["direct"][0] == "none" and chosen["direct"][2] > chosen["direct"][1]
+    assert chosen["lit"][0] == "one_bounce" and chosen["lit"][2] < 0.95 * chosen["lit"][1]
 
 
 def test_bad_input_raises():

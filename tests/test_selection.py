@@ -168,13 +168,12 @@ def test_auto_with_explicit_stages_is_a_config_error():
 SIZE = 32  # one size for every selection below: the compiled solves are shared between tests
 
 
-def _select(**scene_kw):
+def _select(model=None, **scene_kw):
     kw = dict(scene="sphere", size=SIZE, num_lights=8, albedo="blobs", seed=0, noise=0.002)
     kw.update(scene_kw)
     sc = make_scene(**kw)
-    cfg = config_from_dict(
-        {"model": {"light": "auto", "reflectance": "auto", "albedo": "auto"}, "fit": {"max_steps": 30}}
-    )
+    keys = {"light": "auto", "reflectance": "auto", "albedo": "auto", **(model or {})}
+    cfg = config_from_dict({"model": keys, "fit": {"max_steps": 30}})
     return fit_scene(sc, cfg, log=None)
 
 
@@ -184,7 +183,12 @@ def _kept(ladder):
 
 @pytest.mark.slow
 def test_auto_keeps_point_lambert_for_a_point_lit_lambertian_scene():
-    res = _select()
+    """... and, with model.interreflection: auto, no interreflection for a convex sphere (its
+    patches do not see each other), recorded as the ladder's last rung without a refit."""
+    res = _select({"interreflection": "auto"})
+    assert res.model["interreflection"] == "none"
+    assert res.init["interreflection"]["global_share"] < 0.01 and "rounds" not in res.init["interreflection"]
+    assert res.model["ladder"][-1]["name"] == "interreflection none"
     assert (res.model["light"], res.model["reflectance"]) == ("point", "lambert")
     # a textured object: the per-pixel albedo chosen at the start, no ambient offset
     assert res.model["albedo"] == "per_pixel" and res.model["ambient"] is False

@@ -62,8 +62,9 @@ class ModelConfig(StrictModel):
     specular: Literal["global", "per_pixel"] = "global"
     #: one_bounce: alternate the fit with the interreflection of its depth and albedo (predict
     #: the global light, subtract it from the images, refit; docs/model.md, Rendering:
-    #: interreflection); none: direct light only
-    interreflection: Literal["none", "one_bounce"] = "none"
+    #: interreflection); none: direct light only; auto: one_bounce where the direct fit's shape
+    #: predicts a global light ≥ 1 % of the images and the refit lowers the image RMSE by ≥ 5 %
+    interreflection: Literal["none", "one_bounce", "auto"] = "none"
     #: one_bounce: the window (pixels) within which patches exchange light
     interreflection_radius: int = Field(64, ge=1)
     #: one_bounce: bounces of the term (each lit by the last)

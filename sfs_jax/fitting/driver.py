@@ -29,13 +29,25 @@ from .global_light import predicted_global_light, without_global_light
 from .light_model import light_model_name, model_lights
 from .members import fit_level_sharded
 from .metrics import metrics
-from .problem import as_dtype
+from .problem import as_dtype, valid_weights
 from .pyramid import crop_params, crop_to_mask, prolong_params, pyramid, uncrop, uncrop_params
 from .sharding import device_count, row_mesh
 from .stages import check_finite_stages, default_stages, fit_level
 from .start import initial_params
 
-__all__ = ["FitResult", "FitStart", "finish_fit", "fit_inputs", "level_tag", "level_template", "start_fit"]
+__all__ = [
+    "FitResult",
+    "FitStart",
+    "choose_global_light",
+    "finish_fit",
+    "fit_inputs",
+    "global_light_of",
+    "level_tag",
+    "level_template",
+    "observed_rmse",
+    "refit_without_global_light",
+    "start_fit",
+]
 
 
 @dataclasses.dataclass
@@ -166,7 +178,71 @@ def fit_inputs(
     result = finish_fit(start, cfg, params, reports, log)
     if cfg.model.interreflection == "one_bounce" and cfg.fit.refine:
         result = refit_without_global_light(scene, cfg, result, log, verbose)
+        result.model["interreflection"] = "one_bounce"
+    elif cfg.model.interreflection == "auto" and cfg.fit.refine:
+        result = choose_global_light(scene, cfg, result, log, verbose)
+        result.model["interreflection"] = result.init["interreflection"]["chosen"]
     return result
+
+
+#: ``model.interreflection: auto``: a predicted global light under this share of the images
+#: (‖G‖ / ‖I‖) is not refitted for
+MIN_GLOBAL_SHARE = 0.01
+#: ... and the refit is kept when it lowers the image RMSE over the valid observations (its
+#: direct prediction plus its global light against the images) by at least this fraction
+MIN_GLOBAL_GAIN = 0.05
+
+
+def observed_rmse(scene: Scene, cfg: Config, prediction) -> float:
+    """The RMSE of ``prediction`` (the images' shape) against the images over the observations
+    that carry a residual (:func:`~sfs_jax.fitting.problem.valid_weights`)."""
+    w = valid_weights(scene, cfg)
+    r = np.asarray(scene.images, np.float64) - np.asarray(prediction, np.float64)
+    r2 = r * r if r.ndim == 3 else np.mean(r * r, -1)
+    return float(np.sqrt(np.sum(w * r2) / max(float(np.sum(w)), 1.0)))
+
+
+def global_light_of(scene: Scene, cfg: Config, result: FitResult) -> np.ndarray:
+    """The global light of a fit (:func:`predicted_global_light` with the model's window)."""
+    m = cfg.model
+    return predicted_global_light(
+        scene, result.depth, result.albedo, result.images, m.interreflection_radius, m.interreflection_bounces
+    )
+
+
+def choose_global_light(scene: Scene, cfg: Config, result: FitResult, log, verbose) -> FitResult:
+    """``model.interreflection: auto``: the direct fit ``result`` unless the global light its
+    shape predicts is ≥ :data:`MIN_GLOBAL_SHARE` of the images and the refit without it
+    (:func:`refit_without_global_light`) lowers the image RMSE (direct + global light against
+    the images) by ≥ :data:`MIN_GLOBAL_GAIN`.  The interreflection adds no parameter (the
+    global light is the fit's own depth and albedo), so the RMSE is the ladder's measure.
+    ``init['interreflection']`` says which was chosen and why."""
+    share = float(np.linalg.norm(global_light_of(scene, cfg, result)) / max(np.linalg.norm(scene.images), 1e-30))
+    direct_rmse = observed_rmse(scene, cfg, result.images)
+    choice = {"auto": True, "global_share": share, "direct_rmse": direct_rmse}
+    if share < MIN_GLOBAL_SHARE:
+        note = f"the predicted global light is {share:.2%} of the images (< {MIN_GLOBAL_SHARE:.0%}): direct light only"
+        if log:
+            log(f"  interreflection auto: {note}")
+        result.init["interreflection"] = {**choice, "chosen": "none", "note": note}
+        return result
+    refit = refit_without_global_light(scene, cfg, result, log, verbose)
+    with_global = observed_rmse(scene, cfg, refit.images + global_light_of(scene, cfg, refit))
+    pays = with_global <= (1.0 - MIN_GLOBAL_GAIN) * direct_rmse
+    note = f"image RMSE {direct_rmse:.4g} direct only, {with_global:.4g} with the global light: " + (
+        "one_bounce pays" if pays else f"does not pay (needs {MIN_GLOBAL_GAIN:.0%} lower)"
+    )
+    if log:
+        log(f"  interreflection auto: {note}")
+    kept = refit if pays else result
+    kept.init["interreflection"] = {
+        **refit.init["interreflection"],
+        **choice,
+        "global_rmse": with_global,
+        "chosen": "one_bounce" if pays else "none",
+        "note": note,
+    }
+    return kept
 
 
 def refit_without_global_light(scene: Scene, cfg: Config, result: FitResult, log, verbose) -> FitResult:
@@ -177,9 +253,7 @@ def refit_without_global_light(scene: Scene, cfg: Config, result: FitResult, log
     direct_only = cfg.model_copy(update={"model": m.model_copy(update={"interreflection": "none"})})
     rounds = []
     for r in range(m.interreflection_rounds):
-        glob = predicted_global_light(
-            scene, result.depth, result.albedo, result.images, m.interreflection_radius, m.interreflection_bounces
-        )
+        glob = global_light_of(scene, cfg, result)
         share = float(np.linalg.norm(glob) / max(np.linalg.norm(np.asarray(scene.images)), 1e-30))
         if log:
             log(f"  interreflection round {r + 1}: global light {share:.1%} of the images, refitting")

@@ -15,6 +15,7 @@ import numpy as np
 from ...config import Config
 from ...model import lights as L
 from ...scene import Scene
+from ..driver import choose_global_light, refit_without_global_light
 from ..light_model import light_model_name, model_lights
 from ..problem import as_dtype
 from ..pyramid import crop_to_mask
@@ -223,11 +224,47 @@ def recheck_uniform_albedo(c: Climb) -> None:
     c.say(rung_line(uni) + "\n" + rung_line(full))
 
 
+def with_interreflection(lad: Ladder, mode: str, say: Callable):
+    """The chosen model's fit with ``model.interreflection`` ``mode`` (one_bounce: refitted
+    without its global light; auto: that where it pays,
+    :func:`~sfs_jax.fitting.driver.choose_global_light`), recorded as the ladder's last rung."""
+    t0 = time.perf_counter()
+    kept = lad.kept_result
+    m = lad.kept_cfg.model.model_copy(update={"interreflection": mode})
+    cfg = lad.kept_cfg.model_copy(update={"model": m})
+    if mode == "one_bounce":
+        result = refit_without_global_light(lad.whole, cfg, kept, lad.log, False)
+    else:
+        result = choose_global_light(lad.whole, cfg, kept, lad.log, False)
+    info = result.init["interreflection"]
+    chosen = info.get("chosen", "one_bounce")
+    note = info.get("note", "model.interreflection: one_bounce (stated)")
+    lad.rungs.append(
+        Rung(
+            f"interreflection {chosen}",
+            dict(lad.model, interreflection=chosen),
+            lad.last_kept().parameters,
+            None,
+            None,
+            None,
+            time.perf_counter() - t0,
+            chosen != "none",
+            note,
+        )
+    )
+    say(f"model auto: interreflection {chosen} ({note})")
+    result.model["interreflection"] = chosen
+    return result
+
+
 def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     """Climb the model ladder on ``scene`` (see the module docstring) and fit the chosen model
     on all images; returns the :class:`~sfs_jax.fitting.driver.FitResult` with ``model['ladder']``."""
 
     t_start = time.perf_counter()
+    # the ladder climbs on the direct light; model.interreflection is applied to the chosen model
+    interreflection = cfg.model.interreflection
+    cfg = cfg.model_copy(update={"model": cfg.model.model_copy(update={"interreflection": "none"})})
     sc, box = crop_to_mask(scene)
     dtype = jnp.float64 if cfg.fit.dtype == "float64" else jnp.float32
     lad = Ladder(scene, sc, box, cfg, log)
@@ -374,8 +411,10 @@ def select_model(scene: Scene, cfg: Config, log: Callable | None = print):
     # every full fit was on all images: the last kept one is the result
     chosen = lad.model
     say(f"model auto: chose {model_name(chosen)}")
-    t_sel = time.perf_counter() - t_start
     result = lad.kept_result
+    if interreflection != "none":
+        result = with_interreflection(lad, interreflection, say)
+    t_sel = time.perf_counter() - t_start
     result.model.setdefault("ambient", False)  # the fitted offset when the chosen model has one
     # the ladder's name: a declared disc's point limit is a point light (with the emitter's cosine)
     result.model["light"] = chosen["light"]

@@ -57,7 +57,7 @@ class Ladder:
     def __init__(self, whole: Scene, scene: Scene, box, cfg: Config, log):
 
         self.whole, self.box = whole, box  # the uncropped scene (fit_inputs crops it again)
-        self.last_result = None
+        self.last_result = self.last_cfg = None
         self.cfg, self.log = cfg, log
         self.held = held_out_images(scene.num_images, cfg.model.held_out_every)
         self.scene = scene
@@ -94,6 +94,7 @@ class Ladder:
         cfg = config_for(self.cfg, model)
         cfg = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"stages": list(stages)})})
         t0 = time.perf_counter()
+        self.last_cfg = cfg
         try:
             self.last_result = fit_inputs(
                 self.whole, cfg, log=self.log, init_params=uncrop_params(template, self.box, self.whole.shape)
@@ -190,7 +191,7 @@ class Ladder:
 
     def keep(self, model, params, rung: Rung):
         self.kept_count += 1
-        self.kept_result = self.last_result
+        self.kept_result, self.kept_cfg = self.last_result, self.last_cfg
         rung.kept = True
         self.model, self.params = dict(model), params
         self.rungs.append(rung)
