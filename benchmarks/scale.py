@@ -6,6 +6,7 @@ process (its own compile, its own peak RSS; forced devices need XLA_FLAGS before
     python benchmarks/scale.py --quick         # batches 1/4 at 64²; devices 1/4 at 128²
     python benchmarks/scale.py --tiles 4096    # also: a 4096², 8-light capture through fit.tiles: auto,
                                                # and 2x2 tiles of a 512² capture against its untiled fit
+    python benchmarks/scale.py --only-cli 4    # sfs-jax fit-batch of 4 captures against 4 sfs-jax fit runs
 
 What forced CPU devices can and cannot show: ``--xla_force_host_platform_device_count=N`` makes N
 XLA devices of one CPU; they share its cores (2 here) and its memory.  So the figures show that
@@ -60,7 +61,8 @@ if kind == "batch":
     out["mean_angular_error_deg"] = float(np.mean([r.metrics["mean_angular_error_deg"] for r in res]))
 elif kind == "devices":
     s = scene()
-    t = time.perf_counter(); r = fit_scene(s, cfg(devices=spec["devices"]), log=None); out["wall_s"] = time.perf_counter() - t
+    c = cfg(devices=spec["devices"], dtype=spec.get("dtype", "float32"))
+    t = time.perf_counter(); r = fit_scene(s, c, log=None); out["wall_s"] = time.perf_counter() - t
     out.update(fit_s=r.timing["fit_s"], compile_s=r.timing["compile_s"], steps=sum(x.steps for x in r.stages))
     np.save(spec["depth_out"], r.depth)
 elif kind == "tiles":
@@ -136,14 +138,58 @@ def batch_rows(size: int, members: list[int]) -> list[dict]:
     return rows
 
 
-def device_rows(size: int, counts: list[int]) -> list[dict]:
+def cli_rows(size: int, members: int) -> list[dict]:
+    """What a user runs, default settings: ``sfs-jax fit-batch`` of ``members`` synthetic captures
+    (heightfields of different seeds, 0.5 % noise) against one ``sfs-jax fit`` process per
+    capture, each timed end to end (imports, start, compile or cache loads, fit, outputs).  The
+    first fit-batch fills the persistent compile cache; the timed runs both find it warm."""
+    rows = []
+    with tempfile.TemporaryDirectory() as d:
+        configs = []
+        for seed in range(members):
+            path = Path(d, f"capture{seed}.yaml")
+            path.write_text(
+                "data: {format: synthetic, scene: heightfield, "
+                f"size: {size}, num_lights: 8, albedo: blobs, noise: 0.005, seed: {seed}}}\n"
+            )
+            configs.append(str(path))
+        exe = [sys.executable, "-m", "sfs_jax"]
+
+        def timed(args):
+            t = time.perf_counter()
+            done = subprocess.run(exe + args + ["--quiet"], capture_output=True, text=True)
+            if done.returncode != 0:
+                raise RuntimeError((done.stderr.strip().splitlines() or ["?"])[-1])
+            return time.perf_counter() - t
+
+        first = timed(["fit-batch", *configs, "--out", str(Path(d, "warm")), "--overwrite"])
+        batch = timed(["fit-batch", *configs, "--out", str(Path(d, "batch")), "--overwrite"])
+        separate = sum(
+            timed(["fit", c, "--out", str(Path(d, f"one{i}")), "--overwrite"]) for i, c in enumerate(configs)
+        )
+        row = {
+            "kind": "cli",
+            "size": size,
+            "members": members,
+            "first_fit_batch_s": first,
+            "fit_batch_s": batch,
+            "separate_fits_s": separate,
+            "batch_over_separate": batch / separate,
+        }
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+    return rows
+
+
+def device_rows(size: int, counts: list[int], dtype: str = "float32") -> list[dict]:
     import numpy as np
 
     rows, ref = [], None
     with tempfile.TemporaryDirectory() as d:
         for n in counts:
             path = str(Path(d, f"depth_{n}.npy"))
-            r = run_point({"kind": "devices", "size": size, "devices": n, "depth_out": path}, devices=n)
+            spec = {"kind": "devices", "size": size, "devices": n, "depth_out": path, "dtype": dtype}
+            r = run_point(spec, devices=n)
             if "error" not in r:
                 z = np.load(path)
                 if ref is None:
@@ -168,6 +214,10 @@ def main(argv=None) -> int:
     ap.add_argument("--tiles", type=int, default=0, help="also fit a SIZE² 8-light capture through fit.tiles: auto")
     ap.add_argument("--skip-devices", action="store_true", help="batches only")
     ap.add_argument("--only-tiles", action="store_true", help="the tiled fits alone (with --tiles)")
+    ap.add_argument("--only-cli", type=int, default=0, help="only sfs-jax fit-batch of N captures against N fits")
+    ap.add_argument(
+        "--only-devices", action="store_true", help="only 1 against 4 forced devices at 128², float32 and float64"
+    )
     ap.add_argument("--log", help="append each point's output to this file")
     args = ap.parse_args(argv)
     global LOG
@@ -176,6 +226,16 @@ def main(argv=None) -> int:
     doc = {"benchmark": "scale", "preset": "quick" if args.quick else "full", "machine": machine(), "started": now()}
     doc["note"] = NOTE
     rows = []
+    if args.only_devices:
+        rows = device_rows(128, [1, 4]) + device_rows(128, [1, 4], "float64")
+        doc.update(rows=rows, wall_s=time.perf_counter() - t0)
+        write_json(RESULTS / "scale_devices.json", doc)
+        return 0
+    if args.only_cli:
+        rows = cli_rows(64 if args.quick else 128, args.only_cli)
+        doc.update(rows=rows, wall_s=time.perf_counter() - t0)
+        write_json(RESULTS / "scale_cli.json", doc)
+        return 0
     if not args.only_tiles:
         rows += batch_rows(64, [1, 4]) if args.quick else batch_rows(128, [1, 4, 16])
     if not (args.skip_devices or args.only_tiles):
