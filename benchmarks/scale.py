@@ -4,7 +4,7 @@ process (its own compile, its own peak RSS; forced devices need XLA_FLAGS before
 
     python benchmarks/scale.py                 # batches 1/4/16 at 128²; devices 1/2/4 at 512², 1024²
     python benchmarks/scale.py --quick         # batches 1/4 at 64²; devices 1/4 at 128²
-    python benchmarks/scale.py --tiles 4096    # also: a 4096², 8-light capture through fit.tiles: auto,
+    python benchmarks/scale.py --tiles 4096    # also: a 4096², 8-light sphere through fit.tiles: auto,
                                                # and 2x2 tiles of a 512² capture against its untiled fit
     python benchmarks/scale.py --only-cli 4    # sfs-jax fit-batch of 4 captures against 4 sfs-jax fit runs
 
@@ -45,8 +45,8 @@ spec = json.loads(sys.argv[1])
 kind, size = spec["kind"], spec["size"]
 def cfg(**fit):
     return config_from_dict({"data": {"size": size}, "fit": {"max_steps": 30, **fit}, "loss": {"data": "l2"}})
-def scene(seed=0, lights=8):
-    return make_scene(scene="heightfield", size=size, num_lights=lights, albedo="blobs", seed=seed, noise=0.005)
+def scene(seed=0, lights=8, kind="heightfield"):
+    return make_scene(scene=kind, size=size, num_lights=lights, albedo="blobs", seed=seed, noise=0.005)
 out = {}
 if kind == "batch":
     n = spec["members"]
@@ -66,7 +66,7 @@ elif kind == "devices":
     out.update(fit_s=r.timing["fit_s"], compile_s=r.timing["compile_s"], steps=sum(x.steps for x in r.stages))
     np.save(spec["depth_out"], r.depth)
 elif kind == "tiles":
-    s = scene(lights=spec.get("lights", 8))
+    s = scene(lights=spec.get("lights", 8), kind=spec.get("scene", "heightfield"))
     t = time.perf_counter()
     r = fit_scene(s, cfg(tiles=spec["tiles"], tile_overlap=spec.get("overlap", 16)), log=print)
     out["wall_s"] = time.perf_counter() - t
@@ -107,7 +107,7 @@ def run_point(spec: dict, devices: int = 1, timeout: float = 7200) -> dict:
         log = Path(d, "stdout.txt")
         with open(log, "w") as f:  # the point's progress lines: ``tail -f`` it with --log
             done = subprocess.run(
-                [sys.executable, "-c", POINT, json.dumps(spec)],
+                [sys.executable, "-u", "-c", POINT, json.dumps(spec)],
                 env=env,
                 stdout=f,
                 stderr=subprocess.PIPE,
@@ -244,7 +244,8 @@ def main(argv=None) -> int:
             rows += device_rows(size, counts)
     if args.tiles:
         for spec in (
-            {"kind": "tiles", "size": args.tiles, "tiles": "auto", "lights": 8},
+            # a sphere: the generator ray-marches a heightfield, 18 min at 4096² on 2 cores
+            {"kind": "tiles", "size": args.tiles, "tiles": "auto", "lights": 8, "scene": "sphere"},
             {"kind": "tiles", "size": 512, "tiles": 2, "reference": True},
         ):
             r = run_point(spec)

@@ -8,7 +8,7 @@ import pytest
 
 from sfs_jax.config import config_from_dict
 from sfs_jax.errors import InputError
-from sfs_jax.fitting import check_fit_memory
+from sfs_jax.fitting import check_fit_memory, fit_scene
 from sfs_jax.fitting.pyramid import bucket_shape, fit_grid_shape, mask_box
 from sfs_jax.fitting.tiles import blend, feather, seam_figures, tile_boxes, tile_offsets, tiles_per_side
 from sfs_jax.memory import fit_peak_bytes
@@ -95,3 +95,26 @@ def test_auto_tiles_only_what_does_not_fit_and_the_refusal_names_tiles():
     huge = dataclasses.replace(small, images=np.broadcast_to(small.images[:1], (10**6,) + small.images.shape[1:]))
     with pytest.raises(InputError, match=r"fit in tiles \(fit.tiles: auto\)"):
         check_fit_memory(huge)
+
+
+@pytest.mark.slow
+def test_a_tiled_fit_matches_the_untiled_one_at_its_seams():
+    """48² heightfield, 8 point lights, 0.5 % noise, in 2 × 2 tiles (overlap 8) against the
+    untiled fit: one working distance shared by the tiles (estimated once on the capture), the
+    depth continuous across the tile borders and the normals there as good as elsewhere."""
+    scene = make_scene(scene="heightfield", size=48, num_lights=8, albedo="blobs", noise=0.005)
+    base = {"data": {"size": 48}, "fit": {"max_steps": 30}}
+    whole = fit_scene(scene, config_from_dict(base), log=None)
+    tiled = fit_scene(
+        scene, config_from_dict({**base, "fit": {"max_steps": 30, "tiles": 2, "tile_overlap": 8}}), log=None
+    )
+    info = tiled.init["tiles"]
+    assert (info["per_side"], info["tiles"]) == (2, 4)
+    assert "downsampled" in tiled.init["working_distance"]["estimated_on"]
+    cores = [c for c, _ in tile_boxes(scene.shape, 2, 8)]
+    seams = seam_figures(tiled.depth, tiled.normals, scene.mask, cores, whole.depth, whole.normals)
+    print(seams, tiled.metrics["mean_angular_error_deg"], whole.metrics["mean_angular_error_deg"])
+    assert seams["border_pairs"] > 50
+    assert seams["depth_jump_rel_max"] < 1e-3  # a border step against the untiled fit's step there
+    assert seams["normal_error_deg_border"] < 2.0 * seams["normal_error_deg_elsewhere"] + 0.05
+    assert tiled.metrics["mean_angular_error_deg"] < 1.2 * whole.metrics["mean_angular_error_deg"] + 0.05

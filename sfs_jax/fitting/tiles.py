@@ -21,6 +21,7 @@ import numpy as np
 from ..config import Config
 from ..errors import InputError
 from ..memory import available_bytes, fit_peak_bytes
+from ..preprocess import downsample
 from ..scene import Scene
 from .driver import FitResult, start_fit
 from .groups import fit_in_groups
@@ -33,6 +34,7 @@ __all__ = [
     "feather",
     "fit_tiled",
     "seam_figures",
+    "shared_working_distance",
     "tile_boxes",
     "tile_offsets",
     "tiles_per_side",
@@ -40,6 +42,9 @@ __all__ = [
 
 #: the most tiles per side ``fit.tiles: auto`` tries
 MAX_TILES_PER_SIDE = 64
+#: the longest side of the downsampled copy of the capture on which the tiles' one working
+#: distance is estimated
+SHARED_DISTANCE_SIDE = 256
 
 
 def _tile_pixels(shape: tuple, n: int, overlap: int) -> int:
@@ -162,6 +167,26 @@ def _whole_params(params, depth, albedo, specular, tile_shape):
     return eqx.tree_at(lambda p: (p.depth, p.material), params, (jnp.asarray(depth, params.depth.dtype), mat))
 
 
+def shared_working_distance(scene: Scene, cfg: Config, log: Callable | None = print) -> tuple[Config, dict | None]:
+    """One working distance for every tile: where the config gives none (``fit.init_depth``,
+    ``data.working_distance``), the start's estimate (least squares, refined by trials) on the
+    capture block-averaged to at most :data:`SHARED_DISTANCE_SIDE` pixels a side, given to the
+    tiles as ``fit.init_depth``.  Each tile estimating its own repeated the search on a
+    megapixel grid per tile, and gave each tile its own depth scale.  Returns the tiles'
+    config and the estimate (None: the config's distance)."""
+    if cfg.fit.init_depth or cfg.data.working_distance:
+        return cfg, None
+    factor = max(1, math.ceil(max(scene.shape) / SHARED_DISTANCE_SIDE))
+    small = downsample(scene.inputs(), factor)
+    wd = dict(start_fit(small, cfg, None).init["working_distance"])
+    wd["estimated_on"] = f"the capture downsampled x{factor} ({small.shape[0]}x{small.shape[1]})"
+    if log:
+        log(
+            f"fit.tiles: working distance {wd['value']:.4g} ({wd['source']} on {wd['estimated_on']}), shared by every tile"
+        )
+    return cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"init_depth": wd["value"]})}), wd
+
+
 def fit_tiled(scene: Scene, cfg: Config, n: int, log: Callable | None = print) -> FitResult:
     """Fit a truth-free ``scene`` in n × n overlapping tiles fitted as a batch, their depth
     offsets reconciled (:func:`tile_offsets`) and their maps blended (:func:`feather`).  The
@@ -176,6 +201,7 @@ def fit_tiled(scene: Scene, cfg: Config, n: int, log: Callable | None = print) -
     k, c = scene.num_images, (int(scene.images.shape[3]) if scene.images.ndim == 4 else 1)
     if log:
         log(f"fit.tiles: {len(tiles)} tiles of {th}x{tw} ({n} per side, overlap {ov}) fitted as a batch")
+    cfg, shared = shared_working_distance(scene, cfg, log)
     starts = [start_fit(cut_scene(scene, t, f"{scene.name} tile {i}"), cfg, None) for i, t in enumerate(tiles)]
     needs = [fit_peak_bytes(int(np.prod(st.scene.shape)), k, c) for st in starts]
     results = [r for r, _, _ in fit_in_groups(starts, [cfg] * len(starts), needs, log)]
@@ -210,6 +236,8 @@ def fit_tiled(scene: Scene, cfg: Config, n: int, log: Callable | None = print) -
         "total_s": time.perf_counter() - t0,
     }
     init = {**results[0].init, "tiles": info}
+    if shared is not None:
+        init["working_distance"] = shared
     scores = metrics(scene, depth, normals, albedo, pred)
     return FitResult(params, depth, normals, albedo, spec, pred, stages, timing, results[0].model, scores, init)
 
