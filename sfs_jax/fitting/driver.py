@@ -217,7 +217,8 @@ def choose_global_light(scene: Scene, cfg: Config, result: FitResult, log, verbo
     the images) by ≥ :data:`MIN_GLOBAL_GAIN`.  The interreflection adds no parameter (the
     global light is the fit's own depth and albedo), so the RMSE is the ladder's measure.
     ``init['interreflection']`` says which was chosen and why."""
-    share = float(np.linalg.norm(global_light_of(scene, cfg, result)) / max(np.linalg.norm(scene.images), 1e-30))
+    glob = global_light_of(scene, cfg, result)
+    share = float(np.linalg.norm(glob) / max(np.linalg.norm(scene.images), 1e-30))
     direct_rmse = observed_rmse(scene, cfg, result.images)
     choice = {"auto": True, "global_share": share, "direct_rmse": direct_rmse}
     if share < MIN_GLOBAL_SHARE:
@@ -226,7 +227,7 @@ def choose_global_light(scene: Scene, cfg: Config, result: FitResult, log, verbo
             log(f"  interreflection auto: {note}")
         result.init["interreflection"] = {**choice, "chosen": "none", "note": note}
         return result
-    refit = refit_without_global_light(scene, cfg, result, log, verbose)
+    refit = refit_without_global_light(scene, cfg, result, log, verbose, first_global=glob)
     with_global = observed_rmse(scene, cfg, refit.images + global_light_of(scene, cfg, refit))
     pays = with_global <= (1.0 - MIN_GLOBAL_GAIN) * direct_rmse
     note = f"image RMSE {direct_rmse:.4g} direct only, {with_global:.4g} with the global light: " + (
@@ -245,15 +246,18 @@ def choose_global_light(scene: Scene, cfg: Config, result: FitResult, log, verbo
     return kept
 
 
-def refit_without_global_light(scene: Scene, cfg: Config, result: FitResult, log, verbose) -> FitResult:
+def refit_without_global_light(
+    scene: Scene, cfg: Config, result: FitResult, log, verbose, first_global=None
+) -> FitResult:
     """``model.interreflection: one_bounce``: rounds of predicting the global light of the
     current fit (:func:`predicted_global_light`), subtracting it from the observed images and
-    refitting from the current parameters.  ``init['interreflection']`` records each round."""
+    refitting from the current parameters.  ``first_global``: ``result``'s global light when
+    the caller has it already.  ``init['interreflection']`` records each round."""
     m = cfg.model
     direct_only = cfg.model_copy(update={"model": m.model_copy(update={"interreflection": "none"})})
     rounds = []
     for r in range(m.interreflection_rounds):
-        glob = global_light_of(scene, cfg, result)
+        glob = first_global if r == 0 and first_global is not None else global_light_of(scene, cfg, result)
         share = float(np.linalg.norm(glob) / max(np.linalg.norm(np.asarray(scene.images)), 1e-30))
         if log:
             log(f"  interreflection round {r + 1}: global light {share:.1%} of the images, refitting")
