@@ -144,7 +144,9 @@ class Problem(eqx.Module):
     ``init_raw`` the raw variables at the start (gauge anchors); ``log_depth`` whether the
     depth variable is log z; ``known_depth``/``known_weight`` an optional partial-depth prior;
     ``depth_ref`` (:func:`depth_reference`): with it the depth variable is u = log(z/z₀),
-    measured from the start z₀, whose differences are taken once in float64.
+    measured from the start z₀, whose differences are taken once in float64; ``cuts`` (cut_u,
+    cut_v) the depth discontinuities no finite difference spans (:mod:`sfs_jax.model.geometry`),
+    None for none.
     """
 
     images: Float[Array, "k h w ..."]
@@ -167,6 +169,7 @@ class Problem(eqx.Module):
     #: log of the largest albedo the bound lets pass without a penalty, () or (C,): the start's
     #: median albedo times ``loss.albedo_bound``; None: unbounded
     log_albedo_cap: Array | None = None
+    cuts: tuple | None = None
 
 
 # --------------------------------------------------------------------------- raw <-> physical
@@ -280,10 +283,11 @@ def differenced_depth(camera, depth):
     return depth if camera.orthographic else safe_reciprocal(depth)
 
 
-def local_quantities(depth, mask, camera):
+def local_quantities(depth, mask, camera, cuts=None):
     """The per-pixel quantities the images depend on: q = (z, g_u, g_v), the depth and the
-    pixel differences of :func:`differenced_depth` — linear in that field for a fixed mask."""
-    gu, gv = depth_gradients(differenced_depth(camera, depth), mask)
+    pixel differences of :func:`differenced_depth` — linear in that field for a fixed mask and
+    ``cuts``."""
+    gu, gv = depth_gradients(differenced_depth(camera, depth), mask, cuts)
     return depth, gu, gv
 
 
@@ -294,7 +298,7 @@ def depth_from_raw(u, problem: Problem):
     return jnp.exp(u) if problem.log_depth else u
 
 
-def depth_reference(camera, depth, mask, dtype) -> tuple:
+def depth_reference(camera, depth, mask, dtype, cuts=None) -> tuple:
     """(z₀, ∂g₀/∂u, ∂g₀/∂v): a start depth and the differences of its differenced field
     g₀ (:func:`differenced_depth`), taken in float64 and stored in ``dtype``.
 
@@ -305,7 +309,8 @@ def depth_reference(camera, depth, mask, dtype) -> tuple:
     differences are g₀'s exact ones plus those of g − g₀, whose rounding scales with |u|.
     The differences run in NumPy (:mod:`sfs_jax.model.geometry` takes NumPy arrays as they are)."""
     z = np.asarray(depth, np.float64)
-    gu, gv = depth_gradients(differenced_depth(camera, z), np.asarray(mask, bool))
+    cuts = None if cuts is None else tuple(np.asarray(c, bool) for c in cuts)
+    gu, gv = depth_gradients(differenced_depth(camera, z), np.asarray(mask, bool), cuts)
     return tuple(jnp.asarray(a, dtype) for a in (np.asarray(depth), gu, gv))
 
 
@@ -313,11 +318,11 @@ def depth_local_quantities(raw: dict, params: SceneParams, problem: Problem):
     """:func:`local_quantities` at the raw variables: with a depth reference the differences
     are g₀'s plus those of g − g₀ = z₀·(e^u − 1) (orthographic) or (e^−u − 1)/z₀ (1/z)."""
     if problem.depth_ref is None or "depth" not in raw:
-        return local_quantities(params.depth, problem.mask, problem.camera)
+        return local_quantities(params.depth, problem.mask, problem.camera, problem.cuts)
     z0, gu0, gv0 = problem.depth_ref
     u = jnp.where(problem.mask, raw["depth"], 0.0)
     dg = z0 * jnp.expm1(u) if problem.camera.orthographic else jnp.expm1(-u) * safe_reciprocal(z0)
-    du, dv = depth_gradients(dg, problem.mask)
+    du, dv = depth_gradients(dg, problem.mask, problem.cuts)
     return params.depth, gu0 + du, gv0 + dv
 
 
@@ -357,7 +362,7 @@ def prior_terms(params: SceneParams, problem: Problem, free_names):
     out = []
     if lw.terms:
         points = backproject(problem.camera, params.depth)
-        dists = neighbour_distances(points, problem.mask)
+        dists = neighbour_distances(points, problem.mask, problem.cuts)
 
     def edges(field, lam, eta):
         r, d = smoothness_residuals(field, problem.mask, dists, lam, eta)

@@ -32,7 +32,7 @@ import scipy.sparse.linalg as spla
 
 from .errors import InputError
 
-__all__ = ["BilateralWeights", "bilateral_weights", "bilateral_solve", "discontinuity_strength"]
+__all__ = ["BilateralWeights", "bilateral_weights", "bilateral_solve", "discontinuity_strength", "pair_cut_strength"]
 
 
 class BilateralWeights(NamedTuple):
@@ -84,12 +84,12 @@ def _component_pins(mask, index, n):
     return sp.csr_matrix((np.ones(first.size), (first, first)), shape=(n, n))
 
 
-def discontinuity_strength(weights: BilateralWeights, mask) -> np.ndarray:
-    """Per pixel, how strongly the reweighting cut its stencil, in [0, 1]: for each pixel pair
-    (i, j = i+1) the pair's weight is w⁺_i + w⁻_j = 1 + w⁺_i - w⁺_j (1 with uniform weights, 0
-    when cut); the strength is 1 minus the smallest pair weight touching the pixel."""
+def pair_cut_strength(weights: BilateralWeights, mask) -> np.ndarray:
+    """(2, H, W) in [0, 1]: how strongly the reweighting cut each pixel pair (i, j = i + e_u) and
+    (i, i + e_v), stored at i.  The pair's weight is w⁺_i + w⁻_j = 1 + w⁺_i - w⁺_j (1 with
+    uniform weights, 0 when cut); the strength is 1 minus it, 0 for pairs not inside the mask."""
     mask = np.asarray(mask, bool)
-    out = np.zeros(mask.shape)
+    out = []
     for w, axis in ((weights.u, 1), (weights.v, 0)):
         nxt = np.roll(w, -1, axis=axis)
         both = mask & np.roll(mask, -1, axis=axis)
@@ -97,7 +97,16 @@ def discontinuity_strength(weights: BilateralWeights, mask) -> np.ndarray:
             both[:, -1] = False
         else:
             both[-1, :] = False
-        cut = np.where(both, np.clip(nxt - w, 0.0, 1.0), 0.0)  # 1 - pair weight
+        out.append(np.where(both, np.clip(nxt - w, 0.0, 1.0), 0.0))
+    return np.stack(out)
+
+
+def discontinuity_strength(weights: BilateralWeights, mask) -> np.ndarray:
+    """Per pixel, how strongly the reweighting cut its stencil, in [0, 1]: the largest
+    :func:`pair_cut_strength` of the pairs touching the pixel."""
+    mask = np.asarray(mask, bool)
+    out = np.zeros(mask.shape)
+    for cut, axis in zip(pair_cut_strength(weights, mask), (1, 0)):
         out = np.maximum(out, np.maximum(cut, np.roll(cut, 1, axis=axis)))
     return np.where(mask, out, 0.0)
 

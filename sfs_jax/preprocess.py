@@ -20,6 +20,7 @@ from .scene import DataError, Scene
 __all__ = [
     "auto_mask",
     "downsample",
+    "downsample_cuts",
     "downsample_known_depth",
     "block_mean",
     "undistort_scene",
@@ -117,6 +118,17 @@ def downsample_known_depth(known_depth, known_weight, factor: int):
     return out.astype(np.float32), ws.astype(np.float32)
 
 
+def downsample_cuts(cuts, factor: int) -> np.ndarray:
+    """(2, H/f, W/f) cuts of a block-averaged grid: the pair of blocks (B, B + e) is cut where a
+    pair of pixels crossing from B into B + e is — the pixels of B's last column (along u) or
+    last row (along v)."""
+    c = np.asarray(cuts, bool)
+    h, w = c.shape[1] // factor, c.shape[2] // factor
+    cu = c[0, : h * factor, factor - 1 : w * factor : factor].reshape(h, factor, w).any(1)
+    cv = c[1, factor - 1 : h * factor : factor, : w * factor].reshape(h, w, factor).any(2)
+    return np.stack([cu, cv])
+
+
 def downsample(scene: Scene, factor: int) -> Scene:
     """A scene at 1/``factor`` resolution: images, depth, albedo and visibility block-averaged,
     normals averaged and renormalised, mask and valid kept where the whole block is, intrinsics
@@ -159,6 +171,7 @@ def downsample(scene: Scene, factor: int) -> Scene:
         truth=truth,
         known_depth=known_depth,
         known_weight=known_weight,
+        cuts=None if scene.cuts is None else downsample_cuts(scene.cuts, factor),
         meta={**scene.meta, "downsample": scene.meta.get("downsample", 1) * factor},
     ).validate()
 

@@ -117,6 +117,10 @@ class Scene:
               from a depth sensor; camera-frame z in the fit's units), NaN where unknown
     known_weight: optional (H, W) float >= 0, the per-pixel confidence of ``known_depth``
               (None: 1 at every known pixel)
+    cuts:     optional (2, H, W) bool, depth discontinuities: cuts[0][v, u] marks the pair of
+              pixels (u, v), (u + 1, v) and cuts[1][v, u] the pair (u, v), (u, v + 1) as lying on
+              different surfaces, which no finite difference spans (the fit's start detects
+              them from the images, ``model.discontinuities: detect``)
     truth:    optional :class:`Truth` (ground truth: metrics and checks only, never a fit input)
     meta:     free-form facts (source, units, light model the data were made with, ...)
 
@@ -130,6 +134,7 @@ class Scene:
     valid: np.ndarray | None = None
     known_depth: np.ndarray | None = None
     known_weight: np.ndarray | None = None
+    cuts: np.ndarray | None = None
     name: str = "scene"
     truth: Truth | None = None
     meta: dict = dataclasses.field(default_factory=dict)
@@ -183,7 +188,16 @@ class Scene:
             a = getattr(self, name)
             if a is not None and np.shape(a) != self.mask.shape:
                 raise DataError(f"{name} has shape {np.shape(a)}, expected the image size {self.mask.shape}")
+        if self.cuts is not None and np.shape(self.cuts) != (2, *self.mask.shape):
+            raise DataError(
+                f"cuts has shape {np.shape(self.cuts)}, expected (2, H, W) = {(2, *self.mask.shape)}: "
+                "the pairs cut along u, then along v"
+            )
         return self
+
+    def cut_pairs(self) -> tuple | None:
+        """(cut_u, cut_v), bool (H, W) each (:mod:`sfs_jax.model.geometry`), or None."""
+        return None if self.cuts is None else tuple(np.asarray(self.cuts, bool))
 
     def known_depth_weights(self) -> np.ndarray | None:
         """(H, W) float64 weight of each known depth (0 where unknown or outside the mask), or

@@ -11,6 +11,7 @@ from sfs_jax.model.geometry import (
     depth_gradients,
     neighbour_distances,
     normals_from_depth,
+    pixels_at_cuts,
     shift,
 )
 
@@ -243,3 +244,63 @@ def test_log_depth_parametrisation(x64):
     jac = jax.jit(jax.jacfwd(f))(logz)
     assert bool(jnp.all(jnp.isfinite(jac)))
     check_grads(f, (logz,), order=2, modes=("fwd", "rev"), eps=EPS)
+
+
+# ----------------------------------------------------------------------------- discontinuities
+
+
+def _step_depth(h, w, edge):
+    """Two fronto-parallel planes, z = 2 left of column ``edge`` + 1 and z = 1.5 from there, and
+    the cuts (cut_u, cut_v) of the pairs that span the step."""
+    z = np.where(np.arange(w)[None, :] > edge, 1.5, 2.0) * np.ones((h, w))
+    cuts = np.zeros((2, h, w), bool)
+    cuts[0, :, edge] = True
+    return z, cuts
+
+
+def test_cut_pairs_are_differenced_one_sided(x64):
+    z, cuts = _step_depth(5, 8, 3)
+    zu, zv = depth_gradients(jnp.asarray(z), None, tuple(jnp.asarray(c) for c in cuts))
+    np.testing.assert_allclose(zu, 0.0)  # each side is flat: nothing of the step leaks in
+    np.testing.assert_allclose(zv, 0.0)
+    zu_uncut, _ = depth_gradients(jnp.asarray(z))
+    assert np.abs(np.asarray(zu_uncut)[:, 3:5]).min() > 0.2  # without cuts the step tilts its neighbours
+    # NumPy in, NumPy out, the same values
+    zu_np, _ = depth_gradients(z, np.ones(z.shape, bool), tuple(cuts))
+    assert isinstance(zu_np, np.ndarray)
+    np.testing.assert_allclose(zu_np, zu)
+
+
+def test_cut_normals_are_the_planes_and_isolated_strips_stay_finite(x64):
+    cam = PinholeCamera(20.0, 20.0, 3.5, 2.0)
+    z, cuts = _step_depth(5, 8, 3)
+    cuts[0, :, 4] = True  # column 4 cut on both sides: no u-neighbour left
+    n = normals_from_depth(cam, jnp.asarray(z), None, tuple(jnp.asarray(c) for c in cuts))
+    assert bool(jnp.all(jnp.isfinite(n)))
+    np.testing.assert_allclose(n, np.broadcast_to([0.0, 0.0, -1.0], n.shape), atol=1e-12)
+    assert np.asarray(pixels_at_cuts(tuple(cuts), np.ones(z.shape, bool))).sum(1).tolist() == [3] * 5
+
+
+@pytest.mark.parametrize("camera", ["pinhole", "orthographic"])
+def test_normals_with_cuts_check_grads(x64, camera):
+    """Gradients through one-sided differences at a cut, and at a pixel cut off on both sides."""
+    h, w = 9, 11
+    camera = CAMERAS[0] if camera == "pinhole" else CAMERAS[1]
+    z = _depths(h, w)["smooth"]
+    z[:, 6:] -= 0.3
+    cuts = np.zeros((2, h, w), bool)
+    cuts[0, :, 5] = True
+    cuts[0, 4, 6] = cuts[1, 4, 6] = cuts[1, 3, 6] = True  # pixel (6, 4): only its left pair is left
+    cuts = tuple(jnp.asarray(c) for c in cuts)
+    mask = jnp.asarray(holey_mask(20, 24)[3 : 3 + h, :w])
+    f = jax.jit(lambda z: normals_from_depth(camera, z, mask, cuts))
+    check_grads(f, (jnp.asarray(z),), order=2, modes=("fwd", "rev"), eps=EPS)
+
+
+def test_neighbour_distances_are_infinite_across_cuts(x64):
+    cam = PinholeCamera(10.0, 11.0, 3.0, 2.5)
+    z, cuts = _step_depth(4, 6, 2)
+    X = backproject(cam, jnp.asarray(z))
+    du, dv = neighbour_distances(X, jnp.ones(z.shape, bool), tuple(jnp.asarray(c) for c in cuts))
+    assert np.all(np.isinf(np.asarray(du)[:, 2])) and np.all(np.isfinite(np.asarray(du)[:, :2]))
+    assert np.all(np.isfinite(np.asarray(dv)[:-1]))

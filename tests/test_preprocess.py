@@ -17,6 +17,7 @@ from sfs_jax.preprocess import (
     auto_mask,
     block_mean,
     downsample,
+    downsample_cuts,
     separate_direct_global,
     undistort_scene,
 )
@@ -176,3 +177,14 @@ def test_separate_direct_global(alpha, shifts):
         separate_direct_global(imgs, lit_fraction=1.0)
     with pytest.raises(ValueError, match="N >= 2"):
         separate_direct_global(imgs[:1])
+
+
+def test_downsampled_cuts_keep_the_pairs_that_cross_between_blocks():
+    cuts = np.zeros((2, 8, 8), bool)
+    cuts[0, 5, 3] = True  # (3, 5)-(4, 5): from block (1, 2) into block (2, 2) at factor 2
+    cuts[0, 2, 2] = True  # (2, 2)-(3, 2): inside block (1, 1)
+    cuts[1, 3, 6] = True  # (6, 3)-(6, 4): from block (3, 1) into (3, 2)
+    got = downsample_cuts(cuts, 2)
+    assert got.shape == (2, 4, 4)
+    assert np.argwhere(got[0]).tolist() == [[2, 1]]
+    assert np.argwhere(got[1]).tolist() == [[1, 3]]

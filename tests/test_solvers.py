@@ -194,6 +194,27 @@ def test_structured_normal_operator_and_gradient(camera, lam, channels):
 
 
 @pytest.mark.parametrize("camera", ["pinhole", "orthographic"])
+def test_structured_normal_operator_with_depth_discontinuities(camera):
+    """Cut neighbour pairs (Problem.cuts: one-sided differences there, no smoothness edge across
+    them) in the assembled stencil and gradient: still JᵀJ and Jᵀr, and the stencil differs
+    from the uncut one."""
+    names = ("depth", "albedo")
+    with jax.enable_x64(True):
+        scene = _scene(camera, None)
+        h, w = scene.shape
+        cuts = np.zeros((2, h, w), bool)
+        cuts[0, :, w // 2] = True  # a step between columns w/2 and w/2 + 1
+        cuts[1, h // 3, : w // 2] = True
+        problem = _problem(dataclasses.replace(scene, cuts=cuts), names, 0.1)
+        assert problem.cuts is not None
+        y = _perturbed(problem, names)
+        rng = np.random.default_rng(2)
+        state = _check_structured_step(problem, y, PixelLayout(names, 1), rng)
+        uncut = _check_structured_step(eqx.tree_at(lambda p: p.cuts, problem, None), y, PixelLayout(names, 1), rng)
+        assert not np.allclose(np.asarray(state.stencil), np.asarray(uncut.stencil))
+
+
+@pytest.mark.parametrize("camera", ["pinhole", "orthographic"])
 def test_structured_normal_operator_with_known_depth_prior(camera):
     """The partial-depth prior's "pixel" residuals (sparse known depths, per-pixel weights) in
     the assembled stencil and gradient: again JᵀJ and Jᵀr of the flattened residuals."""

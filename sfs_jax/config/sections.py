@@ -71,6 +71,11 @@ class ModelConfig(StrictModel):
     interreflection_bounces: int = Field(2, ge=1)
     #: one_bounce: predict-subtract-refit rounds after the first fit
     interreflection_rounds: int = Field(2, ge=1)
+    #: detect: find depth discontinuities (occluding steps) at the start, by bilateral normal
+    #: integration of the least-squares normals, and keep every finite difference of the start,
+    #: the fit and its outputs from spanning them (one-sided there; docs/model.md, Depth
+    #: discontinuities; writes discontinuities.png); none: every neighbour pair is differenced
+    discontinuities: Literal["none", "detect"] = "none"
     light_radius_init: float = Field(0.1, gt=0.0)
     shininess_init: float = Field(20.0, gt=0.0)
     specular_init: float = Field(0.1, ge=0.0)

@@ -21,10 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..config import Config
-from ..model.geometry import normals_from_depth
+from ..errors import InputError
+from ..model.geometry import normals_from_depth, pixels_at_cuts
 from ..model.render import SceneParams, as_channels, render
 from ..scene import Scene
 from .depth_prior import depth_prior_report
+from .discontinuities import cuts_report
 from .global_light import predicted_global_light, without_global_light
 from .light_model import light_model_name, model_lights
 from .members import fit_level_sharded
@@ -65,6 +67,8 @@ class FitResult:
     init: dict
     #: the partial-depth prior's use (:func:`depth_prior_report`), None without one
     depth_prior: dict | None = None
+    #: (H, W) bool, the pixels at a depth discontinuity (``model.discontinuities: detect``)
+    discontinuities: np.ndarray | None = None
 
 
 @dataclasses.dataclass
@@ -100,6 +104,11 @@ def start_fit(
     stage_cfgs = cfg.fit.stages or default_stages(cfg)
     t0 = time.perf_counter()
     levels = [scene] if (not cfg.fit.refine or init_params is not None) else pyramid(scene, cfg.fit.coarse_to_fine)
+    if cfg.model.discontinuities == "detect" and len(levels) > 1:
+        raise InputError(
+            "model.discontinuities: detect finds the steps on the full-resolution start: "
+            "set fit.coarse_to_fine: 0 (or model.discontinuities: none)"
+        )
     if init_params is not None:
         template = as_dtype(crop_params(init_params, box, scene.shape), dtype)
         init = {"init": "given"}
@@ -108,6 +117,16 @@ def start_fit(
         template, init = initial_params(levels[0], cfg, lights, log)
         template = as_dtype(template, dtype)
     init["seconds"] = time.perf_counter() - t0
+    cuts = init.pop("cuts", None)
+    if cuts is not None:
+        scene = dataclasses.replace(scene, cuts=cuts)
+        levels = [scene]
+        init["discontinuities"] = cuts_report(cuts, scene.mask)
+        if log:
+            d = init["discontinuities"]
+            log(
+                f"  discontinuities: {d['cut_pairs_u'] + d['cut_pairs_v']} neighbour pairs cut ({100 * d['share']:.2f} %)"
+            )
     init["levels"] = [list(s.shape) for s in levels]
     start_depth = np.asarray(template.depth) if len(levels) == 1 else None
     ps_normals = init.pop("normals", None)
@@ -273,10 +292,12 @@ def finish_fit(start: FitStart, cfg: Config, params: SceneParams, reports: list,
     scene, box, full_shape, dtype, init = start.scene, start.box, start.full_shape, start.dtype, start.init
     stage_cfgs = start.stage_cfgs
     check_finite_stages(reports)
-    mask = jnp.asarray(scene.mask)
-    pred = np.asarray(as_channels(render(params, as_dtype(scene.camera, dtype), mask), scene.images))
+    mask, cuts = jnp.asarray(scene.mask), scene.cut_pairs()
+    cuts = None if cuts is None else tuple(jnp.asarray(c) for c in cuts)
+    camera = as_dtype(scene.camera, dtype)
+    pred = np.asarray(as_channels(render(params, camera, mask, None, cuts), scene.images))
     depth = np.asarray(params.depth, np.float32)
-    normals = np.asarray(normals_from_depth(as_dtype(scene.camera, dtype), params.depth, mask), np.float32)
+    normals = np.asarray(normals_from_depth(camera, params.depth, mask, cuts), np.float32)
     if not cfg.fit.refine and start.ps_normals is not None:
         # plain least squares: its normals as solved, not re-derived from the integrated depth
         normals = np.where(scene.mask[..., None], np.asarray(start.ps_normals, np.float32), normals)
@@ -318,4 +339,7 @@ def finish_fit(start: FitStart, cfg: Config, params: SceneParams, reports: list,
     depth = uncrop(depth, box, full_shape, fill=float(np.median(depth)))
     normals, albedo, spec = (uncrop(a, box, full_shape) for a in (normals, albedo, spec))
     pred = uncrop(pred, box, full_shape, lead=1)
-    return FitResult(params, depth, normals, albedo, spec, pred, reports, timing, model, scores, init, prior)
+    at_cuts = None
+    if scene.cuts is not None:
+        at_cuts = uncrop(pixels_at_cuts(scene.cut_pairs(), np.asarray(scene.mask, bool)), box, full_shape, fill=False)
+    return FitResult(params, depth, normals, albedo, spec, pred, reports, timing, model, scores, init, prior, at_cuts)

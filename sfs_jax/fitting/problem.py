@@ -115,9 +115,10 @@ def build_problem(scene: Scene, cfg: Config, template: SceneParams, names) -> Pr
     init_raw = to_raw(template, names, cfg.fit.log_depth)
     if "albedo" in init_raw and not albedo_per_pixel:
         init_raw["albedo"] = uniform_albedo_raw(template.material.albedo, jnp.asarray(scene.mask))
+    cuts = scene.cut_pairs()
     depth_ref = None
     if "depth" in init_raw and relative_depth(cfg):
-        depth_ref = depth_reference(scene.camera, template.depth, scene.mask, dtype)
+        depth_ref = depth_reference(scene.camera, template.depth, scene.mask, dtype, cuts)
         init_raw["depth"] = jnp.zeros_like(init_raw["depth"])
     return Problem(
         images=jnp.asarray(scene.images, dtype),
@@ -138,6 +139,7 @@ def build_problem(scene: Scene, cfg: Config, template: SceneParams, names) -> Pr
         anchors=gauge_anchors(names),
         depth_ref=depth_ref,
         log_albedo_cap=log_albedo_cap(template.material.albedo, scene.mask, cfg.loss.albedo_bound, dtype),
+        cuts=None if cuts is None else tuple(jnp.asarray(c) for c in cuts),
     )
 
 

@@ -120,6 +120,7 @@ def cut_to_box(scene: Scene, box: tuple[slice, slice], shape: tuple | None = Non
         truth=truth,
         known_depth=cut(scene.known_depth),
         known_weight=cut(scene.known_weight),
+        cuts=cut(scene.cuts, 1),
     )
 
 

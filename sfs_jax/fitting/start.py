@@ -4,6 +4,7 @@ a plane, or the truth (an explicit opt-in), and the lobe's initial strength and 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import equinox as eqx
@@ -18,6 +19,7 @@ from ..model import lights as L
 from ..model.reflectance import Material
 from ..model.render import SceneParams, render
 from ..scene import DataError, Scene
+from .discontinuities import detect_cuts
 from .distance import observes_scale, working_distance
 from .light_model import model_lights
 from .problem import as_dtype, material_from_config, valid_weights
@@ -99,6 +101,10 @@ def initial_params(scene: Scene, cfg: Config, lights, log: Callable | None = Non
             # unless that depth moves (an orthographic shift, the partial-depth prior's alignment)
             if kept is not None and not scene.camera.orthographic and scene.known_depth is None:
                 lobe_at_start = kept[2]
+        if cfg.model.discontinuities == "detect":
+            # the steps the bilateral integration of these normals finds, and its depth, which keeps them
+            info["cuts"], depth = detect_cuts(normals, mask, scene.camera, z0)
+            depth = jnp.asarray(depth, images.dtype)
         if scene.camera.orthographic:
             # orthographic depth has a free shift: keep every point in front of the camera
             nearest = jnp.min(jnp.where(mask, depth, jnp.inf))
@@ -332,8 +338,9 @@ def start_distance(scene: Scene, cfg: Config, lights, log: Callable | None = Non
         dtype = jnp.float64 if cfg.fit.dtype == "float64" else jnp.float32
         for f in factors:
             c = cfg.model_copy(update={"fit": cfg.fit.model_copy(update={"init_depth": wd["value"] * f})})
-            template, _ = initial_params(scene, c, lights)
-            params, reps = fit_level(scene, c, as_dtype(template, dtype), [first], None, False)
+            template, start = initial_params(scene, c, lights)
+            at = dataclasses.replace(scene, cuts=start.get("cuts", scene.cuts))
+            params, reps = fit_level(at, c, as_dtype(template, dtype), [first], None, False)
             z = np.asarray(params.depth)[np.asarray(scene.mask, bool)]
             cost = reps[-1].cost if np.isfinite(reps[-1].cost) else np.inf
             trials.append(

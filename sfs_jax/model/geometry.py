@@ -2,7 +2,9 @@
 
 A depth map z (H, W) over a mask becomes points X = z·d (camera.py) and normals
 n ∝ -(∂X/∂u × ∂X/∂v), oriented towards the camera (n·X < 0; docs/model.md, Depth to normals).
-Gradients are central differences inside the mask and one-sided at image and mask borders.
+Gradients are central differences inside the mask and one-sided at image and mask borders, and at
+depth discontinuities: ``cuts`` (cut_u, cut_v), bool (H, W), mark the neighbour pairs (i, i + e_u)
+and (i, i + e_v) that lie on different surfaces, which no difference spans.
 The differences run in NumPy on NumPy arrays (float64 on the host, no JAX dispatch), in JAX
 otherwise.
 """
@@ -21,6 +23,8 @@ __all__ = [
     "normals_from_gradients",
     "normals_from_depth",
     "neighbour_distances",
+    "pair_links",
+    "pixels_at_cuts",
 ]
 
 
@@ -38,21 +42,38 @@ def shift(x, du: int = 0, dv: int = 0, fill=0):
     return xp[v0 : v0 + h, u0 : u0 + w]
 
 
-def _axis_difference(z, mask, du, dv):
-    """Central difference where both neighbours are in the mask, one-sided where one is, else 0."""
-    fwd_ok = mask & shift(mask, du, dv, False)
-    bwd_ok = mask & shift(mask, -du, -dv, False)
+def pair_links(mask, du: int, dv: int, cut=None):
+    """(forward, backward) bool (H, W): whether pixel i is differenced with i + e and with i − e,
+    e = (du, dv) — both in the mask and the pair (i, i + e) not cut (``cut[i]``)."""
+    fwd = mask & shift(mask, du, dv, False)
+    if cut is not None:
+        fwd = fwd & ~cut
+    return fwd, shift(fwd, -du, -dv, False)
+
+
+def pixels_at_cuts(cuts, mask):
+    """bool (H, W): the pixels of ``mask`` that a cut pair of ``cuts`` (cut_u, cut_v) touches."""
+    out = mask & False
+    for cut, (du, dv) in zip(cuts, ((1, 0), (0, 1))):
+        out = out | cut | shift(cut, -du, -dv, False)
+    return out & mask
+
+
+def _axis_difference(z, mask, du, dv, cut=None):
+    """Central difference where both neighbours are linked, one-sided where one is, else 0."""
+    fwd_ok, bwd_ok = pair_links(mask, du, dv, cut)
     zf, zb = shift(z, du, dv), shift(z, -du, -dv)
     central = 0.5 * (zf - zb)
     where = _np(z, mask).where
     return where(fwd_ok & bwd_ok, central, where(fwd_ok, zf - z, where(bwd_ok, z - zb, 0.0)))
 
 
-def depth_gradients(depth, mask=None):
-    """(∂z/∂u, ∂z/∂v), each (H, W); a linear function of z for a fixed mask."""
+def depth_gradients(depth, mask=None, cuts=None):
+    """(∂z/∂u, ∂z/∂v), each (H, W); a linear function of z for a fixed mask and ``cuts``."""
     if mask is None:
         mask = _np(depth).ones(depth.shape, bool)
-    return _axis_difference(depth, mask, 1, 0), _axis_difference(depth, mask, 0, 1)
+    cut_u, cut_v = (None, None) if cuts is None else cuts
+    return _axis_difference(depth, mask, 1, 0, cut_u), _axis_difference(depth, mask, 0, 1, cut_v)
 
 
 def normals_from_gradients(camera, depth, zu, zv):
@@ -81,29 +102,29 @@ def safe_reciprocal(z):
     return where(ok, 1.0 / where(ok, z, 1.0), 0.0)
 
 
-def normals_from_depth(camera, depth, mask=None):
+def normals_from_depth(camera, depth, mask=None, cuts=None):
     """Unit normals (H, W, 3) of a depth map, oriented towards the camera.
 
     Perspective: the differences are those of the inverse depth w = 1/z, converted by
     z_u = -z²·w_u.  For a plane n·X = c, w = n·d/c is linear in (u, v), so its central *and*
     one-sided differences are exact and planes get exact normals up to the mask borders
     (differences of z itself are off by O(1/f) there).  Orthographic: differences of z, which
-    is linear in (u, v) for a plane.
+    is linear in (u, v) for a plane.  ``cuts``: the pairs no difference spans (module docstring).
     """
     if camera.orthographic:
-        zu, zv = depth_gradients(depth, mask)
+        zu, zv = depth_gradients(depth, mask, cuts)
     else:
-        wu, wv = depth_gradients(safe_reciprocal(depth), mask)
+        wu, wv = depth_gradients(safe_reciprocal(depth), mask, cuts)
         zu, zv = -wu * depth**2, -wv * depth**2
     return normals_from_gradients(camera, depth, zu, zv)
 
 
-def neighbour_distances(points, mask):
+def neighbour_distances(points, mask, cuts=None):
     """Distances d_ji = |X_j - X_i| to the right (u+1) and lower (v+1) neighbours, (H, W) each,
-    with ``inf`` where the pair is not inside the mask (so weights 1/d vanish there)."""
+    with ``inf`` where the pair is not inside the mask or is cut (so weights 1/d vanish there)."""
     out = []
-    for du, dv in ((1, 0), (0, 1)):
-        ok = mask & shift(mask, du, dv, False)
+    for (du, dv), cut in zip(((1, 0), (0, 1)), (None, None) if cuts is None else cuts):
+        ok = pair_links(mask, du, dv, cut)[0]
         diff = shift(points, du, dv) - points
         d = jnp.sqrt(jnp.where(ok, jnp.sum(diff * diff, -1), 1.0))
         out.append(jnp.where(ok, d, jnp.inf))

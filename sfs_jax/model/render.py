@@ -51,14 +51,15 @@ def shade_images(points, normals, view, material: Material, lights: Light, gain,
     return jax.vmap(one)(lights, gain, vis)
 
 
-def render_terms(params: SceneParams, camera, mask=None, visibility=None):
+def render_terms(params: SceneParams, camera, mask=None, visibility=None, cuts=None):
     """Images plus diagnostic terms: ``points``, ``normals``, ``irradiance`` (K, H, W) and the
-    ``attached`` (n·l > 0, irradiance > 0) mask (K, H, W)."""
+    ``attached`` (n·l > 0, irradiance > 0) mask (K, H, W); ``cuts`` the depth discontinuities
+    no normal's differences span (:mod:`sfs_jax.model.geometry`)."""
     z = params.depth
     if mask is None:
         mask = jnp.ones(z.shape, bool)
     points = backproject(camera, z)
-    normals = normals_from_depth(camera, z, mask)
+    normals = normals_from_depth(camera, z, mask, cuts)
     view = view_directions(camera, points)
     images, E = shade_images(points, normals, view, params.material, params.lights, params.gain, visibility)
     m = mask[None, :, :, None] if images.ndim == 4 else mask[None]
@@ -75,9 +76,9 @@ def as_channels(pred, images):
 
 
 @eqx.filter_jit
-def render(params: SceneParams, camera, mask=None, visibility=None):
+def render(params: SceneParams, camera, mask=None, visibility=None, cuts=None):
     """Render K images (K, H, W[, C]); zero outside the mask."""
-    return render_terms(params, camera, mask, visibility)["images"]
+    return render_terms(params, camera, mask, visibility, cuts)["images"]
 
 
 # --------------------------------------------------------------------------- input checks

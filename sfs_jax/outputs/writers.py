@@ -65,6 +65,9 @@ def _write_pngs(d: Path, result, scene, mask, normals_bits: int):
         "(linear image intensity, the units of the input images)",
         "RMS residual (image intensity)",
     )
+    if result.discontinuities is not None:
+        # grey: the mask; white: the pixels at a detected depth discontinuity
+        save_png(d / "discontinuities.png", to_uint8(np.where(result.discontinuities, 1.0, 0.3 * mask)))
     if scene.truth is not None and scene.truth.normals is not None:
         err = np.full(mask.shape, np.nan)
         err[mask] = angular_error_deg(result.normals, scene.truth.normals, mask)

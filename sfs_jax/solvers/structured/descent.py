@@ -169,7 +169,7 @@ class StructuredDescent(optx.AbstractDescent):
         tprime = self._tprime(y)
         dg_dz = differenced_derivative(y, problem)
         H, b = gauss_newton_blocks(layout, y, problem)
-        local = lambda d: local_tangent(layout, d, mask, dg_dz)  # noqa: E731
+        local = lambda d: local_tangent(layout, d, mask, dg_dz, problem.cuts)  # noqa: E731
         zeros = {n: jnp.zeros_like(y[n]) for n in layout.names}
         local_t = jax.linear_transpose(local, zeros)
         back = local_t(b)[0]
@@ -189,7 +189,7 @@ class StructuredDescent(optx.AbstractDescent):
             rows = jax.vmap(layout.stack)(jg) * mask
             grad = {n: grad[n] + jnp.tensordot(res_g, jg[n], 1) for n in grad}
 
-        S = data_stencil(layout, H, tprime, dg_dz, mask)
+        S = data_stencil(layout, H, tprime, dg_dz, mask, problem.cuts)
         if lin_l is not None:
             local_kinds = tuple(k for k in kinds if k != "global")
             S = S + prior_stencil(layout, lin_l, local_kinds, y, mask.shape, H.dtype)

@@ -76,14 +76,14 @@ def phys_derivative(name, raw, problem: Problem):
     raise ValueError(name)
 
 
-def local_tangent(layout: PixelLayout, dphys: dict, mask, dg_dz):
+def local_tangent(layout: PixelLayout, dphys: dict, mask, dg_dz, cuts=None):
     """q̇ = B·ẋ: local-quantity tangents (P, H, W) from physical field tangents; ``dg_dz`` is
     the derivative of the differenced field (1/z or z) with respect to z."""
     parts = []
     for n in layout.names:
         x = dphys[n]
         if n == "depth":
-            zu, zv = depth_gradients(x * dg_dz, mask)
+            zu, zv = depth_gradients(x * dg_dz, mask, cuts)
             parts += [x[None], zu[None], zv[None]]
         else:
             parts.append(jnp.moveaxis(x, -1, 0) if x.ndim == 3 else x[None])

@@ -7,18 +7,18 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ...model.geometry import shift
+from ...model.geometry import pair_links
 from ..multigrid import OFFSETS, shift_plane
 from .layout import PixelLayout
 
 __all__ = ["data_stencil", "difference_weights", "local_entries", "prior_stencil"]
 
 
-def difference_weights(mask, du: int, dv: int):
+def difference_weights(mask, du: int, dv: int, cut=None):
     """Weights (w₋, w₀, w₊) of :func:`~sfs_jax.model.geometry.depth_gradients` along (du, dv) per pixel:
-    g_u(i) = w₋ g(i−e) + w₀ g(i) + w₊ g(i+e) — central inside the mask, one-sided at its borders."""
-    fwd = mask & shift(mask, du, dv, False)
-    bwd = mask & shift(mask, -du, -dv, False)
+    g_u(i) = w₋ g(i−e) + w₀ g(i) + w₊ g(i+e) — central inside the mask, one-sided at its borders
+    and at the ``cut`` pairs."""
+    fwd, bwd = pair_links(mask, du, dv, cut)
     central = fwd & bwd
     one_f, one_b = fwd & ~bwd, bwd & ~fwd
     f = lambda c: c.astype(jnp.float32)  # noqa: E731
@@ -28,7 +28,7 @@ def difference_weights(mask, du: int, dv: int):
     return w_minus, w_zero, w_plus
 
 
-def local_entries(layout: PixelLayout, tprime: dict, dg_dz, mask):
+def local_entries(layout: PixelLayout, tprime: dict, dg_dz, mask, cuts=None):
     """B·T' as sparse entries (p, f, offset, coefficient plane): q_p(i) = Σ c(i)·x_f(i + offset)
     over the entries, for the local quantities q = (z, g_u, g_v, albedo…, specular) and the
     free raw fields x (the chain rule of :func:`~.layout.local_tangent` written out)."""
@@ -38,8 +38,8 @@ def local_entries(layout: PixelLayout, tprime: dict, dg_dz, mask):
             t = tprime[n]
             e = t * dg_dz
             entries.append((0, f, (0, 0), t))
-            for comp, (du, dv) in ((1, (1, 0)), (2, (0, 1))):
-                wm, w0, wp = difference_weights(mask, du, dv)
+            for comp, (du, dv), cut in zip((1, 2), ((1, 0), (0, 1)), (None, None) if cuts is None else cuts):
+                wm, w0, wp = difference_weights(mask, du, dv, cut)
                 entries.append((comp, f, (-du, -dv), wm.astype(e.dtype) * shift_plane(e, -du, -dv)))
                 entries.append((comp, f, (0, 0), w0.astype(e.dtype) * e))
                 entries.append((comp, f, (du, dv), wp.astype(e.dtype) * shift_plane(e, du, dv)))
@@ -53,11 +53,11 @@ def local_entries(layout: PixelLayout, tprime: dict, dg_dz, mask):
     return entries
 
 
-def data_stencil(layout: PixelLayout, H, tprime: dict, dg_dz, mask):
+def data_stencil(layout: PixelLayout, H, tprime: dict, dg_dz, mask, cuts=None):
     """The 5 × 5 stencil of T'BᵀHBT' in closed form: row pixel j = i + o, column j + (o' − o),
     value c(i)·H_i[p, p']·c'(i), over pairs of :func:`local_entries`."""
     F = layout.num_fields
-    entries = local_entries(layout, tprime, dg_dz, mask)
+    entries = local_entries(layout, tprime, dg_dz, mask, cuts)
     acc = {}
     for p, f, o, c in entries:
         for p2, f2, o2, c2 in entries:
