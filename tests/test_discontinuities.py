@@ -4,6 +4,8 @@ both planes' normals where the uncut stencil tilts them; ``discontinuities.png``
 
 from __future__ import annotations
 
+import json
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -76,6 +78,12 @@ def test_a_detected_step_is_cut_and_fitted(tmp_path):
     assert rel[1] < 0.5 * rel[0], rel
     out = write_outputs(cut, scene, cfg, tmp_path / "fit")
     assert (out / "discontinuities.png").is_file()
+    report = json.loads((out / "report.json").read_text())
+    assert report["start"]["discontinuities"]["cut_pairs_u"] == at[:, EDGE].sum()
+    # the cuts come from the images: without the truth the fit and its cuts are the same
+    blind, _ = _fit(scene.inputs(), "detect")
+    np.testing.assert_array_equal(blind.depth, cut.depth)
+    np.testing.assert_array_equal(blind.discontinuities, cut.discontinuities)
     assert not (write_outputs(plain, scene, cfg, tmp_path / "plain") / "discontinuities.png").exists()
 
 

@@ -79,6 +79,7 @@ def build_report(result, scene, extra_report: dict | None = None) -> dict:
         "start": {
             "working_distance": result.init.get("working_distance"),
             "truth_inputs": list(result.init.get("truth_inputs", [])),
+            "discontinuities": result.init.get("discontinuities"),
         },
         "model": {k: v for k, v in result.model.items() if k != "ladder"},
         "model_ladder": list(result.model.get("ladder", [])),
