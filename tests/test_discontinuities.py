@@ -43,7 +43,7 @@ def step_scene() -> Scene:
     cuts[0, :, EDGE] = True
     lights = ring_rig(8, distance=4.0, polar_deg=35.0)
     params = SceneParams(jnp.asarray(depth), Material(jnp.full((SIZE, SIZE), 0.7)), lights, jnp.ones(8))
-    images = np.asarray(render(params, cam, jnp.asarray(mask), None, tuple(jnp.asarray(c) for c in cuts)))
+    images = np.asarray(render(params, cam, jnp.asarray(mask), cuts=tuple(jnp.asarray(c) for c in cuts)))
     normals = np.where(mask[..., None], np.where(right[..., None], high.normals, low.normals), 0.0)
     truth = Truth(depth=depth, normals=normals, albedo=np.full((SIZE, SIZE), 0.7))
     return Scene(images.astype(np.float32), mask, cam, lights, name="step", truth=truth).validate()

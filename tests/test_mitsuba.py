@@ -228,6 +228,27 @@ def test_point_and_spot_model_reproduces_mitsuba(name):
 
 
 @pytest.mark.shared_data
+def test_silhouette_pixels_are_reproduced_with_their_coverage():
+    """Over the whole mask, silhouette pixels included: the partly covered pixels are most of
+    the forward model's error (2.8 % relative L2), and rendering with their coverage (an alpha
+    matte: ground truth here, a forward-model check) brings it under 1.5 %.  A fit needs no
+    coverage: a per-pixel albedo absorbs it (coverage scales every image of a pixel alike),
+    and with the least-squares albedo of each pixel the error is under 1 % as well."""
+    s = load_mitsuba(mitsuba_dir("sphere_point_diffuse"), use_shadow_mask=True)
+    cov = s.truth.coverage
+    assert (cov[s.mask] < 1).any()
+    params = SceneParams(jnp.asarray(s.truth.depth), s.truth.material, s.lights, jnp.ones(s.num_images))
+    vis, mask = jnp.asarray(s.truth.visibility), jnp.asarray(s.mask)
+    plain = np.asarray(render(params, s.camera, mask, vis))
+    covered = np.asarray(render(params, s.camera, mask, vis, coverage=jnp.asarray(cov)))
+    assert rel_l2(plain, s.images, s.valid) > 0.02
+    assert rel_l2(covered, s.images, s.valid) <= 0.015
+    w = s.valid.astype(np.float64)
+    scale = (w * plain * s.images).sum(0) / np.maximum((w * plain * plain).sum(0), 1e-30)
+    assert rel_l2(scale[None] * plain, s.images, s.valid) <= 0.01
+
+
+@pytest.mark.shared_data
 def test_sphere_light_beats_the_point_model_in_the_terminator_band():
     """Where the light is partly below the horizon (0 < cos ω < R/r) the point model is off by a
     median ~7%; Snyder's sphere-light closed form has no bias there (ratio of sums ≈ 1) and only

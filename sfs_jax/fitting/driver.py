@@ -295,7 +295,7 @@ def finish_fit(start: FitStart, cfg: Config, params: SceneParams, reports: list,
     mask, cuts = jnp.asarray(scene.mask), scene.cut_pairs()
     cuts = None if cuts is None else tuple(jnp.asarray(c) for c in cuts)
     camera = as_dtype(scene.camera, dtype)
-    pred = np.asarray(as_channels(render(params, camera, mask, None, cuts), scene.images))
+    pred = np.asarray(as_channels(render(params, camera, mask, cuts=cuts), scene.images))
     depth = np.asarray(params.depth, np.float32)
     normals = np.asarray(normals_from_depth(camera, params.depth, mask, cuts), np.float32)
     if not cfg.fit.refine and start.ps_normals is not None:

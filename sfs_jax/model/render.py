@@ -51,10 +51,12 @@ def shade_images(points, normals, view, material: Material, lights: Light, gain,
     return jax.vmap(one)(lights, gain, vis)
 
 
-def render_terms(params: SceneParams, camera, mask=None, visibility=None, cuts=None):
+def render_terms(params: SceneParams, camera, mask=None, visibility=None, *, cuts=None, coverage=None):
     """Images plus diagnostic terms: ``points``, ``normals``, ``irradiance`` (K, H, W) and the
     ``attached`` (n·l > 0, irradiance > 0) mask (K, H, W); ``cuts`` the depth discontinuities
-    no normal's differences span (:mod:`sfs_jax.model.geometry`)."""
+    no normal's differences span (:mod:`sfs_jax.model.geometry`); ``coverage`` (H, W) in [0, 1]
+    the share of each pixel's footprint the surface covers (an alpha matte: < 1 at silhouettes),
+    which scales the pixel's radiance, I = α·I_surface (docs/model.md, Silhouette pixels)."""
     z = params.depth
     if mask is None:
         mask = jnp.ones(z.shape, bool)
@@ -63,6 +65,9 @@ def render_terms(params: SceneParams, camera, mask=None, visibility=None, cuts=N
     view = view_directions(camera, points)
     images, E = shade_images(points, normals, view, params.material, params.lights, params.gain, visibility)
     m = mask[None, :, :, None] if images.ndim == 4 else mask[None]
+    if coverage is not None:
+        alpha = jnp.asarray(coverage, images.dtype)
+        images = images * (alpha[None, :, :, None] if images.ndim == 4 else alpha[None])
     images = jnp.where(m, images, 0.0)
     return {"images": images, "points": points, "normals": normals, "irradiance": E, "attached": (E > 0) & mask[None]}
 
@@ -76,9 +81,10 @@ def as_channels(pred, images):
 
 
 @eqx.filter_jit
-def render(params: SceneParams, camera, mask=None, visibility=None, cuts=None):
-    """Render K images (K, H, W[, C]); zero outside the mask."""
-    return render_terms(params, camera, mask, visibility, cuts)["images"]
+def render(params: SceneParams, camera, mask=None, visibility=None, *, cuts=None, coverage=None):
+    """Render K images (K, H, W[, C]); zero outside the mask (``cuts``, ``coverage``:
+    :func:`render_terms`)."""
+    return render_terms(params, camera, mask, visibility, cuts=cuts, coverage=coverage)["images"]
 
 
 # --------------------------------------------------------------------------- input checks
