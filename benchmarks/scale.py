@@ -7,6 +7,8 @@ process (its own compile, its own peak RSS; forced devices need XLA_FLAGS before
     python benchmarks/scale.py --tiles 4096    # also: a 4096², 8-light sphere through fit.tiles: auto,
                                                # and 2x2 tiles of a 512² capture against its untiled fit
     python benchmarks/scale.py --only-cli 4    # sfs-jax fit-batch of 4 captures against 4 sfs-jax fit runs
+    python benchmarks/scale.py --only-devices 512,1024   # 1 vs 4 devices at 128² (float32, float64),
+                                               # 1/2/4 at 512² and 1024²: scale_devices.json
 
 What forced CPU devices can and cannot show: ``--xla_force_host_platform_device_count=N`` makes N
 XLA devices of one CPU; they share its cores (2 here) and its memory.  So the figures show that
@@ -216,7 +218,12 @@ def main(argv=None) -> int:
     ap.add_argument("--only-tiles", action="store_true", help="the tiled fits alone (with --tiles)")
     ap.add_argument("--only-cli", type=int, default=0, help="only sfs-jax fit-batch of N captures against N fits")
     ap.add_argument(
-        "--only-devices", action="store_true", help="only 1 against 4 forced devices at 128², float32 and float64"
+        "--only-devices",
+        nargs="?",
+        const="128",
+        metavar="SIZES",
+        help="only the forced-device rows: 1 against 4 devices at 128² (float32 and float64), and 1/2/4 "
+        "devices (float32) at each further size of the comma list SIZES (default 128)",
     )
     ap.add_argument("--log", help="append each point's output to this file")
     args = ap.parse_args(argv)
@@ -225,9 +232,13 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     doc = {"benchmark": "scale", "preset": "quick" if args.quick else "full", "machine": machine(), "started": now()}
     doc["note"] = NOTE
+    if args.skip_devices:
+        doc["parts"] = "batches only (--skip-devices)"
     rows = []
     if args.only_devices:
         rows = device_rows(128, [1, 4]) + device_rows(128, [1, 4], "float64")
+        for size in sorted({int(x) for x in args.only_devices.split(",")} - {128}):
+            rows += device_rows(size, [1, 2, 4])
         doc.update(rows=rows, wall_s=time.perf_counter() - t0)
         write_json(RESULTS / "scale_devices.json", doc)
         return 0

@@ -16,6 +16,7 @@ from sfs_jax.fitting import fit_scene
 from sfs_jax.model.reflectance import Material
 from sfs_jax.model.render import SceneParams, render
 from sfs_jax.outputs import write_outputs
+from sfs_jax.outputs.mesh import mesh_from_depth
 from sfs_jax.scene import Scene, Truth
 from sfs_jax.synthetic import default_camera, plane_depth, ring_rig
 
@@ -93,3 +94,15 @@ def test_detection_needs_the_full_resolution_start():
     )
     with pytest.raises(InputError, match="fit.coarse_to_fine: 0"):
         fit_scene(step_scene(), cfg, log=None)
+
+
+def test_the_mesh_has_no_wall_across_a_cut():
+    cam = default_camera(4)
+    depth, mask = np.full((4, 4), 5.0), np.ones((4, 4), bool)
+    whole = mesh_from_depth(cam, depth, mask)[1]
+    cuts = np.zeros((2, 4, 4), bool)
+    cuts[0, :, 1] = True  # between columns 1 and 2, every row
+    split = mesh_from_depth(cam, depth, mask, cuts)[1]
+    assert len(whole) == 2 * 9 and len(split) == 2 * 6  # the three blocks across the cut are gone
+    cols = np.argwhere(mask)[:, 1]
+    assert not any({1, 2} <= set(cols[f]) for f in split)

@@ -67,8 +67,16 @@ class FitResult:
     init: dict
     #: the partial-depth prior's use (:func:`depth_prior_report`), None without one
     depth_prior: dict | None = None
-    #: (H, W) bool, the pixels at a depth discontinuity (``model.discontinuities: detect``)
-    discontinuities: np.ndarray | None = None
+    #: (2, H, W) bool, the neighbour pairs cut at a depth discontinuity (:attr:`Scene.cuts`;
+    #: ``model.discontinuities: detect``), None without
+    cuts: np.ndarray | None = None
+
+    @property
+    def discontinuities(self) -> np.ndarray | None:
+        """(H, W) bool: the pixels at a cut pair (``discontinuities.png``), None without cuts."""
+        if self.cuts is None:
+            return None
+        return pixels_at_cuts(tuple(self.cuts), np.ones(self.cuts.shape[1:], bool))  # cut pairs lie in the mask
 
 
 @dataclasses.dataclass
@@ -339,7 +347,7 @@ def finish_fit(start: FitStart, cfg: Config, params: SceneParams, reports: list,
     depth = uncrop(depth, box, full_shape, fill=float(np.median(depth)))
     normals, albedo, spec = (uncrop(a, box, full_shape) for a in (normals, albedo, spec))
     pred = uncrop(pred, box, full_shape, lead=1)
-    at_cuts = None
-    if scene.cuts is not None:
-        at_cuts = uncrop(pixels_at_cuts(scene.cut_pairs(), np.asarray(scene.mask, bool)), box, full_shape, fill=False)
-    return FitResult(params, depth, normals, albedo, spec, pred, reports, timing, model, scores, init, prior, at_cuts)
+    pair_cuts = (
+        None if scene.cuts is None else uncrop(np.asarray(scene.cuts, bool), box, full_shape, lead=1, fill=False)
+    )
+    return FitResult(params, depth, normals, albedo, spec, pred, reports, timing, model, scores, init, prior, pair_cuts)

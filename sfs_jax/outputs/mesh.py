@@ -30,10 +30,11 @@ MESH_FRAMES = {
 _FLIP = {"opengl": np.array([1.0, -1.0, -1.0], np.float32), "opencv": np.ones(3, np.float32)}
 
 
-def mesh_from_depth(camera, depth, mask):
+def mesh_from_depth(camera, depth, mask, cuts=None):
     """Triangulate a depth map: the back-projected points X = z·d(u, v) of the in-mask pixels
     (:func:`sfs_jax.model.camera.backproject`), and two triangles for every 2×2 block of in-mask
-    pixels, wound so the right-hand face normal points towards the camera (−z).
+    pixels, wound so the right-hand face normal points towards the camera (−z); no triangle for
+    a block with a pair of ``cuts`` (cut_u, cut_v) on its edges (no wall across a depth step).
 
     Returns ``vertices`` (N, 3) float32 in row-major pixel order (OpenCV camera frame),
     ``faces`` (F, 3) int32 and ``index`` (H, W) int, the vertex of each pixel (−1 outside the mask)."""
@@ -45,6 +46,9 @@ def mesh_from_depth(camera, depth, mask):
     a, b = index[:-1, :-1], index[:-1, 1:]  # (v, u), (v, u+1)
     c, d = index[1:, :-1], index[1:, 1:]  # (v+1, u), (v+1, u+1)
     full = (a >= 0) & (b >= 0) & (c >= 0) & (d >= 0)
+    if cuts is not None:
+        cu, cv = (np.asarray(x, bool) for x in cuts)
+        full &= ~(cu[:-1, :-1] | cu[1:, :-1] | cv[:-1, :-1] | cv[:-1, 1:])
     a, b, c, d = a[full], b[full], c[full], d[full]
     # (u,v) → (u,v+1) → (u+1,v): cross((0,1,0), (1,0,0)) = (0,0,-1), towards the camera
     faces = np.concatenate([np.stack([a, c, b], -1), np.stack([b, c, d], -1)]).astype(np.int32)

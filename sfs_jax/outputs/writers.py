@@ -79,9 +79,10 @@ def _write_pngs(d: Path, result, scene, mask, normals_bits: int):
         )
 
 
-def _write_mesh(path: Path, camera, depth, normals, mask, frame: str, colors=None, what: str = "fitted"):
-    """``mesh.ply`` of ``depth`` in ``frame`` (:mod:`sfs_jax.outputs.mesh`), faces towards the viewer."""
-    vertices, faces, _ = mesh_from_depth(camera, depth, mask)
+def _write_mesh(path: Path, camera, depth, normals, mask, frame: str, colors=None, what: str = "fitted", cuts=None):
+    """``mesh.ply`` of ``depth`` in ``frame`` (:mod:`sfs_jax.outputs.mesh`), faces towards the viewer,
+    none across the ``cuts`` of a depth discontinuity."""
+    vertices, faces, _ = mesh_from_depth(camera, depth, mask, cuts)
     comments = [
         f"sfs_jax {what} depth map mesh: one vertex per in-mask pixel (row-major), two triangles per 2x2 block",
         MESH_FRAMES[frame] + "; scene units; faces wound towards the camera (counter-clockwise seen from it)",
@@ -123,7 +124,16 @@ def write_outputs(result, scene, cfg, out_dir, overwrite: bool = False, extra_re
             _write_pngs(d, result, scene, mask, 16 if out.normals_16bit else 8)
         if out.ply:
             colors = to_rgb(_albedo_srgb(result.albedo, mask))[mask]
-            _write_mesh(d / "mesh.ply", scene.camera, result.depth, result.normals, mask, out.mesh_frame, colors)
+            _write_mesh(
+                d / "mesh.ply",
+                scene.camera,
+                result.depth,
+                result.normals,
+                mask,
+                out.mesh_frame,
+                colors,
+                cuts=result.cuts,
+            )
         _write_config(d, cfg)
         report["files"] = sorted(p.name for p in d.iterdir()) + ["report.json"]
         write_json(d / "report.json", report)
