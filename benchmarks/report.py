@@ -100,6 +100,23 @@ KNOWN = {
         "1, 2 and 4 forced CPU devices (they share the 2 cores: correctness and partitioning cost, not "
         "speed-up), and fits through fit.tiles with their seam figures; each point a fresh process.",
     ),
+    "scale_cli": (
+        "fit-batch against separate fits, as a user runs them (`benchmarks/scale.py --only-cli N`)",
+        "`sfs-jax fit-batch` of N synthetic heightfield captures against N `sfs-jax fit` processes, default "
+        "settings, warm compile cache, each timed end to end (imports, start, cache loads, fit, outputs).",
+    ),
+    "scale_devices": (
+        "One fit over forced CPU devices (`benchmarks/scale.py --only-devices [SIZES]`)",
+        "The same synthetic heightfield fitted on 1 and on 2 or 4 forced CPU devices (one process each): the "
+        "largest relative depth difference against the one-device fit, and what the partitioning costs on "
+        "cores the devices share.",
+    ),
+    "scale_tiles": (
+        "Fits through tiles (`benchmarks/scale.py --tiles SIZE --only-tiles`)",
+        "A capture fitted through `fit.tiles: auto` (tiles chosen from the memory estimate), with the seams "
+        "measured across the tile borders: the depth jump relative to the median depth, and the normal's "
+        "turn across a border against its turn between neighbours inside a tile.",
+    ),
     "compile": (
         "Compile time (`benchmarks/compile.py`)",
         "Left: XLA compile seconds of each piece of the structured LM compiled alone, on the demo's problem. "
@@ -180,6 +197,53 @@ COLUMNS = {
         ("peak RSS MiB", "peak_rss_mib", ".0f"),
         ("max rel depth vs 1 device", "max_rel_depth_vs_1_device", ".2g"),
         ("mean ang. err °", "mean_angular_error_deg", ".3g"),
+    ],
+    "scale_cli": [
+        ("size", "size", "d"),
+        ("captures", "members", "d"),
+        ("first fit-batch s (cache filled)", "first_fit_batch_s", ".3g"),
+        ("fit-batch s", "fit_batch_s", ".3g"),
+        ("separate fits s", "separate_fits_s", ".3g"),
+        ("ratio", "batch_over_separate", ".2f"),
+    ],
+    "scale_devices": [
+        ("size", "size", "d"),
+        ("devices", "devices", "d"),
+        ("dtype", "dtype", "s"),
+        ("steps", "steps", "d"),
+        ("wall s", "wall_s", ".3g"),
+        ("fit s", "fit_s", ".3g"),
+        ("compile s", "compile_s", ".3g"),
+        ("peak RSS MiB", "peak_rss_mib", ".0f"),
+        ("max rel depth vs 1 device", "max_rel_depth_vs_1_device", ".2g"),
+    ],
+    "scale_tiles": [
+        ("size", "size", "d"),
+        (
+            "tiles",
+            lambda r: "{0}×{0} of {1}², overlap {2}".format(
+                r["tiles"]["per_side"], r["tiles"]["tile_shape"][0], r["tiles"]["overlap"]
+            ),
+            "s",
+        ),
+        ("wall s", "wall_s", ".4g"),
+        ("peak RSS MiB", "peak_rss_mib", ".0f"),
+        ("mean ang. err °", "mean_angular_error_deg", ".3g"),
+        ("depth rel RMSE", "depth_rel_rmse", ".2g"),
+        (
+            "seam depth jump (mean, max)",
+            lambda r: "{:.2g}, {:.2g}".format(
+                r["tiles"]["seams"]["depth_jump_rel_mean"], r["tiles"]["seams"]["depth_jump_rel_max"]
+            ),
+            "s",
+        ),
+        (
+            "normal turn across borders / inside °",
+            lambda r: "{:.2f} / {:.2f}".format(
+                r["tiles"]["seams"]["normal_turn_deg_mean"], r["tiles"]["seams"]["neighbour_turn_deg_median"]
+            ),
+            "s",
+        ),
     ],
     "quick": [
         ("script", "script", "s"),
@@ -569,7 +633,13 @@ def section(results: Path, doc_dir: Path) -> str:
             rel = Path(os.path.relpath(png.resolve(), doc_dir.resolve()))
             lines += [f"![{png.stem}]({rel.as_posix()})", ""]
         lines += [machine_line(doc), ""]
-        kind = doc.get("benchmark") if doc.get("benchmark") in COLUMNS else path.stem
+        kind = (
+            path.stem
+            if path.stem in COLUMNS
+            else doc.get("benchmark")
+            if doc.get("benchmark") in COLUMNS
+            else path.stem
+        )
         for s in summary(kind, doc):
             lines += [s, ""]
         rows = [r for r in doc["rows"] if isinstance(r, dict)]
