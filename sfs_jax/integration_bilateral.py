@@ -31,6 +31,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .errors import InputError
+from .model.geometry import pair_links, shift
 
 __all__ = ["BilateralWeights", "bilateral_weights", "bilateral_solve", "discontinuity_strength", "pair_cut_strength"]
 
@@ -90,14 +91,9 @@ def pair_cut_strength(weights: BilateralWeights, mask) -> np.ndarray:
     uniform weights, 0 when cut); the strength is 1 minus it, 0 for pairs not inside the mask."""
     mask = np.asarray(mask, bool)
     out = []
-    for w, axis in ((weights.u, 1), (weights.v, 0)):
-        nxt = np.roll(w, -1, axis=axis)
-        both = mask & np.roll(mask, -1, axis=axis)
-        if axis == 1:
-            both[:, -1] = False
-        else:
-            both[-1, :] = False
-        out.append(np.where(both, np.clip(nxt - w, 0.0, 1.0), 0.0))
+    for w, (du, dv) in ((weights.u, (1, 0)), (weights.v, (0, 1))):
+        both = pair_links(mask, du, dv)[0]
+        out.append(np.where(both, np.clip(shift(w, du, dv) - w, 0.0, 1.0), 0.0))
     return np.stack(out)
 
 
@@ -106,8 +102,8 @@ def discontinuity_strength(weights: BilateralWeights, mask) -> np.ndarray:
     :func:`pair_cut_strength` of the pairs touching the pixel."""
     mask = np.asarray(mask, bool)
     out = np.zeros(mask.shape)
-    for cut, axis in zip(pair_cut_strength(weights, mask), (1, 0)):
-        out = np.maximum(out, np.maximum(cut, np.roll(cut, 1, axis=axis)))
+    for cut, (du, dv) in zip(pair_cut_strength(weights, mask), ((1, 0), (0, 1))):
+        out = np.maximum(out, np.maximum(cut, shift(cut, -du, -dv)))
     return np.where(mask, out, 0.0)
 
 

@@ -301,7 +301,6 @@ def finish_fit(start: FitStart, cfg: Config, params: SceneParams, reports: list,
     stage_cfgs = start.stage_cfgs
     check_finite_stages(reports)
     mask, cuts = jnp.asarray(scene.mask), scene.cut_pairs()
-    cuts = None if cuts is None else tuple(jnp.asarray(c) for c in cuts)
     camera = as_dtype(scene.camera, dtype)
     pred = np.asarray(as_channels(render(params, camera, mask, cuts=cuts), scene.images))
     depth = np.asarray(params.depth, np.float32)
