@@ -134,11 +134,13 @@ def test_pcg_solves_the_system():
 
 
 def _stage_fit(scene, bucket: bool, steps: int):
-    """(the cut, the stage's raw values and report, the first LM step from the start)."""
+    """(the cut, the stage's raw values and report, the first LM step from the start), in the
+    dtype JAX computes in (float64 under ``jax.enable_x64``)."""
+    dtype = "float64" if jax.config.jax_enable_x64 else "float32"
     cfg = config_from_dict(
         {
             "data": {"size": scene.shape[0]},
-            "fit": {"max_steps": steps, "init_depth": 5.0, "rtol": 1e-12, "atol": 1e-12, "ftol": 0.0},
+            "fit": {"max_steps": steps, "init_depth": 5.0, "dtype": dtype, "rtol": 1e-12, "atol": 1e-12, "ftol": 0.0},
             "loss": {"data": "l2"},
         }
     )
@@ -160,26 +162,28 @@ def _stage_fit(scene, bucket: bool, steps: int):
 
 
 @pytest.mark.slow
-def test_padded_fit_equals_the_unpadded_one():
+def test_padded_fit_equals_the_unpadded_one(x64):
     """A stage on the bucket-padded grid (30² → 32², the same multigrid depth) against the
-    unpadded one, a fixed 6 steps (no stopping test: the step test's RMS counts the padding's zeros): the first
-    LM step agrees to float32 rounding; after 6 steps depth and albedo agree to 1e-4 relative,
-    the float32 fit's own depth accuracy, and the energy with them (LM carries the steps'
-    rounding along the least observed direction, the depth scale: 3e-5 in log depth and 4e-5 in
-    the energy after 6 steps here)."""
+    unpadded one, a fixed 6 steps (no stopping test: the step test's RMS counts the padding's
+    zeros), in float64: the padding changes no value on the mask, so the first LM step, the
+    depth and albedo after 6 steps and the energy agree to float64 rounding (1e-13 measured).
+    In float32 they agree to 1e-6 for 4 steps, after which LM amplifies the steps' rounding
+    along the least observed direction, the depth scale (3e-5 in log depth and 1.5e-4 in the
+    energy after 6 steps): no test of the padding."""
     sc = make_scene(scene="sphere", size=32, num_lights=8, albedo="blobs", seed=0)
     cut, raw, rep, first = _stage_fit(sc, False, 6)
     pad, rawp, repp, firstp = _stage_fit(sc, True, 6)
     assert pad.shape != cut.shape and rep.steps == repp.steps == 6
+    assert raw["depth"].dtype == jnp.float64
     h, w = cut.shape
     m = np.asarray(cut.mask)
     for n in ("depth", "albedo"):
         d, dp = np.asarray(first[n]), np.asarray(firstp[n])[:h, :w]
-        np.testing.assert_allclose(dp[m], d[m], rtol=0, atol=2e-5 * np.abs(d[m]).max())
+        np.testing.assert_allclose(dp[m], d[m], rtol=0, atol=1e-10 * np.abs(d[m]).max())
         a, b = np.asarray(raw[n]), np.asarray(rawp[n])[:h, :w]  # log depth from the start, log albedo
         assert np.abs(a[m]).max() > 1e-3  # the stage moved them
-        np.testing.assert_allclose(b[m], a[m], rtol=0, atol=1e-4)
-    assert np.isclose(rep.cost, repp.cost, rtol=1e-4)
+        np.testing.assert_allclose(b[m], a[m], rtol=0, atol=1e-10)
+    assert np.isclose(rep.cost, repp.cost, rtol=1e-10)
 
 
 @pytest.mark.slow
