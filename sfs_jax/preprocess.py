@@ -22,6 +22,7 @@ __all__ = [
     "downsample",
     "downsample_cuts",
     "downsample_known_depth",
+    "block_all",
     "block_mean",
     "undistort_scene",
     "separate_direct_global",
@@ -80,7 +81,8 @@ def block_mean(a, factor: int, axes=(0, 1)):
     return a.reshape(shape).mean(axis=(i + 1, j + 2))
 
 
-def _block_all(a, factor: int, axes=(0, 1)):
+def block_all(a, factor: int, axes=(0, 1)):
+    """Whether every element of each factor×factor block of the two ``axes`` is true."""
     return block_mean(np.asarray(a, np.float64), factor, axes) >= 1.0 - 1e-9
 
 
@@ -140,7 +142,7 @@ def downsample(scene: Scene, factor: int) -> Scene:
     factor = int(factor)
     if factor == 1:
         return scene
-    mask = _block_all(scene.mask, factor)
+    mask = block_all(scene.mask, factor)
     if not mask.any():
         raise DataError(
             f"downsample: no block of {factor}×{factor} pixels lies wholly in the mask; use a smaller factor"
@@ -167,7 +169,7 @@ def downsample(scene: Scene, factor: int) -> Scene:
         images=block_mean(scene.images, factor, (1, 2)).astype(np.float32),
         mask=mask,
         camera=_downsampled_camera(scene.camera, factor),
-        valid=None if scene.valid is None else _block_all(scene.valid, factor, (1, 2)),
+        valid=None if scene.valid is None else block_all(scene.valid, factor, (1, 2)),
         truth=truth,
         known_depth=known_depth,
         known_weight=known_weight,

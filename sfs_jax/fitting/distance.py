@@ -18,6 +18,8 @@ the surface is, not only on its shape.  A capture rarely says the distance preci
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 
@@ -25,6 +27,7 @@ from ..baselines import near_light_ps
 from ..model import lights as L
 from ..model.reflectance import Material
 from ..model.render import SceneParams, as_channels, render
+from ..preprocess import block_all, downsample
 from ..scene import Scene
 
 __all__ = [
@@ -32,12 +35,20 @@ __all__ = [
     "least_squares_residual",
     "object_centre",
     "observes_scale",
+    "search_grid",
     "working_distance",
 ]
 
 #: the search grid, relative to the lights' median distance from the camera: 1/8 to 8, 2^(1/4) apart
 SEARCH_OCTAVES = (-3.0, 3.0)
 SEARCH_STEP = 0.25
+#: the search runs on the images block-averaged to about this many pixels a side: the residual's
+#: minimum is a property of the whole object (1/r² and the turning light directions), and each
+#: of the search's 25 points integrates the normals five times (at 128² that was 18 s of a
+#: warm fit's 30 s)
+SEARCH_SIDE = 64
+#: ... keeping at least this many mask pixels (a thin object stays at a finer grid)
+SEARCH_MIN_PIXELS = 400
 
 
 def observes_scale(scene: Scene, lights) -> bool:
@@ -85,10 +96,26 @@ def _light_distance(scene: Scene, lights) -> float:
     return d if np.isfinite(d) and d > 0 else 1.0
 
 
+def search_grid(scene: Scene, valid=None) -> tuple[Scene, object, int]:
+    """The scene (and ``valid``) the search evaluates its residuals on: block-averaged by the
+    factor that brings the longer side to about :data:`SEARCH_SIDE` pixels (the intrinsics
+    scaled with it, :func:`sfs_jax.preprocess.downsample`), or a smaller factor where that left
+    fewer than :data:`SEARCH_MIN_PIXELS` mask pixels.  Returns (scene, valid, factor)."""
+    factor = max(1, round(max(scene.shape) / SEARCH_SIDE))
+    while factor > 1 and int(block_all(scene.mask, factor).sum()) < SEARCH_MIN_PIXELS:
+        factor -= 1
+    if factor == 1:
+        return scene, valid, 1
+    coarse = downsample(dataclasses.replace(scene, valid=None), factor)
+    return coarse, (None if valid is None else block_all(np.asarray(valid), factor, (1, 2))), factor
+
+
 def estimate_working_distance(scene: Scene, lights, valid=None) -> dict:
     """The median depth z₀ that minimises :func:`least_squares_residual`, searched on a log grid
-    around the lights' distance from the camera and refined by a parabola through the best three
-    points (in log z₀).  Returns ``{'value', 'source': 'estimated', 'residual', 'grid'}``."""
+    around the lights' distance from the camera (on the coarser grid of :func:`search_grid`)
+    and refined by a parabola through the best three points (in log z₀).  Returns
+    ``{'value', 'source': 'estimated', 'residual', 'grid', 'search_factor'}``."""
+    scene, valid, factor = search_grid(scene, valid)
     unit = _light_distance(scene, lights)
     octaves = np.arange(SEARCH_OCTAVES[0], SEARCH_OCTAVES[1] + 1e-9, SEARCH_STEP)
     zs = unit * 2.0**octaves
@@ -107,6 +134,7 @@ def estimate_working_distance(scene: Scene, lights, valid=None) -> dict:
         "source": "estimated",
         "residual": float(res[i]),
         "grid": [float(zs[0]), float(zs[-1])],
+        "search_factor": factor,
     }
 
 
