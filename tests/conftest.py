@@ -13,12 +13,16 @@ import sfs_jax  # noqa: F401  (sets the XLA:CPU workaround before any computatio
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 
-# Compiled XLA programs are reused between test runs (``.jax_cache/`` is git-ignored).  Under
-# pytest-xdist (``-n 2``) each worker keeps its own folder: JAX writes a cache entry in place,
-# without a lock, so one worker could read another's half-written program.
-_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
-jax.config.update("jax_compilation_cache_dir", str(REPO / ".jax_cache" / (_WORKER or "main")))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# Compiled XLA programs are reused between test runs and between the pytest-xdist workers
+# (``.jax_cache/tests``, git-ignored).  With a size limit set, JAX locks the folder (filelock)
+# around each read and write, so a worker reuses what the other compiled and never reads a
+# half-written program.  Every program is kept, however quick to compile, as the CLI does
+# (``sfs-jax`` run in-process by some tests uses the same folder, through $SFS_JAX_CACHE).
+JAX_CACHE = REPO / ".jax_cache" / "tests"
+os.environ["SFS_JAX_CACHE"] = str(JAX_CACHE)
+jax.config.update("jax_compilation_cache_dir", str(JAX_CACHE))
+jax.config.update("jax_compilation_cache_max_size", 16 << 30)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 def shared_data_dir(*parts: str) -> Path:
