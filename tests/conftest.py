@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import jax
@@ -16,13 +15,13 @@ SHARED_DATA = REPO.parent / "shared" / "data"
 # Compiled XLA programs are reused between test runs and between the pytest-xdist workers
 # (``.jax_cache/tests``, git-ignored).  With a size limit set, JAX locks the folder (filelock)
 # around each read and write, so a worker reuses what the other compiled and never reads a
-# half-written program.  Every program is kept, however quick to compile, as the CLI does
-# (``sfs-jax`` run in-process by some tests uses the same folder, through $SFS_JAX_CACHE).
+# half-written program.  Each write lists the whole folder (the limit's bookkeeping), so only
+# programs of ≥ 0.5 s compile are kept.  ``sfs-jax`` run in-process by some tests keeps this
+# setting (:func:`sfs_jax.apps.commands.setup_jax_cache`).
 JAX_CACHE = REPO / ".jax_cache" / "tests"
-os.environ["SFS_JAX_CACHE"] = str(JAX_CACHE)
 jax.config.update("jax_compilation_cache_dir", str(JAX_CACHE))
 jax.config.update("jax_compilation_cache_max_size", 16 << 30)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
 def shared_data_dir(*parts: str) -> Path:

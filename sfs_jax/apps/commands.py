@@ -65,7 +65,10 @@ __all__ = [
 
 def setup_jax_cache():
     """JAX's persistent compilation cache (fits compile for tens of seconds; reruns reuse it):
-    ``$SFS_JAX_CACHE``, default ``~/.cache/sfs_jax/jax``."""
+    ``$SFS_JAX_CACHE``, default ``~/.cache/sfs_jax/jax``; a cache the process configured itself
+    (``JAX_COMPILATION_CACHE_DIR``, a test run, a notebook) is left as it is."""
+    if jax.config.jax_compilation_cache_dir:
+        return
     cache = os.environ.get("SFS_JAX_CACHE", str(Path.home() / ".cache" / "sfs_jax" / "jax"))
     try:
         jax.config.update("jax_compilation_cache_dir", cache)
