@@ -44,8 +44,8 @@ SEARCH_OCTAVES = (-3.0, 3.0)
 SEARCH_STEP = 0.25
 #: the search runs on the images block-averaged to about this many pixels a side: the residual's
 #: minimum is a property of the whole object (1/r² and the turning light directions), and each
-#: of the search's 25 points integrates the normals five times (at 128² that was 18 s of a
-#: warm fit's 30 s)
+#: of the search's 25 points integrates the normals five times (at 128² that was 17.9 s of a
+#: warm, profiled 36.5 s fit)
 SEARCH_SIDE = 64
 #: ... keeping at least this many mask pixels (a thin object stays at a finer grid)
 SEARCH_MIN_PIXELS = 400
@@ -106,8 +106,8 @@ def search_grid(scene: Scene, valid=None) -> tuple[Scene, object, int]:
         factor -= 1
     if factor == 1:
         return scene, valid, 1
-    coarse = downsample(dataclasses.replace(scene, valid=None), factor)
-    return coarse, (None if valid is None else block_all(np.asarray(valid), factor, (1, 2))), factor
+    coarse = downsample(dataclasses.replace(scene, valid=None if valid is None else np.asarray(valid, bool)), factor)
+    return coarse, coarse.valid, factor
 
 
 def estimate_working_distance(scene: Scene, lights, valid=None) -> dict:
