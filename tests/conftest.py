@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import jax
@@ -12,15 +13,12 @@ import sfs_jax  # noqa: F401  (sets the XLA:CPU workaround before any computatio
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
 
-# Compiled XLA programs are reused between test runs and between the pytest-xdist workers
-# (``.jax_cache/tests``, git-ignored).  With a size limit set, JAX locks the folder (filelock)
-# around each read and write, so a worker reuses what the other compiled and never reads a
-# half-written program.  Each write lists the whole folder (the limit's bookkeeping), so only
-# programs of ≥ 0.5 s compile are kept.  ``sfs-jax`` run in-process by some tests keeps this
-# setting (:func:`sfs_jax.apps.commands.setup_jax_cache`).
-JAX_CACHE = REPO / ".jax_cache" / "tests"
-jax.config.update("jax_compilation_cache_dir", str(JAX_CACHE))
-jax.config.update("jax_compilation_cache_max_size", 16 << 30)
+# Compiled XLA programs are reused between test runs (``.jax_cache/`` is git-ignored).  Under
+# pytest-xdist (``-n 2``) each worker keeps its own folder: JAX writes a cache entry in place,
+# without a lock, so one worker could read another's half-written program.  ``sfs-jax`` run
+# in-process by some tests keeps this setting (:func:`sfs_jax.apps.commands.setup_jax_cache`).
+_WORKER = os.environ.get("PYTEST_XDIST_WORKER")
+jax.config.update("jax_compilation_cache_dir", str(REPO / ".jax_cache" / (_WORKER or "main")))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 
