@@ -82,10 +82,11 @@ def test_energy_with_the_bound_active_has_exact_finite_gradients():
             "albedo": jnp.asarray(raw_a + 1e-3 * rng.standard_normal(raw_a.shape)),
         }
 
+        @jax.jit  # one compiled program, not thousands of op-by-op dispatches
         def e(free):
             return sum(jnp.sum(r * r) for r in residuals(free, prob))
 
-        g = jax.grad(e)(free)
+        g = jax.jit(jax.grad(e))(free)
         assert all(np.isfinite(np.asarray(v)).all() for v in g.values())
         check_grads(e, (free,), order=2, modes=["fwd", "rev"], eps=1e-6, atol=1e-4, rtol=1e-4)
 

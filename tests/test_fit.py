@@ -352,6 +352,7 @@ def test_energy_gradients(robust, solver):
         rng = np.random.default_rng(0)
         free = {k: v + 1e-3 * jnp.asarray(rng.standard_normal(v.shape)) for k, v in free.items()}
 
+        @jax.jit  # one compiled program, not thousands of op-by-op dispatches
         def e(free):
             return sum(jnp.sum(r * r) for r in residuals(free, prob))
 
@@ -378,7 +379,7 @@ def test_grey_albedo_of_colour_images_gradients_and_fit():
         assert residuals({}, prob)[0].shape == sc.images.shape
         free = {n: prob.init_raw[n] + 1e-3 for n in ("depth", "albedo")}
         check_grads(
-            lambda f: sum(jnp.sum(r * r) for r in residuals(f, prob)),
+            jax.jit(lambda f: sum(jnp.sum(r * r) for r in residuals(f, prob))),
             (free,),
             order=2,
             modes=["fwd", "rev"],
@@ -419,7 +420,7 @@ def test_uniform_albedo_energy_gradients_and_fit():
         assert prob.init_raw["albedo"].shape == () and not prob.albedo_per_pixel
         prob = eqx.tree_at(lambda p: p.loss, prob, LossWeights(eta=0.05, lambda_albedo=0.1, eta_albedo=0.1))
         free = {n: prob.init_raw[n] + 1e-3 for n in names}
-        e = lambda f: sum(jnp.sum(r * r) for r in residuals(f, prob))  # noqa: E731
+        e = jax.jit(lambda f: sum(jnp.sum(r * r) for r in residuals(f, prob)))
         assert np.isfinite(float(e(free)))
         check_grads(e, (free,), order=2, modes=["fwd", "rev"], eps=1e-6, atol=1e-4, rtol=1e-4)
     sc = make_scene(scene="sphere", size=32, num_lights=8, albedo="uniform", ambient=0.05)
