@@ -46,6 +46,7 @@ __all__ = [
     "prolong",
     "restrict",
     "shift_plane",
+    "shifted_planes",
     "smoother_damping",
     "stencil_mask",
     "v_cycle",
@@ -66,8 +67,11 @@ def coarse_shape(shape):
     return (shape[0] // 2 + 1, shape[1] // 2 + 1)
 
 
-def num_coarse_levels(shape, max_levels: int, coarsest: int = 8) -> int:
-    """Coarse grids to build: halve until the grid is about ``coarsest`` pixels across."""
+def num_coarse_levels(shape, max_levels: int, coarsest: int = 14) -> int:
+    """Coarse grids to build: halve until the grid is at most ``coarsest`` pixels across (9–14
+    on the shape buckets).  Each level is ~1 000 lines of the solve's program and ~2 s of its
+    compile; a coarsest grid of ≤ 14² nodes is still a trivial dense Cholesky, so stopping at
+    14 rather than 8 saves one level on every bucket (64²: compile −15 %, the solve no slower)."""
     n, k = min(shape), 0
     while n > coarsest and k < max_levels:
         n, k = coarse_shape((n, n))[0], k + 1
@@ -81,6 +85,15 @@ def shift_plane(x, du: int, dv: int):
     xp = jnp.pad(x, pad)
     v0, u0 = max(dv, 0), max(du, 0)
     return xp[..., v0 : v0 + h, u0 : u0 + w]
+
+
+def shifted_planes(x, offsets):
+    """:func:`shift_plane` of ``x`` by each of ``offsets``, stacked on a new first axis: one pad
+    and a static slice per offset (a pad per offset made the program ~25 % longer)."""
+    h, w = x.shape[-2:]
+    r = max(max(abs(du), abs(dv)) for du, dv in offsets)
+    xp = jnp.pad(x, [(0, 0)] * (x.ndim - 2) + [(r, r), (r, r)])
+    return jnp.stack([xp[..., r + dv : r + dv + h, r + du : r + du + w] for du, dv in offsets])
 
 
 def _prolong_axis(c, n, axis):
@@ -146,7 +159,7 @@ def block_inverse(B, mask):
 
 def stencil_mask(m):
     """(25, 1, 1, H, W): 1 where both a stencil entry's row and its column pixel are in ``m``."""
-    return (m * jnp.stack([shift_plane(m, du, dv) for du, dv in OFFSETS]))[:, None, None]
+    return (m * shifted_planes(m, OFFSETS))[:, None, None]
 
 
 def extract_stencil(apply_fn: Callable, shape, F: int, dtype):
@@ -199,9 +212,11 @@ def galerkin_stencil(S, coarse_mask):
     Rows and columns outside ``coarse_mask`` are zero."""
     cshape = coarse_mask.shape
     h, w = S.shape[-2:]
-    S = jnp.pad(S, [(0, 0)] * (S.ndim - 2) + [(0, 2 * cshape[0] - h), (0, 2 * cshape[1] - w)])
-    # the fine stencil at 2I + t for the 9 offsets t, then one contraction over (t, slot)
-    subs = jnp.stack([shift_plane(S, t[0], t[1])[..., ::2, ::2] for t in _PROLONG_OFFSETS])
+    # the fine stencil at 2I + t for the 9 offsets t (one pad, strided slices), then one
+    # contraction over (t, slot)
+    S = jnp.pad(S, [(0, 0)] * (S.ndim - 2) + [(1, 2 * cshape[0] - h + 1), (1, 2 * cshape[1] - w + 1)])
+    rows, cols = 2 * cshape[0], 2 * cshape[1]
+    subs = jnp.stack([S[..., 1 + tv : 1 + tv + rows : 2, 1 + tu : 1 + tu + cols : 2] for tu, tv in _PROLONG_OFFSETS])
     out = jnp.tensordot(jnp.asarray(_GALERKIN_WEIGHTS, S.dtype).transpose(1, 0, 2), subs, axes=2)
     return out * stencil_mask(coarse_mask.astype(S.dtype))
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ...model.geometry import pair_links
 from ..multigrid import OFFSETS, shift_plane
@@ -55,19 +56,39 @@ def local_entries(layout: PixelLayout, tprime: dict, dg_dz, mask, cuts=None):
 
 def data_stencil(layout: PixelLayout, H, tprime: dict, dg_dz, mask, cuts=None):
     """The 5 × 5 stencil of T'BᵀHBT' in closed form: row pixel j = i + o, column j + (o' − o),
-    value c(i)·H_i[p, p']·c'(i), over pairs of :func:`local_entries`."""
-    F = layout.num_fields
+    value c(i)·H_i[p, p']·c'(i), over pairs of :func:`local_entries`.
+
+    The entries are grouped by (offset, field): D_g[p] = Σ c over the group's entries of
+    quantity p, so the products are two whole-array contractions, T_gg' = Σ_pp' D_g[p] H[p, p']
+    D_g'[p'] (one per pair of groups, not per pair of entries), shifted once per offset and
+    added into the stencil's slots (a third of the program the entry pairs made)."""
+    F, P = layout.num_fields, H.shape[0]
     entries = local_entries(layout, tprime, dg_dz, mask, cuts)
-    acc = {}
+    groups = list(dict.fromkeys((o, f) for _, f, o, _ in entries))  # (offset, field), in order
+    planes = {}
     for p, f, o, c in entries:
-        for p2, f2, o2, c2 in entries:
-            key = (OFFSETS.index((o2[0] - o[0], o2[1] - o[1])), f, f2)
-            term = shift_plane(c * H[p, p2] * c2, -o[0], -o[1])  # value at i lands on j = i + o
-            acc[key] = acc[key] + term if key in acc else term
+        k = (groups.index((o, f)), p)
+        planes[k] = planes[k] + c if k in planes else c
     zero = jnp.zeros(mask.shape, H.dtype)
-    return jnp.stack(
-        [jnp.stack([jnp.stack([acc.get((k, f, g), zero) for g in range(F)]) for f in range(F)]) for k in range(25)]
-    )
+    D = jnp.stack([jnp.stack([planes.get((g, p), zero) for p in range(P)]) for g in range(len(groups))])
+    DH = jnp.sum(D[:, :, None] * H[None], axis=1)  # (G, P, H, W): Σ_p D_g[p] H[p, p']
+    T = jnp.sum(DH[:, None] * D[None], axis=2)  # (G, G, H, W)
+    # the value at i lands on the row pixel j = i + o of the row group's offset o
+    order, shifted = [], []
+    for o in dict.fromkeys(o for o, _ in groups):
+        rows = [g for g, (og, _) in enumerate(groups) if og == o]
+        order += rows
+        shifted.append(shift_plane(T[np.asarray(rows)], -o[0], -o[1]))
+    slot, f_row, f_col = [], [], []
+    for g in order:
+        o, f = groups[g]
+        for o2, f2 in groups:
+            slot.append(OFFSETS.index((o2[0] - o[0], o2[1] - o[1])))
+            f_row.append(f)
+            f_col.append(f2)
+    S = jnp.zeros((25, F, F) + mask.shape, H.dtype)
+    idx = tuple(np.asarray(a) for a in (slot, f_row, f_col))
+    return S.at[idx].add(jnp.concatenate(shifted).reshape((-1,) + mask.shape))
 
 
 def prior_stencil(layout: PixelLayout, lin, kinds, y: dict, shape, dtype):
