@@ -22,7 +22,7 @@ import numpy as np
 
 from ..config import Config
 from ..errors import InputError
-from ..model.geometry import normals_from_depth, pixels_at_cuts
+from ..model.geometry import normals_from_depth_jit, pixels_at_cuts
 from ..model.render import SceneParams, as_channels, render
 from ..scene import Scene
 from .depth_prior import depth_prior_report
@@ -304,7 +304,7 @@ def finish_fit(start: FitStart, cfg: Config, params: SceneParams, reports: list,
     camera = as_dtype(scene.camera, dtype)
     pred = np.asarray(as_channels(render(params, camera, mask, cuts=cuts), scene.images))
     depth = np.asarray(params.depth, np.float32)
-    normals = np.asarray(normals_from_depth(camera, params.depth, mask, cuts), np.float32)
+    normals = np.asarray(normals_from_depth_jit(camera, params.depth, mask, cuts), np.float32)
     if not cfg.fit.refine and start.ps_normals is not None:
         # plain least squares: its normals as solved, not re-derived from the integrated depth
         normals = np.where(scene.mask[..., None], np.asarray(start.ps_normals, np.float32), normals)

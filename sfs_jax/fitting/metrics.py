@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from ..model.geometry import normals_from_depth
+from ..model.geometry import normals_from_depth_jit
 from ..scene import Scene, Truth
 
 __all__ = ["angular_error_deg", "metrics"]
@@ -30,7 +30,7 @@ def metrics(scene: Scene, depth, normals, albedo, images_pred=None) -> dict:
     if t.depth is not None and t.normals is not None:
         # against the normals of the true depth map as the model discretises them: what a
         # perfect fit reaches (the analytic normals differ at silhouettes by the discretisation)
-        n_model = normals_from_depth(scene.camera, jnp.asarray(t.depth, jnp.float32), jnp.asarray(m))
+        n_model = normals_from_depth_jit(scene.camera, jnp.asarray(t.depth, jnp.float32), jnp.asarray(m))
         err_m = angular_error_deg(normals, np.asarray(n_model), m)
         out["model_mean_angular_error_deg"] = float(np.mean(err_m))
         out["model_median_angular_error_deg"] = float(np.median(err_m))

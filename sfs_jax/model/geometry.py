@@ -11,6 +11,7 @@ otherwise.
 
 from __future__ import annotations
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
@@ -22,6 +23,7 @@ __all__ = [
     "depth_gradients",
     "normals_from_gradients",
     "normals_from_depth",
+    "normals_from_depth_jit",
     "neighbour_distances",
     "pair_links",
     "pixels_at_cuts",
@@ -117,6 +119,12 @@ def normals_from_depth(camera, depth, mask=None, cuts=None):
         wu, wv = depth_gradients(safe_reciprocal(depth), mask, cuts)
         zu, zv = -wu * depth**2, -wv * depth**2
     return normals_from_gradients(camera, depth, zu, zv)
+
+
+#: :func:`normals_from_depth` of JAX arrays as one compiled program, for callers outside a jit
+#: (a fit's outputs and metrics): op by op, its ~200 shifts and products took 4.9 s on the
+#: first call at 64²
+normals_from_depth_jit = eqx.filter_jit(normals_from_depth)
 
 
 def neighbour_distances(points, mask, cuts=None):

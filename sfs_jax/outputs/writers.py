@@ -10,7 +10,7 @@ import yaml
 
 from ..errors import InputError
 from ..fitting.metrics import angular_error_deg
-from ..model.geometry import normals_from_depth
+from ..model.geometry import normals_from_depth_jit
 from .folder import atomic_output_dir
 from .images import (
     colormap_rgba,
@@ -179,7 +179,7 @@ def write_depth_outputs(
         if discontinuities is not None:
             save_png(d / "discontinuities.png", to_uint8(np.where(mask, discontinuities, 0.0)))
         z = np.where(mask, depth, np.nanmedian(depth[mask]))
-        normals = np.asarray(normals_from_depth(camera, jnp.asarray(z), jnp.asarray(mask)))
+        normals = np.asarray(normals_from_depth_jit(camera, jnp.asarray(z), jnp.asarray(mask)))
         _write_mesh(d / "mesh.ply", camera, z, normals, mask, mesh_frame, what="integrated")
         write_json(d / "report.json", {**(report or {}), "machine": machine()})
     return out_dir
