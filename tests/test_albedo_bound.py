@@ -86,7 +86,7 @@ def test_energy_with_the_bound_active_has_exact_finite_gradients():
         def e(free):
             return sum(jnp.sum(r * r) for r in residuals(free, prob))
 
-        g = jax.jit(jax.grad(e))(free)
+        g = jax.grad(e)(free)
         assert all(np.isfinite(np.asarray(v)).all() for v in g.values())
         check_grads(e, (free,), order=2, modes=["fwd", "rev"], eps=1e-6, atol=1e-4, rtol=1e-4)
 

@@ -212,8 +212,9 @@ def galerkin_stencil(S, coarse_mask):
     Rows and columns outside ``coarse_mask`` are zero."""
     cshape = coarse_mask.shape
     h, w = S.shape[-2:]
-    # the fine stencil at 2I + t for the 9 offsets t (one pad, strided slices), then one
-    # contraction over (t, slot)
+    # the fine stencil at 2I + t for the 9 offsets t, then one contraction over (t, slot): one
+    # pad and strided slices (not shifted_planes(...)[..., ::2, ::2], which materialises the 9
+    # full-size shifts first and ran 5x slower: 110 against 22 ms at 256²)
     S = jnp.pad(S, [(0, 0)] * (S.ndim - 2) + [(1, 2 * cshape[0] - h + 1), (1, 2 * cshape[1] - w + 1)])
     rows, cols = 2 * cshape[0], 2 * cshape[1]
     subs = jnp.stack([S[..., 1 + tv : 1 + tv + rows : 2, 1 + tu : 1 + tu + cols : 2] for tu, tv in _PROLONG_OFFSETS])

@@ -61,7 +61,7 @@ def data_stencil(layout: PixelLayout, H, tprime: dict, dg_dz, mask, cuts=None):
     The entries are grouped by (offset, field): D_g[p] = Σ c over the group's entries of
     quantity p, so the products are two whole-array contractions, T_gg' = Σ_pp' D_g[p] H[p, p']
     D_g'[p'] (one per pair of groups, not per pair of entries), shifted once per offset and
-    added into the stencil's slots (a third of the program the entry pairs made)."""
+    added into the stencil's slots (a quarter of the program the entry pairs made)."""
     F, P = layout.num_fields, H.shape[0]
     entries = local_entries(layout, tprime, dg_dz, mask, cuts)
     groups = list(dict.fromkeys((o, f) for _, f, o, _ in entries))  # (offset, field), in order
