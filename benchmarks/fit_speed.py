@@ -5,10 +5,14 @@
     python benchmarks/fit_speed.py --sizes 64 128 256 --tol 1e-4 1e-5   # both solvers stop at 1e-4
 
 Scene: the synthetic sphere with a blob albedo, 8 near point lights, Lambert, noise-free; the
-fit starts from the least-squares + integration baseline, on the mask's bounding box (+2 pixels)
-as ``fit_scene`` fits it (the 256² sphere: 214²).  Problems: depth + albedo free, and
-depth only (albedo held at the truth).  Rows (JSON, ``benchmarks/results/fit_speed.json``) carry
-the machine, versions, config and seed; times are after compilation (compile time apart).
+fit starts as a user's fit does (``fit_scene``'s start, :func:`sfs_jax.fitting.start.initial_params`):
+the least-squares + integration baseline at the working distance the images give (estimated and
+refined by its trials; ``--init-depth Z`` states one instead), on the mask's bounding box
+(+2 pixels; the 256² sphere: 214²).  No ground truth enters the start or the fit.  Problems:
+depth + albedo free, and depth only (albedo held at its least-squares start).  The tolerances are
+the config's defaults unless ``--tol`` is given.  Rows (JSON, ``benchmarks/results/fit_speed.json``)
+carry the machine, versions, config, the start's working distance and seed; times are after
+compilation (compile time apart).
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +39,7 @@ from sfs_jax.fitting.pyramid import crop_to_mask  # noqa: E402
 from sfs_jax.fitting.stages import run_stage  # noqa: E402
 from sfs_jax.fitting.start import initial_params  # noqa: E402
 from sfs_jax.model.geometry import normals_from_depth  # noqa: E402
-from sfs_jax.synthetic import OBJECT_DEPTH, make_scene  # noqa: E402
+from sfs_jax.synthetic import make_scene  # noqa: E402
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -46,22 +51,31 @@ def machine():
     return common.machine()
 
 
-def one(size, solver, problem_kind, max_steps=40, seed=0, tol=None, repeats=1):
+def scene_and_config(size, solver="lm", max_steps=40, seed=0, tol=None, init_depth=None):
+    """The benchmark's scene, cropped to the mask's bounding box as ``fit_scene`` fits it, and its config."""
     sc = make_scene(scene="sphere", size=size, num_lights=8, albedo="blobs", seed=seed)
-    sc, _ = crop_to_mask(sc)  # the mask's bounding box, as fit_scene fits it
-    # the start at a stated working distance (the generator's object distance), never the truth's
-    fit = {"solver": solver, "max_steps": max_steps, "init_depth": OBJECT_DEPTH}
+    sc, _ = crop_to_mask(sc)
+    fit = {"solver": solver, "max_steps": max_steps}
+    if init_depth:
+        fit["init_depth"] = init_depth
     if tol:
         fit.update(rtol=tol[0], atol=tol[1])
-    cfg = config_from_dict({"data": {"size": size, "seed": seed}, "fit": fit, "loss": {"data": "l2"}})
-    lights = sc.lights
-    template, _ = initial_params(sc.inputs(), cfg, lights)
-    names = ("depth", "albedo") if problem_kind == "depth+albedo" else ("depth",)
-    if problem_kind == "depth":
-        import equinox as eqx
+    return sc, config_from_dict({"data": {"size": size, "seed": seed}, "fit": fit, "loss": {"data": "l2"}})
 
-        template = eqx.tree_at(lambda p: p.material.albedo, template, jnp.asarray(sc.truth.albedo))
-    problem = build_problem(sc, cfg, template, names)
+
+def start(size, seed=0, init_depth=None):
+    """The user's start (from the capture's inputs alone): parameters and the working distance."""
+    sc, cfg = scene_and_config(size, seed=seed, init_depth=init_depth)
+    t0 = time.perf_counter()
+    template, info = initial_params(sc.inputs(), cfg, sc.lights)
+    wd = info["working_distance"]
+    return template, {"value": wd["value"], "source": wd["source"], "start_s": time.perf_counter() - t0}
+
+
+def one(size, solver, problem_kind, template, wd, max_steps=40, seed=0, tol=None, repeats=1):
+    sc, cfg = scene_and_config(size, solver, max_steps, seed, tol, init_depth=wd["value"])
+    names = ("depth", "albedo") if problem_kind == "depth+albedo" else ("depth",)
+    problem = build_problem(sc, cfg, template, names)  # depth only: albedo stays at the start's
     from sfs_jax.config import StageConfig
 
     st = StageConfig(name=problem_kind, free=list(names), loss="l2")
@@ -89,6 +103,9 @@ def one(size, solver, problem_kind, max_steps=40, seed=0, tol=None, repeats=1):
         "cg_steps": cfg.fit.cg_steps,
         "model_mean_angular_error_deg": m["model_mean_angular_error_deg"],
         "depth_rel_rmse": m["depth_rel_rmse"],
+        "working_distance": wd["value"],
+        "working_distance_source": wd["source"],
+        "start_s": wd["start_s"],
         "seed": seed,
         "max_steps": max_steps,
     }
@@ -106,6 +123,12 @@ def main():
         metavar=("RTOL", "ATOL"),
         help="fit.rtol and fit.atol for every solver (scipy: ftol = xtol = RTOL); default the config's",
     )
+    ap.add_argument(
+        "--init-depth",
+        type=float,
+        metavar="Z",
+        help="start at this stated working distance (fit.init_depth); default: estimated from the images",
+    )
     ap.add_argument("--repeats", type=int, default=3, help="timed runs of each lm fit (median; scipy_trf runs once)")
     args = ap.parse_args()
     sizes = args.sizes or ([64, 128] if args.quick else [64, 128, 256, 512])
@@ -113,11 +136,16 @@ def main():
     rows = []
     mach = machine()
     for size in sizes:
+        template, wd = start(size, init_depth=args.init_depth)
+        print(
+            f"{size:5d}² start: working distance {wd['value']:.4g} ({wd['source']}), {wd['start_s']:.1f} s", flush=True
+        )
         for kind in ("depth", "depth+albedo"):
             for solver in solvers:
                 if solver == "scipy_trf" and size > (128 if args.quick else 256):
                     continue
-                row = one(size, solver, kind, tol=args.tol, repeats=1 if solver == "scipy_trf" else args.repeats)
+                reps = 1 if solver == "scipy_trf" else args.repeats
+                row = one(size, solver, kind, template, wd, tol=args.tol, repeats=reps)
                 row["machine"] = mach
                 rows.append(row)
                 RESULTS.mkdir(parents=True, exist_ok=True)  # rows so far survive an interrupted run

@@ -73,8 +73,9 @@ KNOWN = {
     "fit_speed": (
         "Fit speed (structured LM against scipy TRF)",
         "The structured LM against scipy's TRF with the exact sparse Jacobian on the same residuals, one run "
-        "(noise-free sphere, blob albedo, 8 near point lights, L2, from the least-squares start; both solvers "
-        "stop at the listed rtol; lm: median of the repeats after compilation).",
+        "(noise-free sphere, blob albedo, 8 near point lights, L2; from a user's start: the least-squares "
+        "baseline at the working distance estimated from the images, `z₀`; depth only holds the albedo at "
+        "that start's; both solvers stop at the listed rtol; lm: median of the repeats after compilation).",
     ),
     "cast_shadows": (
         "Cast shadows the model lacks",
@@ -336,6 +337,13 @@ COLUMNS = {
         ("err vs model °", "model_mean_angular_error_deg", ".4f"),
         ("depth rel RMSE", "depth_rel_rmse", ".2e"),
         ("rtol", "rtol", ".0e"),
+        (
+            "z₀",
+            lambda r: (
+                f"{r['working_distance']:.4g} ({r['working_distance_source']})" if "working_distance" in r else "–"
+            ),
+            "s",
+        ),
         ("result", "result", "s"),
     ],
     "cast_shadows": [

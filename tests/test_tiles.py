@@ -10,7 +10,15 @@ from sfs_jax.config import config_from_dict
 from sfs_jax.errors import InputError
 from sfs_jax.fitting import check_fit_memory, fit_scene
 from sfs_jax.fitting.pyramid import bucket_shape, fit_grid_shape, mask_box
-from sfs_jax.fitting.tiles import blend, feather, seam_figures, tile_boxes, tile_offsets, tiles_per_side
+from sfs_jax.fitting.tiles import (
+    blend,
+    feather,
+    seam_figures,
+    tile_boxes,
+    tile_offsets,
+    tiles_per_side,
+    whole_cuts,
+)
 from sfs_jax.memory import fit_peak_bytes
 from sfs_jax.synthetic import make_scene
 
@@ -32,6 +40,31 @@ def test_feather_is_one_on_the_core_and_falls_towards_inner_edges():
     w = feather(core, tile, (40, 40))
     assert np.all(w[: core[0].stop - 5, : core[1].stop - 5] == 1.0)  # left and top: the image border
     assert w[0, -1] < 0.1 and w[-1, 0] < 0.1 and np.all(w > 0)
+
+
+def test_whole_cuts_are_the_tiles_cuts_read_on_their_cores():
+    rng = np.random.default_rng(1)
+    shape = (30, 41)
+    cuts = rng.random((2, *shape)) < 0.1
+    boxes = tile_boxes(shape, 3, 4)
+    # each tile sees the whole grid's cuts inside it, and cuts of its own in its overlap, which
+    # the neighbour whose core that is decides
+    own = []
+    for core, tile in boxes:
+        c = cuts[(slice(None), *tile)].copy()
+        rel = tuple(slice(k.start - t.start, k.stop - t.start) for k, t in zip(core, tile))
+        outside = np.ones(c.shape[1:], bool)
+        outside[rel] = False
+        c[:, outside] = rng.random((2, int(outside.sum()))) < 0.5
+        own.append(c)
+    assert np.array_equal(whole_cuts(own, boxes, shape), cuts)
+    assert whole_cuts([None] * len(boxes), boxes, shape) is None
+    # a tile without cuts contributes none
+    some = whole_cuts([None] + own[1:], boxes, shape)
+    core0 = (slice(None), *boxes[0][0])
+    assert not some[core0].any() and np.array_equal(
+        some[:, boxes[-1][0][0], boxes[-1][0][1]], cuts[:, boxes[-1][0][0], boxes[-1][0][1]]
+    )
 
 
 def test_offsets_recover_the_shifts_between_tiles():

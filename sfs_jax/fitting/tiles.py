@@ -23,6 +23,7 @@ from ..errors import InputError
 from ..memory import available_bytes, fit_peak_bytes
 from ..preprocess import downsample
 from ..scene import Scene
+from .discontinuities import cuts_report
 from .driver import FitResult, start_fit
 from .groups import fit_in_groups
 from .metrics import metrics
@@ -38,6 +39,7 @@ __all__ = [
     "tile_boxes",
     "tile_offsets",
     "tiles_per_side",
+    "whole_cuts",
 ]
 
 #: the most tiles per side ``fit.tiles: auto`` tries
@@ -157,6 +159,22 @@ def blend(fields: list, weights: list, tiles: list, shape: tuple) -> np.ndarray:
     return num / np.where(den > 0, den, 1.0).reshape(den.shape + (1,) * len(extra))
 
 
+def whole_cuts(cuts: list, boxes: list, shape: tuple) -> np.ndarray | None:
+    """The whole grid's cut neighbour pairs, (2, H, W) bool, from each tile's own (2, h, w)
+    (:attr:`sfs_jax.scene.Scene.cuts`), each read on its tile's core (the cores partition the
+    grid, so every pair is taken from the one tile whose core holds its first pixel); ``boxes``
+    are :func:`tile_boxes`' (core, tile) pairs.  None where no tile has cuts."""
+    if all(c is None for c in cuts):
+        return None
+    out = np.zeros((2, *shape), bool)
+    for c, (core, tile) in zip(cuts, boxes):
+        if c is None:
+            continue
+        rel = tuple(slice(k.start - t.start, k.stop - t.start) for k, t in zip(core, tile))
+        out[(slice(None), *core)] = np.asarray(c, bool)[(slice(None), *rel)]
+    return out
+
+
 def _whole_params(params, depth, albedo, specular, tile_shape):
     """A tile's fitted parameters with the blended whole-grid depth and per-pixel maps."""
     mat = params.material
@@ -238,8 +256,13 @@ def fit_tiled(scene: Scene, cfg: Config, n: int, log: Callable | None = print) -
     init = {**results[0].init, "tiles": info}
     if shared is not None:
         init["working_distance"] = shared
+    cuts = whole_cuts([r.cuts for r in results], boxes, shape)
+    if cuts is not None:  # the whole grid's, not the first tile's
+        init["discontinuities"] = cuts_report(cuts, mask)
     scores = metrics(scene, depth, normals, albedo, pred)
-    return FitResult(params, depth, normals, albedo, spec, pred, stages, timing, results[0].model, scores, init)
+    return FitResult(
+        params, depth, normals, albedo, spec, pred, stages, timing, results[0].model, scores, init, cuts=cuts
+    )
 
 
 def _border_pairs(cores: list, shape: tuple) -> tuple[np.ndarray, np.ndarray]:
