@@ -115,13 +115,15 @@ def test_poisson_dct_is_the_full_mask_least_squares_solution():
     np.testing.assert_allclose(z_dct - z_dct.mean(), z_sparse - z_sparse.mean(), atol=1e-9)
 
 
-def test_masked_cg_matches_sparse_solve():
-    """Both pin the first pixel of each connected component: the same solution, two blobs here."""
+@pytest.mark.parametrize("multigrid", [False, True], ids=["jacobi", "multigrid"])
+def test_masked_cg_matches_sparse_solve(multigrid):
+    """Both pin the first pixel of each connected component: the same solution, two blobs here,
+    with either preconditioner."""
     rng = np.random.default_rng(3)
     p, q = rng.normal(size=(2, H, W))
     blobs = ELLIPSE & (np.abs(U - 23.5) > 2)
     a = masked_poisson(p, q, blobs, solver="spsolve")
-    b = np.asarray(masked_poisson(p, q, blobs, solver="cg"))
+    b = np.asarray(masked_poisson(p, q, blobs, solver="cg", multigrid=multigrid))
     np.testing.assert_allclose(b, a, atol=1e-7)
 
 
@@ -218,15 +220,18 @@ def test_check_grads_perspective_integration():
     check_grads(depth, (n,), order=2, modes=("fwd", "rev"), atol=1e-5, rtol=1e-5)
 
 
-@pytest.mark.parametrize("solver", ["dct", "fft", "cg"])
+@pytest.mark.parametrize("solver", ["dct", "fft", "cg", "cg_multigrid"])
 def test_check_grads_linear_solvers(solver):
     """The solvers are linear in (p, q), so order 1 covers them (CG is differentiated implicitly)."""
     _, mask, _ = _small_scene()
     rng = np.random.default_rng(5)
     p, q = rng.normal(size=(2,) + mask.shape)
-    fn = {"dct": poisson_dct, "fft": frankot_chellappa, "cg": lambda a, b: masked_poisson(a, b, mask, solver="cg")}[
-        solver
-    ]
+    fn = {
+        "dct": poisson_dct,
+        "fft": frankot_chellappa,
+        "cg": lambda a, b: masked_poisson(a, b, mask, solver="cg"),
+        "cg_multigrid": lambda a, b: masked_poisson(a, b, mask, solver="cg", multigrid=True),
+    }[solver]
     check_grads(jax.jit(fn), (p, q), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
 
 
