@@ -236,11 +236,15 @@ def main(argv=None) -> int:
         doc["parts"] = "batches only (--skip-devices)"
     rows = []
     if args.only_devices:
-        rows = device_rows(128, [1, 4]) + device_rows(128, [1, 4], "float64")
-        for size in sorted({int(x) for x in args.only_devices.split(",")} - {128}):
-            rows += device_rows(size, [1, 2, 4])
-        doc.update(rows=rows, wall_s=time.perf_counter() - t0)
-        write_json(RESULTS / "scale_devices.json", doc)
+        parts = [(128, [1, 4], "float32"), (128, [1, 4], "float64")]
+        parts += [
+            (size, [1, 2, 4], "float32") for size in sorted({int(x) for x in args.only_devices.split(",")} - {128})
+        ]
+        for size, counts, dtype in parts:
+            rows += device_rows(size, counts, dtype)
+            # the rows so far survive an interrupted run (the 1024² points take most of an hour)
+            doc.update(rows=rows, wall_s=time.perf_counter() - t0)
+            write_json(RESULTS / "scale_devices.json", doc)
         return 0
     if args.only_cli:
         rows = cli_rows(64 if args.quick else 128, args.only_cli)
