@@ -61,7 +61,8 @@ METHODS = ("poisson", "fft", "masked_poisson", "bilateral")
 #: ``masked_poisson(solver="cg")`` is preconditioned by a multigrid V-cycle on grids whose longer
 #: side reaches this, by Jacobi below.  Jacobi-PCG's iterations grow with the side: one solve
 #: of a 256² sphere took 1.5 s (0.30 s with the V-cycle), at 512² 10.7 s (1.6 s); the V-cycle
-#: adds ~25 s of compile, which a start's ~20 solves repay from about 300² on
+#: added 23 s of compile to the near-light least squares at 256² and 10 s at 512², which a start's
+#: solves repay from about 300² on
 MULTIGRID_SIDE = 320
 #: the multigrid's coarse levels at most, and its CG's iterations at most
 MULTIGRID_LEVELS = 6
@@ -194,24 +195,25 @@ def _component_roots(mask):
     return mask & (label == index)
 
 
-def _poisson_stencil(ok_u, ok_v, pinned, mask):
+def _poisson_stencil(ok_u, ok_v, degree, mask):
     """DᵀD + Σ_c e_c e_cᵀ on the mask as a 5 × 5 stencil (25, 1, 1, H, W), the layout of
-    :func:`sfs_jax.solvers.multigrid.apply_stencil` (slot (du + 2) + 5 (dv + 2)): each pixel's
-    pair count (and its pin) at the centre, −1 towards each neighbour it shares a pair with."""
-    dt = pinned.dtype
+    :func:`sfs_jax.solvers.multigrid.apply_stencil` (slot (du + 2) + 5 (dv + 2)): ``degree``
+    (each pixel's pair count and its pin, the operator's diagonal) at the centre, −1 towards each
+    neighbour it shares a pair with."""
+    dt = degree.dtype
     fu, fv = ok_u.astype(dt), ok_v.astype(dt)
     bu, bv = shift(ok_u, -1, 0, False).astype(dt), shift(ok_v, 0, -1, False).astype(dt)
-    entries = {(0, 0): (fu + fv + bu + bv + pinned) * mask, (1, 0): -fu, (-1, 0): -bu, (0, 1): -fv, (0, -1): -bv}
+    entries = {(0, 0): degree * mask, (1, 0): -fu, (-1, 0): -bu, (0, 1): -fv, (0, -1): -bv}
     S = jnp.zeros((25, 1, 1) + mask.shape, dt)
     for (du, dv), plane in entries.items():
         S = S.at[(du + 2) + 5 * (dv + 2), 0, 0].set(plane)
     return S
 
 
-def _multigrid_preconditioner(ok_u, ok_v, pinned, mask):
+def _multigrid_preconditioner(ok_u, ok_v, degree, mask):
     """r ↦ one multigrid V-cycle of the masked Poisson operator on the mask (identity off it):
     CG's iterations then stay near constant as the grid grows, where Jacobi's grow with its side."""
-    S = _poisson_stencil(ok_u, ok_v, pinned, mask)
+    S = _poisson_stencil(ok_u, ok_v, degree, mask)
     inv = block_inverse(S[12], mask)
     hierarchy = build_hierarchy(S, mask, num_coarse_levels(mask.shape, MULTIGRID_LEVELS), fine_inv=inv)
     return lambda r: jnp.where(mask, v_cycle(hierarchy, S, inv, mask, r[None])[0], r)
@@ -230,12 +232,12 @@ def _masked_cg(p, q, mask, tol, maxiter, multigrid=None):
     def normal_matrix(z):
         return _forward_differences_T(*_forward_differences(z, ok_u, ok_v)) + pinned * z
 
+    degree = ok_u.astype(p.dtype) + shift(ok_u, -1, 0, False) + ok_v + shift(ok_v, 0, -1, False) + pinned
     if max(mask.shape) >= MULTIGRID_SIDE if multigrid is None else multigrid:
-        precond = _multigrid_preconditioner(ok_u, ok_v, pinned, mask)
+        precond = _multigrid_preconditioner(ok_u, ok_v, degree, mask)
         # a tolerance the working precision can reach: CG would otherwise run all its iterations
         tol, maxiter = max(tol, 10 * float(jnp.finfo(p.dtype).eps)), min(maxiter, MULTIGRID_MAXITER)
     else:
-        degree = ok_u.astype(p.dtype) + shift(ok_u, -1, 0, False) + ok_v + shift(ok_v, 0, -1, False) + pinned
         precond = lambda r: r / degree  # noqa: E731
     z, _ = jax.scipy.sparse.linalg.cg(normal_matrix, rhs, tol=tol, maxiter=maxiter, M=precond)
     return jnp.where(mask, z, 0.0)
