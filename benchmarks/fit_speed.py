@@ -51,37 +51,39 @@ def machine():
     return common.machine()
 
 
-def scene_and_config(size, solver="lm", max_steps=40, seed=0, tol=None, init_depth=None):
-    """The benchmark's scene, cropped to the mask's bounding box as ``fit_scene`` fits it, and its config."""
-    sc = make_scene(scene="sphere", size=size, num_lights=8, albedo="blobs", seed=seed)
-    sc, _ = crop_to_mask(sc)
+def benchmark_scene(size, seed=0):
+    """The benchmark's scene, cropped to the mask's bounding box as ``fit_scene`` fits it."""
+    return crop_to_mask(make_scene(scene="sphere", size=size, num_lights=8, albedo="blobs", seed=seed))[0]
+
+
+def config(size, solver="lm", max_steps=40, seed=0, tol=None, init_depth=None):
     fit = {"solver": solver, "max_steps": max_steps}
     if init_depth:
         fit["init_depth"] = init_depth
     if tol:
         fit.update(rtol=tol[0], atol=tol[1])
-    return sc, config_from_dict({"data": {"size": size, "seed": seed}, "fit": fit, "loss": {"data": "l2"}})
+    return config_from_dict({"data": {"size": size, "seed": seed}, "fit": fit, "loss": {"data": "l2"}})
 
 
-def start(size, seed=0, init_depth=None):
+def start(sc, size, seed=0, init_depth=None):
     """The user's start (from the capture's inputs alone): parameters and the working distance."""
-    sc, cfg = scene_and_config(size, seed=seed, init_depth=init_depth)
     t0 = time.perf_counter()
-    template, info = initial_params(sc.inputs(), cfg, sc.lights)
+    template, info = initial_params(sc.inputs(), config(size, seed=seed, init_depth=init_depth), sc.lights)
     wd = info["working_distance"]
     return template, {"value": wd["value"], "source": wd["source"], "start_s": time.perf_counter() - t0}
 
 
-def one(size, solver, problem_kind, template, wd, max_steps=40, seed=0, tol=None, repeats=1):
-    sc, cfg = scene_and_config(size, solver, max_steps, seed, tol, init_depth=wd["value"])
+def one(sc, size, solver, problem_kind, template, wd, max_steps=40, seed=0, tol=None, repeats=1):
+    cfg = config(size, solver, max_steps, seed, tol, init_depth=wd["value"])
     names = ("depth", "albedo") if problem_kind == "depth+albedo" else ("depth",)
-    problem = build_problem(sc, cfg, template, names)  # depth only: albedo stays at the start's
+    inputs = sc.inputs()  # what a capture has: the truth is for the metrics below
+    problem = build_problem(inputs, cfg, template, names)  # depth only: albedo stays at the start's
     from sfs_jax.config import StageConfig
 
     st = StageConfig(name=problem_kind, free=list(names), loss="l2")
     runs, compile_s = [], None
     for _ in range(repeats):  # the first run compiles (in-process cache): later runs time the fit alone
-        raw, rep = run_stage(st, dict(problem.init_raw), problem, cfg, image_scale(sc), log=None)
+        raw, rep = run_stage(st, dict(problem.init_raw), problem, cfg, image_scale(inputs), log=None)
         runs.append(rep.seconds)
         compile_s = rep.compile_seconds if compile_s is None else compile_s
     params = to_physical(raw, problem)
@@ -136,7 +138,8 @@ def main():
     rows = []
     mach = machine()
     for size in sizes:
-        template, wd = start(size, init_depth=args.init_depth)
+        sc = benchmark_scene(size)
+        template, wd = start(sc, size, init_depth=args.init_depth)
         print(
             f"{size:5d}² start: working distance {wd['value']:.4g} ({wd['source']}), {wd['start_s']:.1f} s", flush=True
         )
@@ -145,7 +148,7 @@ def main():
                 if solver == "scipy_trf" and size > (128 if args.quick else 256):
                     continue
                 reps = 1 if solver == "scipy_trf" else args.repeats
-                row = one(size, solver, kind, template, wd, tol=args.tol, repeats=reps)
+                row = one(sc, size, solver, kind, template, wd, tol=args.tol, repeats=reps)
                 row["machine"] = mach
                 rows.append(row)
                 RESULTS.mkdir(parents=True, exist_ok=True)  # rows so far survive an interrupted run
