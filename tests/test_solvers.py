@@ -35,7 +35,7 @@ from sfs_jax.solvers import (
 )
 from sfs_jax.solvers import sparse_jacobian as SJ
 from sfs_jax.solvers.multigrid import OFFSETS, apply_stencil, block_inverse, shift_plane
-from sfs_jax.solvers.structured import PixelLayout, StructuredDescent
+from sfs_jax.solvers.structured import MIN_DAMPING, PixelLayout, StructuredDescent, local_fields
 from sfs_jax.synthetic import make_scene
 
 SIZE = 16
@@ -606,7 +606,7 @@ def _dense_damped_step(problem, y, layout, lam):
     floors = [np.full(k.size, shared_floor) if f is None else f for k, f in zip(keep, floors)]
     keep, floors = np.concatenate(keep), np.concatenate(floors)
     Mk = np.asarray(M)[np.ix_(keep, keep)]
-    damp = (lam + 1e-7) * np.maximum(np.asarray(d)[keep], floors)
+    damp = (lam + MIN_DAMPING) * np.maximum(np.asarray(d)[keep], floors)
     step = np.zeros(x.size)
     step[keep] = np.linalg.solve(Mk + np.diag(damp), -np.asarray(g)[keep])
     return unravel(jnp.asarray(step))
@@ -621,8 +621,6 @@ def test_structured_step_with_shared_variables_equals_dense_solve(case):
     (pixel fields by CG, the shared block by its Schur complement) is the damped Gauss–Newton
     step of the dense Jacobian; without a smoothness prior the albedo and specular maps are
     eliminated per pixel first (:class:`Elimination`), and the step is still the dense one."""
-    from sfs_jax.solvers.structured import local_fields
-
     with jax.enable_x64(True):
         lam_albedo = 0.0 if case.endswith("no_prior") else 0.1
         layout = PixelLayout(("depth", "albedo"), 1)

@@ -52,11 +52,12 @@ from .layout import (
 )
 from .lm import StructuredLevenbergMarquardt, quiet
 from .pcg import pcg, tree_dot
-from .schur import CROSS, Elimination, damped_dense, local_fields, shared_blocks
+from .schur import CROSS, MIN_DAMPING, Elimination, damped_dense, local_fields, shared_blocks
 from .stencils import data_stencil, difference_weights, local_entries, prior_stencil
 
 __all__ = [
     "CROSS",
+    "MIN_DAMPING",
     "Elimination",
     "PixelLayout",
     "StructuredDescent",

@@ -43,7 +43,7 @@ from .layout import (
     shared_names,
 )
 from .pcg import pcg
-from .schur import Elimination, damped_dense, local_fields, shared_blocks
+from .schur import MIN_DAMPING, Elimination, damped_dense, local_fields, shared_blocks
 from .stencils import data_stencil, prior_stencil
 
 __all__ = ["StructuredDescent", "StructuredState", "split_prior"]
@@ -134,7 +134,7 @@ class StructuredDescent(optx.AbstractDescent):
         diag = jnp.moveaxis(jnp.diagonal(S[12], axis1=0, axis2=1), -1, 0)  # (F, H, W)
         scale = jnp.sum(jnp.where(mask, diag, 0.0), axis=(1, 2)) / jnp.maximum(jnp.sum(mask), 1)
         dfloor = jnp.maximum(diag, 1e-4 * scale[:, None, None] + jnp.finfo(dt).tiny ** 0.5)
-        damp = (lam + 1e-7) * dfloor * mask.astype(dt)
+        damp = (lam + MIN_DAMPING) * dfloor * mask.astype(dt)
         return S.at[12].add(jnp.eye(F, dtype=dt)[:, :, None, None] * damp[None])
 
     def _num_global(self, y):

@@ -20,7 +20,14 @@ from ..backends import ravel_residuals
 from ..multigrid import OFFSETS, apply_blocks, block_inverse, shift_plane
 from .layout import PixelLayout, shared_names
 
-__all__ = ["CROSS", "Elimination", "damped_dense", "local_fields", "shared_blocks"]
+__all__ = ["CROSS", "MIN_DAMPING", "Elimination", "damped_dense", "local_fields", "shared_blocks"]
+
+#: the least Marquardt damping, relative to the (floored) diagonal, once λ has fallen to ~0.
+#: It must stay far below the depth-scale valley of a near-light fit with albedo free, whose
+#: eigenvalue is ~1e-8 of the diagonal: at 1e-7 every pure Gauss–Newton step shrank that
+#: mode's step ~8×, and a 256² sphere crept 12 % a step to max_steps (40 steps, depth relative
+#: RMSE 9.6e-4) where 1e-12 converges in 13 (2.4e-6; benchmarks/fit_speed.py)
+MIN_DAMPING = 1e-12
 
 #: the offsets through which a pixel's own fields (albedo, specular) couple to the depth: a
 #: pixel's local quantities read the depth at the pixel and its four neighbours
@@ -118,4 +125,4 @@ def damped_dense(C, lam):
     (a shared value no residual sees, e.g. a gauge-anchored gain, gets a step of 0)."""
     d = jnp.diagonal(C)
     floor = 1e-4 * jnp.mean(d) + jnp.finfo(C.dtype).tiny ** 0.5
-    return C + jnp.diag((lam + 1e-7) * jnp.maximum(d, floor))
+    return C + jnp.diag((lam + MIN_DAMPING) * jnp.maximum(d, floor))
