@@ -133,10 +133,10 @@ class FitConfig(StrictModel):
     stages: list[StageConfig] | None = None
     max_steps: int = Field(40, ge=1)
     # LM stops when a step changes the variables by < atol + rtol·|y| (rms) and the cost by
-    # < atol + rtol·cost.  rtol 1e-4 / atol 1e-5 end a noise-free 128² fit after ~7 steps at the
-    # error 30 more steps reach, but stop a 16² fit early along the depth-scale valley (depth
-    # RMSE 2e-3 instead of 1e-5), so the defaults stay strict (benchmarks/fit_speed.py uses both;
-    # benchmarks/tolerance.py measures the error against the tolerance on noisy scenes)
+    # < atol + rtol·cost.  rtol 1e-4 / atol 1e-5 had stopped a 16² fit early along the
+    # depth-scale valley (depth RMSE 2e-3 instead of 1e-5), so the defaults stay strict; with the
+    # least damping at 1e-12 (MIN_DAMPING) they end a noise-free 128² sphere in 15 steps
+    # (benchmarks/tolerance.py measures the error against the tolerance)
     rtol: float = Field(1e-5, gt=0)
     atol: float = Field(1e-6, gt=0)
     #: off by default: 1e-4 failed issue 3's noise-free 128² heightfield depth target and a
