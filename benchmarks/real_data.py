@@ -38,6 +38,22 @@ RUNS = [
     ("mitsuba_heightfield_spot", "mitsuba_heightfield_spot.yaml", []),
     ("mitsuba_sphere_area_sphere", "mitsuba_sphere_area_sphere.yaml", []),
     ("mitsuba_sphere_area_point", "mitsuba_sphere_area_point.yaml", []),
+    ("mitsuba_sphere_spot", "mitsuba_sphere_spot.yaml", []),
+    ("mitsuba_torus_point", "mitsuba_torus_point.yaml", []),
+    # the same torus without the detected cuts
+    ("mitsuba_torus_point_uncut", "mitsuba_torus_point.yaml", ["model.discontinuities=none"]),
+    ("mitsuba_heightfield_interreflection", "mitsuba_heightfield_interreflection.yaml", []),
+    # direct light only, and the term over the whole image with three bounces
+    (
+        "mitsuba_heightfield_interreflection_direct",
+        "mitsuba_heightfield_interreflection.yaml",
+        ["model.interreflection=none"],
+    ),
+    (
+        "mitsuba_heightfield_interreflection_r127b3",
+        "mitsuba_heightfield_interreflection.yaml",
+        ["model.interreflection_radius=127", "model.interreflection_bounces=3"],
+    ),
     ("uw_gray@2", "uw_gray.yaml", ["data.downsample=2"]),
     # with the grey sphere's own calibrated exponent, which the config does not use (unstable)
     ("uw_gray@2_gamma", "uw_gray.yaml", ["data.downsample=2", "data.gamma=1.112"]),

@@ -1,7 +1,8 @@
 # Mitsuba 3 render (shared/data/mitsuba_dev/sphere_point_diffuse): a sphere lit by 8 point lights (d=5, polar 35).
 # Pinhole camera, 8 lights, diffuse (Lambertian) sphere/heightfield, albedo 0.6, 128x128.
-# Start: near-light least squares + integration at the true working distance (the median
-# ground-truth depth fixes the scale); then an L2 warm start and the Geman-McClure loss.
+# Fitted as a capture comes (images, mask, scene.json; the truth files only for the metrics).
+# Start: the working distance estimated from the images, near-light least squares +
+# integration; then an L2 warm start and the Geman-McClure loss.
 #   sfs-jax fit configs/fit/mitsuba_sphere_point.yaml --out runs/mitsuba_sphere_point
 data:
   format: mitsuba
