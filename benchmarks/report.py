@@ -134,6 +134,13 @@ KNOWN = {
         "Mean absolute depth error (mm, after the median scale fit) of masked Poisson and bilateral integration "
         "on the normal-integration objects, with BiNI's own figure beside each.",
     ),
+    "global_light": (
+        "Interreflection against the path tracer (`benchmarks/global_light.py`)",
+        "The interreflection term of the true depth and albedo of `mitsuba_dev/heightfield_interreflection` "
+        "against Mitsuba's global light (images − direct images) over the mask, by window radius and bounces; "
+        "the reference carries Monte Carlo noise (the share a σ = 1 px blur removes is in the file), so each "
+        "row also gives the error against the blurred reference.",
+    ),
     "signals": (
         "Ctrl-C at random moments (`benchmarks/signals.py`)",
         "SIGINT and SIGTERM sent at a random time during small fits: the exit status and what was left behind.",
