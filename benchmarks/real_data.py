@@ -40,8 +40,8 @@ RUNS = [
     ("mitsuba_sphere_area_point", "mitsuba_sphere_area_point.yaml", []),
     ("mitsuba_sphere_spot", "mitsuba_sphere_spot.yaml", []),
     ("mitsuba_torus_point", "mitsuba_torus_point.yaml", []),
-    # the same torus without the detected cuts
-    ("mitsuba_torus_point_uncut", "mitsuba_torus_point.yaml", ["model.discontinuities=none"]),
+    # the same torus with the detected depth steps cut
+    ("mitsuba_torus_point_cut", "mitsuba_torus_point.yaml", ["model.discontinuities=detect"]),
     ("mitsuba_heightfield_interreflection", "mitsuba_heightfield_interreflection.yaml", []),
     # direct light only, and the term over the whole image with three bounces
     (
@@ -134,7 +134,21 @@ def run_one(name: str, config: str, overrides: list, out_root: Path | None) -> d
         "total_s": res.timing["total_s"],
         "steps": sum(s.steps for s in res.stages),
         "stages": [f"{s.name}:{s.steps}:{s.result}" for s in res.stages],
+        # the start's working distance (its value and source) against the truth's median depth
+        "working_distance": res.init.get("working_distance"),
+        "true_median_depth": _true_median_depth(scene),
     }
+
+
+def _true_median_depth(scene):
+    """The median true depth inside the mask, for comparison only (None without a depth map)."""
+    import numpy as np
+
+    truth = getattr(scene, "truth", None)
+    depth = getattr(truth, "depth", None)
+    if depth is None:
+        return None
+    return float(np.median(np.asarray(depth)[np.asarray(scene.mask, bool)]))
 
 
 def _fmt(x, spec=".3f"):

@@ -570,6 +570,36 @@ def test_per_pixel_blocks_compile_without_batched_lapack_calls():
         assert "getrf" not in text
 
 
+# --------------------------------------------------------------------------- the least damping
+
+
+def test_least_damping_stays_far_below_the_depth_scale_valley():
+    """The near-light (depth, albedo) normal matrix, Jacobi-scaled as the damping is, has one
+    tiny eigenvalue whose mode is the depth scale (a near-constant depth step, the albedo
+    following): ~5e-7 on this 16² sphere, and smaller on larger grids (~1e-8 at 256²).  Once λ
+    has fallen, the least damping MIN_DAMPING·diag is all that damps that mode; at 1e-7 it
+    shrank each Gauss–Newton step along it several-fold at 256² and fits crept to max_steps.
+    It must stay ≤ 1e-4 of the eigenvalue here."""
+    with jax.enable_x64(True):
+        names = ("depth", "albedo")
+        problem = _problem(_scene("pinhole"), names)
+        y = {n: problem.init_raw[n] for n in names}
+        x, unravel, fun = _flat(y, problem)
+        J = np.asarray(jax.jacfwd(fun)(x))
+        M = J.T @ J
+        d = np.diag(M)
+        keep = d > 1e-12 * d.max()  # the entries some residual sees (pixels inside the mask)
+        dk = d[keep]
+        w, V = np.linalg.eigh(M[np.ix_(keep, keep)] / np.sqrt(np.outer(dk, dk)))
+        mode = np.zeros(x.size)
+        mode[np.flatnonzero(keep)] = V[:, 0] / np.sqrt(dk)
+        depth_ids = np.asarray(unravel(jnp.arange(x.size, dtype=jnp.float64))["depth"]).astype(int)
+        depth_part = mode[depth_ids[np.asarray(problem.mask)]]
+    assert abs(depth_part.mean()) > 5 * depth_part.std(), "the smallest mode is not the depth scale"
+    assert w[0] < 1e-2 * w[1]  # a valley: one mode far below the rest
+    assert MIN_DAMPING <= 1e-4 * w[0], (MIN_DAMPING, w[0])
+
+
 # --------------------------------------------------------------------------- shared variables
 
 

@@ -2,8 +2,9 @@
 # Pinhole camera, 8 lights, diffuse (Lambertian), albedo 0.6, 128x128.
 # Fitted as a capture comes (images, mask, scene.json; the truth files only for the metrics).
 # Start: the working distance estimated from the images, near-light least squares +
-# integration; then an L2 warm start and the Geman-McClure loss.  Depth steps are cut where
-# they are detected (model.discontinuities: detect; docs/model.md, Depth discontinuities).
+# integration; then an L2 warm start and the Geman-McClure loss.  Every neighbour pair is
+# differenced (model.discontinuities: detect cuts the detected steps; docs/model.md, Depth
+# discontinuities; on this torus it has not paid, docs/limitations.md).
 #   sfs-jax fit configs/fit/mitsuba_torus_point.yaml --out runs/mitsuba_torus_point
 data:
   format: mitsuba
@@ -11,7 +12,6 @@ data:
 model:
   light: data
   reflectance: lambert
-  discontinuities: detect
 fit:
   refine: true
   solver: lm
