@@ -168,7 +168,8 @@ def print_table(rows):
 
 
 def save(rows):
-    """Merge ``rows`` into benchmarks/results/real_data.json (rows of other runs are kept)."""
+    """Merge ``rows`` into benchmarks/results/real_data.json (rows of other runs are kept; rows
+    of runs no longer in :data:`RUNS` are dropped)."""
     import jax
 
     old = {}
@@ -178,6 +179,7 @@ def save(rows):
         except (json.JSONDecodeError, AttributeError):
             old = {}
     names = {r["name"] for r in rows}
+    old = {n: r for n, r in old.items() if n in {run[0] for run in RUNS}}
     record = {
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": platform.machine(),

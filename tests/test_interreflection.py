@@ -137,7 +137,7 @@ def test_global_light_is_taken_off_the_images_channel_by_channel():
 @pytest.mark.slow
 def test_fit_with_one_bounce_runs_its_rounds():
     """model.interreflection: one_bounce refits after subtracting the predicted global light and
-    records each round."""
+    records each round; the start it reports (the working distance) is the first fit's."""
     cfg = config_from_dict(
         {
             "data": {"scene": "heightfield", "size": 16, "num_lights": 4},
@@ -151,6 +151,11 @@ def test_fit_with_one_bounce_runs_its_rounds():
     rounds = res.init["interreflection"]["rounds"]
     assert len(rounds) == 1 and 0.0 < rounds[0]["global_share"] < 0.5
     assert np.isfinite(res.metrics["mean_angular_error_deg"])
+    direct = fit_scene(
+        scene, cfg.model_copy(update={"model": cfg.model.model_copy(update={"interreflection": "none"})}), log=None
+    )
+    assert res.init["working_distance"]["source"] == "estimated"
+    assert res.init["working_distance"]["value"] == direct.init["working_distance"]["value"]
 
 
 @pytest.mark.slow

@@ -279,8 +279,10 @@ def refit_without_global_light(
     """``model.interreflection: one_bounce``: rounds of predicting the global light of the
     current fit (:func:`predicted_global_light`), subtracting it from the observed images and
     refitting from the current parameters.  ``first_global``: ``result``'s global light when
-    the caller has it already.  ``init['interreflection']`` records each round."""
+    the caller has it already.  ``init['interreflection']`` records each round; the rest of
+    ``init`` stays the first fit's (its start: working distance, least squares), not a refit's."""
     m = cfg.model
+    start_info = dict(result.init)
     direct_only = cfg.model_copy(update={"model": m.model_copy(update={"interreflection": "none"})})
     rounds = []
     for r in range(m.interreflection_rounds):
@@ -290,6 +292,7 @@ def refit_without_global_light(
             log(f"  interreflection round {r + 1}: global light {share:.1%} of the images, refitting")
         result = fit_inputs(without_global_light(scene, glob), direct_only, log, verbose, init_params=result.params)
         rounds.append({"round": r + 1, "global_share": share, "timing": result.timing})
+    result.init.update(start_info)
     result.init["interreflection"] = {"rounds": rounds, "radius": m.interreflection_radius}
     return result
 
