@@ -11,7 +11,7 @@ from sfs_jax.config import config_from_dict
 from sfs_jax.energy import LossWeights, residuals
 from sfs_jax.fitting import fit_scene
 from sfs_jax.fitting.problem import build_problem
-from sfs_jax.fitting.start import initial_params, truth_start
+from sfs_jax.fitting.start import DISTANCE_TRIALS, initial_params, truth_start
 from sfs_jax.scene import DataError
 from sfs_jax.synthetic import OBJECT_DEPTH, make_scene
 
@@ -327,7 +327,7 @@ def test_the_l2_and_robust_stages_share_one_compiled_program():
     cfg = config_from_dict({"data": {"size": 16}, "loss": {"data": "geman_mcclure"}, "fit": {"max_steps": 20}})
     res = fit_scene(scene, cfg, log=None)
     assert [s.name for s in res.stages] == ["l2", "robust"]
-    assert len(res.init["working_distance"]["trials"]) == 3
+    assert len(res.init["working_distance"]["trials"]) == len(DISTANCE_TRIALS)
     assert backends.num_compiled() == 1
 
 

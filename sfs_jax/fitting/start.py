@@ -302,8 +302,10 @@ def _estimate_lobe(scene: Scene, cfg: Config, depth, albedo, lights, valid, retu
 
 #: the working-distance trials: the least-squares estimate times these (its minimum lies below
 #: the true distance, at 0.45–1.25× it on independent renders, and a start at half the distance
-#: can settle in a flattened shape at that depth) ...
-DISTANCE_TRIALS = (1.0, 2.0**0.5, 2.0)
+#: can settle in a flattened shape at that depth; but under lights 20 object radii away the
+#: estimate is 3× the truth, and with the least damping at 1e-12 the trials from 1×–2× slide
+#: along the depth-scale valley away from it, where the one from 0.5× converges) ...
+DISTANCE_TRIALS = (0.5, 1.0, 2.0**0.5, 2.0)
 #: ... and a distance the user measured roughly (``data.working_distance``) times these: a
 #: figure off by ×0.5 to ×2 still has a trial in the fit's basin
 GIVEN_DISTANCE_TRIALS = (0.5, 2.0**-0.5, 1.0, 2.0**0.5, 2.0)
