@@ -179,7 +179,8 @@ def save(rows):
         except (json.JSONDecodeError, AttributeError):
             old = {}
     names = {r["name"] for r in rows}
-    old = {n: r for n, r in old.items() if n in {run[0] for run in RUNS}}
+    known = {run[0] for run in RUNS}
+    old = {n: r for n, r in old.items() if n in known}
     record = {
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": platform.machine(),

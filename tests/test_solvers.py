@@ -576,7 +576,7 @@ def test_per_pixel_blocks_compile_without_batched_lapack_calls():
 def test_least_damping_stays_far_below_the_depth_scale_valley():
     """The near-light (depth, albedo) normal matrix, Jacobi-scaled as the damping is, has one
     tiny eigenvalue whose mode is the depth scale (a near-constant depth step, the albedo
-    following): ~5e-7 on this 16² sphere, and smaller on larger grids (~1e-8 at 256²).  Once λ
+    following): ~6e-7 on this 16² sphere, and smaller on larger grids (~1e-8 at 256²).  Once λ
     has fallen, the least damping MIN_DAMPING·diag is all that damps that mode; at 1e-7 it
     shrank each Gauss–Newton step along it several-fold at 256² and fits crept to max_steps.
     It must stay ≤ 1e-4 of the eigenvalue here."""

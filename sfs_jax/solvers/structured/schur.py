@@ -26,7 +26,8 @@ __all__ = ["CROSS", "MIN_DAMPING", "Elimination", "damped_dense", "local_fields"
 #: It must stay far below the depth-scale valley of a near-light fit with albedo free, whose
 #: eigenvalue is ~1e-8 of the diagonal: at 1e-7 every pure Gauss–Newton step shrank that
 #: mode's step ~8×, and a 256² sphere crept 12 % a step to max_steps (40 steps, depth relative
-#: RMSE 9.6e-4) where 1e-12 converges in 13 (2.4e-6; benchmarks/fit_speed.py)
+#: RMSE 9.6e-4) where 1e-12 converges in 13 from the same start (2.4e-6); benchmarks/fit_speed.py,
+#: from its estimated start, 20 steps
 MIN_DAMPING = 1e-12
 
 #: the offsets through which a pixel's own fields (albedo, specular) couple to the depth: a
